@@ -1,0 +1,155 @@
+"""The `fencekit` command line. `fencekit COMMAND --help` is the manual for each command."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from collections.abc import Callable
+from functools import wraps
+from typing import Any, TypeVar
+
+import click
+import yaml
+
+from fencekit import __version__
+from fencekit.config import Config, ConfigError, json_schema, load_config
+from fencekit.registry import KINDS, Registry, load_registry
+from fencekit.types import FencekitError
+
+F = TypeVar("F", bound=Callable[..., Any])
+EXIT_USAGE = 2
+
+
+def user_errors(func: F) -> F:
+    """Print a FencekitError as one line per problem and exit 2, with no traceback."""
+
+    @wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return func(*args, **kwargs)
+        except ConfigError as exc:
+            for line in exc.errors:
+                click.echo(f"error: {line}", err=True)
+            sys.exit(EXIT_USAGE)
+        except FencekitError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(EXIT_USAGE)
+
+    return wrapper  # type: ignore[return-value]
+
+
+def registry_with_warnings() -> Registry:
+    registry = load_registry()
+    for problem in registry.errors:
+        click.echo(f"warning: {problem}", err=True)
+    return registry
+
+
+def _setup_logging(verbose: int, quiet: bool) -> None:
+    level = logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO
+    logging.basicConfig(
+        level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr
+    )
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="fencekit")
+@click.option("-v", "--verbose", count=True, help="Debug logging.")
+@click.option("-q", "--quiet", is_flag=True, help="Warnings and errors only.")
+def cli(verbose: int, quiet: bool) -> None:
+    """fencekit: a camera-based virtual fence for collaborative robots.
+
+    A source gives frames, a detector finds people, a zoner places them in zones, a
+    policy picks NORMAL / SLOW / STOP, an optimizer picks the move duration, and a
+    robot backend executes it. Every stage is a plugin chosen in one YAML file.
+
+    fencekit is a research and integration tool, NOT a safety-rated function
+    (ISO 13849 / IEC 62061): it must never be the only protection of a person.
+    """
+    _setup_logging(verbose, quiet)
+
+
+def load(config_path: str) -> tuple[Registry, Config]:
+    registry = registry_with_warnings()
+    return registry, load_config(config_path, registry)
+
+
+@cli.command()
+@click.argument("config_path", metavar="CONFIG", type=click.Path(dir_okay=False))
+@click.option("--realtime", is_flag=True, help="Pace a replay at the file's frame rate.")
+@click.option("--max-frames", type=click.IntRange(min=1), help="Stop after this many frames.")
+@click.option(
+    "--events", "events", help="Write events here ('-' = stdout); overrides telemetry.events."
+)
+@click.option(
+    "--every", type=click.Choice(["frame", "change"]), help="Events per frame or per change."
+)
+@user_errors
+def run(
+    config_path: str, realtime: bool, max_frames: int | None, events: str | None, every: str | None
+) -> None:
+    """Run the pipeline described by CONFIG until the source ends or Ctrl-C.
+
+    The config is validated and every plugin is built (the model is loaded) before
+    any camera or robot is opened. Prints a JSON summary at the end.
+    """
+    from fencekit.pipeline import Pipeline
+
+    _, config = load(config_path)
+    config = config.with_telemetry(events=events, every=every)
+    summary = Pipeline(config, realtime=realtime, max_frames=max_frames).run()
+    if config.telemetry.summary:
+        click.echo(json.dumps({"summary": summary}, indent=2), err=config.telemetry.events == "-")
+
+
+@cli.command()
+@click.argument("config_path", metavar="CONFIG", type=click.Path(dir_okay=False))
+@click.option(
+    "--print", "show", is_flag=True, help="Print the effective config, every default filled in."
+)
+@user_errors
+def validate(config_path: str, show: bool) -> None:
+    """Check CONFIG: prints OK, or one line per error and exits 2."""
+    _, config = load(config_path)
+    if show:
+        click.echo(yaml.safe_dump(config.as_dict(), sort_keys=False).rstrip())
+    click.echo(f"OK {config_path} (sha256 {config.sha256[:12]})")
+
+
+@cli.command()
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+def plugins(as_json: bool) -> None:
+    """List every installed plugin by kind: name, distribution, version, description."""
+    registry = registry_with_warnings()
+    rows = [
+        {
+            "kind": p.kind,
+            "name": p.name,
+            "distribution": p.distribution,
+            "version": p.version,
+            "module": p.module,
+            "description": p.description,
+        }
+        for p in registry.all()
+    ]
+    if as_json:
+        click.echo(json.dumps({"plugins": rows, "errors": registry.errors}, indent=2))
+        return
+    for kind in KINDS:
+        click.echo(f"{kind}:")
+        for row in (r for r in rows if r["kind"] == kind):
+            click.echo(
+                f"  {row['name']:<20} {row['distribution']} {row['version']:<8} "
+                f"{row['description']}"
+            )
+
+
+@cli.command()
+def schema() -> None:
+    """Print a JSON Schema of the config, including every installed plugin's options."""
+    click.echo(json.dumps(json_schema(registry_with_warnings()), indent=2))
+
+
+def main() -> None:
+    cli()

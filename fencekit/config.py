@@ -1,0 +1,306 @@
+"""The typed YAML configuration: one pydantic model per section.
+
+A plugin section is `{plugin: NAME, ...options}`; its options are validated by that
+plugin's own settings model, so every error names its YAML path, e.g.
+`detector.tau: must be <= 1, got 1.7`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Literal, cast
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
+
+from fencekit.registry import PluginInfo, Registry
+from fencekit.types import FencekitError
+
+PLUGIN_SECTIONS: dict[str, str] = {
+    "source": "sources",
+    "detector": "detectors",
+    "zoner": "zoners",
+    "policy": "policies",
+    "optimizer": "optimizers",
+    "robot": "robots",
+}
+"""YAML section -> plugin kind."""
+
+DEFAULT_PLUGINS: dict[str, str] = {
+    "detector": "yolov8-onnx",
+    "zoner": "vertical-three",
+    "policy": "paper",
+    "optimizer": "cvxpy-osqp",
+    "robot": "log",
+}
+"""The paper's method; `source` has no default: fencekit never guesses a camera."""
+
+
+class ConfigError(FencekitError):
+    """One or more config problems, each `path: message`."""
+
+    def __init__(self, errors: list[str]):
+        self.errors = errors
+        super().__init__("\n".join(errors))
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class MotionConfig(Section):
+    """Move durations in seconds; [d_min, d_max] is the safety bound on every command."""
+
+    d_normal: float = Field(5.0, gt=0, allow_inf_nan=False)
+    d_slow: float = Field(10.0, gt=0, allow_inf_nan=False)
+    d_min: float = Field(4.0, gt=0, allow_inf_nan=False)
+    d_max: float = Field(11.0, gt=0, allow_inf_nan=False)
+    d_initial: float = Field(5.0, gt=0, allow_inf_nan=False, description="d_prev before any move")
+    d_prev_update: Literal["per_move", "per_frame"] = Field(
+        "per_move",
+        description="per_move: d_prev is the last issued move's d (the paper's code); "
+        "per_frame: the last solve's d, every frame",
+    )
+
+    @model_validator(mode="after")
+    def _bounds(self) -> MotionConfig:
+        if self.d_min >= self.d_max:
+            raise ValueError(f"d_min ({self.d_min}) must be < d_max ({self.d_max})")
+        for name in ("d_normal", "d_slow", "d_initial"):
+            value = getattr(self, name)
+            if not self.d_min <= value <= self.d_max:
+                raise ValueError(f"{name} ({value}) must lie in [d_min, d_max]")
+        return self
+
+
+class TelemetryConfig(Section):
+    events: str | None = Field(
+        None, description="JSON-lines event file; '-' for stdout; null for none"
+    )
+    events_every: Literal["frame", "change"] = "frame"
+    summary: bool = True
+
+
+class SafetyConfig(Section):
+    watchdog_s: float | None = Field(
+        None,
+        gt=0,
+        allow_inf_nan=False,
+        description="STOP if no frame completes the pipeline within this; "
+        "default 3 frame periods, at most 0.2 s for a live source",
+    )
+    max_frame_age_s: float | None = Field(
+        None,
+        gt=0,
+        allow_inf_nan=False,
+        description="a frame older than this at detection is a fault; default = watchdog_s",
+    )
+
+
+PLAIN_SECTIONS: dict[str, type[Section]] = {
+    "motion": MotionConfig,
+    "telemetry": TelemetryConfig,
+    "safety": SafetyConfig,
+}
+SECTIONS = (*PLUGIN_SECTIONS, *PLAIN_SECTIONS)
+
+
+@dataclass(frozen=True)
+class StageChoice:
+    plugin: PluginInfo
+    settings: BaseModel
+
+    def build(self) -> Any:
+        return self.plugin.build(self.settings)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"plugin": self.plugin.name, **self.settings.model_dump(mode="json")}
+
+
+@dataclass(frozen=True)
+class Config:
+    """A validated configuration with every plugin resolved and every default filled in."""
+
+    stages: dict[str, StageChoice]
+    motion: MotionConfig
+    telemetry: TelemetryConfig
+    safety: SafetyConfig
+    path: str | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {name: self.stages[name].as_dict() for name in PLUGIN_SECTIONS}
+        out["motion"] = self.motion.model_dump(mode="json")
+        out["telemetry"] = self.telemetry.model_dump(mode="json")
+        out["safety"] = self.safety.model_dump(mode="json")
+        return out
+
+    @property
+    def sha256(self) -> str:
+        canonical = json.dumps(self.as_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canonical.encode()).hexdigest()
+
+    def with_telemetry(self, events: str | None = None, every: str | None = None) -> Config:
+        """A copy with command-line overrides of the telemetry section."""
+        updates = {k: v for k, v in (("events", events), ("events_every", every)) if v}
+        return replace(self, telemetry=self.telemetry.model_copy(update=updates))
+
+    def plugin_versions(self) -> dict[str, str]:
+        return {
+            name: f"{c.plugin.name} ({c.plugin.distribution} {c.plugin.version})"
+            for name, c in self.stages.items()
+        }
+
+
+_MESSAGES = {
+    "greater_than": "must be > {gt}",
+    "greater_than_equal": "must be >= {ge}",
+    "less_than": "must be < {lt}",
+    "less_than_equal": "must be <= {le}",
+    "extra_forbidden": "unknown key",
+    "missing": "required",
+    "finite_number": "must be a finite number",
+}
+
+
+def _format_errors(exc: ValidationError, prefix: tuple[str | int, ...] = ()) -> list[str]:
+    lines = []
+    for err in exc.errors():
+        loc = prefix + tuple(err["loc"])
+        path = ".".join(str(p) for p in loc) or "(top level)"
+        template = _MESSAGES.get(err["type"])
+        message = template.format(**err.get("ctx", {})) if template else _plain(err["msg"])
+        if err["type"] not in ("missing", "extra_forbidden") and not isinstance(
+            err.get("input"), dict
+        ):
+            message += f", got {_show(err.get('input'))}"
+        lines.append(f"{path}: {message}")
+    return lines
+
+
+def _plain(msg: str) -> str:
+    for lead in ("Value error, ", "Assertion failed, "):
+        msg = msg.removeprefix(lead)
+    return msg[:1].lower() + msg[1:]
+
+
+def _show(value: Any) -> str:
+    if isinstance(value, float) and math.isfinite(value) and value == int(value):
+        return repr(value)
+    text = repr(value) if not isinstance(value, dict) else "a mapping"
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def read_yaml(path: str | Path) -> Any:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError([f"{p}: config file not found"]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError([f"{p}: cannot read config: {exc}"]) from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        where = getattr(exc, "problem_mark", None)
+        at = f" (line {where.line + 1}, column {where.column + 1})" if where else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError([f"{p}: invalid YAML{at}: {problem}"]) from None
+
+
+def load_config(path: str | Path, registry: Registry) -> Config:
+    return replace(parse_config(read_yaml(path), registry), path=str(path))
+
+
+def parse_config(data: Any, registry: Registry) -> Config:
+    """Validate a YAML tree; raise ConfigError listing every problem found."""
+    if not isinstance(data, dict):
+        kind = "empty" if data is None else f"a {type(data).__name__}"
+        raise ConfigError([f"(top level): the config must be a mapping of sections, got {kind}"])
+    data = {str(k): v for k, v in data.items()}
+    errors = [
+        f"{k}: unknown section; expected one of {', '.join(SECTIONS)}"
+        for k in data
+        if k not in SECTIONS
+    ]
+    if "source" not in data:
+        errors.append("source: required (fencekit never guesses a camera)")
+    stages: dict[str, StageChoice] = {}
+    for section, kind in PLUGIN_SECTIONS.items():
+        value = data.get(section, DEFAULT_PLUGINS.get(section))
+        if value is None:
+            continue
+        choice = _resolve(section, kind, value, registry, errors)
+        if choice is not None:
+            stages[section] = choice
+    plain: dict[str, Any] = {}
+    for section, model in PLAIN_SECTIONS.items():
+        try:
+            plain[section] = model.model_validate(data.get(section) or {})
+        except ValidationError as exc:
+            errors.extend(_format_errors(exc, (section,)))
+    if errors:
+        raise ConfigError(errors)
+    return Config(stages, plain["motion"], plain["telemetry"], plain["safety"])
+
+
+def _resolve(
+    section: str, kind: str, value: Any, registry: Registry, errors: list[str]
+) -> StageChoice | None:
+    if isinstance(value, str):
+        value = {"plugin": value}
+    if not isinstance(value, dict) or not isinstance(value.get("plugin"), str):
+        errors.append(f"{section}.plugin: required, the name of a {kind[:-1]} plugin")
+        return None
+    options = {str(k): v for k, v in value.items() if k != "plugin"}
+    name = value["plugin"]
+    info = registry.get(kind, name)
+    if info is None:
+        choices = ", ".join(registry.names(kind)) or "none installed"
+        broken = registry.failed.get(name)
+        why = f"; it failed to load: {broken}" if broken else ""
+        errors.append(f"{section}.plugin: unknown {kind[:-1]} {name!r}{why}; installed: {choices}")
+        return None
+    try:
+        settings = info.settings_model.model_validate(options)
+    except ValidationError as exc:
+        errors.extend(_format_errors(exc, (section,)))
+        return None
+    return StageChoice(info, settings)
+
+
+def json_schema(registry: Registry) -> dict[str, Any]:
+    """A JSON Schema of the whole file, each plugin section a union over installed plugins."""
+    fields: dict[str, Any] = {}
+    for section, kind in PLUGIN_SECTIONS.items():
+        variants = [
+            create_model(
+                f"{section}:{info.name}",
+                __base__=info.settings_model,
+                plugin=(cast(Any, Literal)[info.name], ...),
+            )
+            for info in (registry.plugins[kind][n] for n in registry.names(kind))
+        ]
+        if not variants:
+            continue
+        union = variants[0] if len(variants) == 1 else _union(variants)
+        default = ... if section == "source" else None
+        fields[section] = (union if default is ... else union | None, default)
+    for section, section_model in PLAIN_SECTIONS.items():
+        fields[section] = (section_model, section_model())
+    model = create_model("FencekitConfig", __config__=ConfigDict(extra="forbid"), **fields)
+    schema = model.model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "fencekit configuration"
+    return schema
+
+
+def _union(variants: list[type[BaseModel]]) -> Any:
+    from functools import reduce
+    from operator import or_
+    from typing import Annotated
+
+    return Annotated[reduce(or_, variants), Field(discriminator="plugin")]

@@ -1,0 +1,333 @@
+"""The frame loop: source -> detector -> zoner -> policy -> controller -> robot.
+
+Every stage runs inside a guard: an exception, a malformed result or a robot
+fault becomes a fault cause, the policy turns it into STOP, and the cause is
+logged and put in the frame's event. Replays run on the file's own timeline (a
+simulated clock), so they are deterministic and can run faster than real time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+
+from fencekit.config import Config
+from fencekit.controller import MotionController
+from fencekit.telemetry import EventSink, RunStats
+from fencekit.types import (
+    Command,
+    Decision,
+    Detection,
+    Detector,
+    FencekitError,
+    Frame,
+    Mode,
+    Policy,
+    RobotBackend,
+    RobotState,
+    Source,
+    StageFault,
+    ZoneHit,
+    Zoner,
+)
+
+log = logging.getLogger("fencekit")
+T = TypeVar("T")
+
+
+@dataclass
+class Stages:
+    source: Source
+    detector: Detector
+    zoner: Zoner
+    policy: Policy
+    controller: MotionController
+    robot: RobotBackend
+
+
+def build_stages(config: Config) -> Stages:
+    """Construct every plugin (this loads the model) before any device is opened."""
+    built: dict[str, Any] = {}
+    for section, choice in config.stages.items():
+        try:
+            built[section] = choice.build()
+        except FencekitError:
+            raise
+        except Exception as exc:
+            raise FencekitError(
+                f"{section}: plugin {choice.plugin.name!r} failed to start: "
+                f"{type(exc).__name__}: {exc}"
+            ) from exc
+    return Stages(
+        source=built["source"],
+        detector=built["detector"],
+        zoner=built["zoner"],
+        policy=built["policy"],
+        controller=MotionController(built["optimizer"], config.motion),
+        robot=built["robot"],
+    )
+
+
+@dataclass
+class FrameResult:
+    frame: Frame
+    now: float
+    detections: list[Detection]
+    hits: list[ZoneHit]
+    decision: Decision
+    command: Command | None
+    robot: RobotState
+    faults: list[str]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+class Pipeline:
+    def __init__(
+        self,
+        config: Config,
+        stages: Stages | None = None,
+        realtime: bool = False,
+        max_frames: int | None = None,
+        on_frame: Callable[[FrameResult], None] | None = None,
+    ):
+        self.config = config
+        self.stages = stages or build_stages(config)
+        self.realtime = realtime
+        self.max_frames = max_frames
+        self.on_frame = on_frame
+        self.stats = RunStats()
+        self.events = EventSink(config.telemetry.events, config.telemetry.events_every)
+        self.mode: Mode | None = None
+        self.robot_state = RobotState(t=0.0)
+
+    def run(self) -> dict[str, Any]:
+        s = self.stages
+        wall0 = time.perf_counter()
+        end_reason = "run aborted"
+        s.source.open()
+        try:
+            s.robot.connect()
+            try:
+                end_reason = self._loop()
+            finally:
+                self._final_stop(end_reason)
+                s.robot.close()
+        finally:
+            s.source.close()
+            self.events.close()
+        summary = self.stats.summary(time.perf_counter() - wall0)
+        summary["end"] = end_reason
+        return summary
+
+    def _loop(self) -> str:
+        s = self.stages
+        wall_start: float | None = None
+        t_first: float | None = None
+        while self.max_frames is None or self.stats.frames < self.max_frames:
+            t0 = time.perf_counter()
+            try:
+                frame = s.source.read()
+            except Exception as exc:
+                return f"source failed: {type(exc).__name__}: {exc}"
+            if frame is None:
+                return "source ended"
+            if self.realtime and not s.source.live:
+                wall_start, t_first = _pace(frame, wall_start, t_first)
+            result = self.step(frame, read_ms=(time.perf_counter() - t0) * 1e3)
+            if self.on_frame is not None:
+                self.on_frame(result)
+        return f"max_frames {self.max_frames} reached"
+
+    def step(self, frame: Frame, read_ms: float = 0.0) -> FrameResult:
+        """Run one frame through every stage after the source."""
+        s = self.stages
+        faults: list[str] = []
+        timings: dict[str, float] = {"source": read_ms}
+        now = time.monotonic() if s.source.live else frame.t_capture
+        state = _timed(timings, "robot_poll", lambda: s.robot.poll(now), faults, "robot poll")
+        state = state or RobotState(t=now, fault="robot state unavailable")
+        if state.fault:
+            faults.append(f"robot: {state.fault}")
+        self.robot_state = state
+        if (problem := _check_frame(frame, now, self._max_age())) is not None:
+            faults.append(problem)
+        detections: list[Detection] = []
+        if problem is None:
+            got = _timed(timings, "detect", lambda: s.detector.detect(frame), faults, "detector")
+            detections = _check_detections(got, faults)
+        hits = (
+            _timed(
+                timings,
+                "zone",
+                lambda: s.zoner.zones(detections, frame.width, frame.height),
+                faults,
+                "zoner",
+            )
+            or []
+        )
+        decision, command = self._decide(frame, now, hits, faults, timings)
+        if command is not None:
+            self._send(command, faults, timings)
+        result = FrameResult(
+            frame, now, detections, hits, decision, command, state, faults, timings
+        )
+        self._record(result)
+        return result
+
+    def _decide(
+        self,
+        frame: Frame,
+        now: float,
+        hits: list[ZoneHit],
+        faults: list[str],
+        timings: dict[str, float],
+    ) -> tuple[Decision, Command | None]:
+        s = self.stages
+        t0 = time.perf_counter()
+        cause = "; ".join(faults) if faults else None
+        try:
+            decision = s.policy.decide(hits, now, cause)
+        except Exception as exc:
+            cause = f"policy raised {type(exc).__name__}: {exc}"
+            faults.append(cause)
+            decision = Decision(Mode.STOP, f"fault: {cause}")
+        timings["policy"] = (time.perf_counter() - t0) * 1e3
+        t1 = time.perf_counter()
+        try:
+            command = s.controller.step(decision, self.robot_state, frame.index, now)
+        except Exception as exc:
+            cause = str(exc) if isinstance(exc, StageFault) else f"controller raised {exc!r}"
+            faults.append(cause)
+            decision = _safe_decide(s.policy, now, cause)
+            command = s.controller.force_stop(decision.reason, frame.index, now)
+        timings["control"] = (time.perf_counter() - t1) * 1e3
+        return decision, command
+
+    def _send(self, command: Command, faults: list[str], timings: dict[str, float]) -> None:
+        t0 = time.perf_counter()
+        try:
+            self.stages.robot.execute(command)
+        except Exception as exc:
+            cause = f"robot execute raised {type(exc).__name__}: {exc}"
+            faults.append(cause)
+            log.error("%s; halting", cause)
+            self._halt(cause)
+        self.stats.commands += 1
+        timings["robot_send"] = (time.perf_counter() - t0) * 1e3
+
+    def _halt(self, reason: str) -> None:
+        try:
+            self.stages.robot.halt(reason)
+        except Exception as exc:
+            log.critical("robot halt failed (%s): %s", reason, exc)
+
+    def _final_stop(self, reason: str) -> None:
+        cmd = self.stages.controller.force_stop(f"run ended: {reason}", -1, self.robot_state.t)
+        log.info("stopping the robot: %s", reason)
+        try:
+            self.stages.robot.execute(cmd)
+        except Exception as exc:
+            log.error("final STOP failed (%s); halting", exc)
+            self._halt(cmd.reason)
+
+    def _max_age(self) -> float | None:
+        safety = self.config.safety
+        return safety.max_frame_age_s or safety.watchdog_s
+
+    def _record(self, r: FrameResult) -> None:
+        changed = r.decision.mode != self.mode or r.command is not None or bool(r.faults)
+        if r.decision.mode != self.mode:
+            log.info("frame %d: %s (%s)", r.frame.index, r.decision.mode, r.decision.reason)
+        for cause in r.faults:
+            self.stats.faults[cause.split(":")[0]] += 1
+            log.warning("frame %d: fault -> STOP: %s", r.frame.index, cause)
+        self.mode = r.decision.mode
+        self.stats.record_frame(r.now, r.decision.mode, r.timings_ms)
+        self.events.emit(frame_event(r), changed)
+
+
+def frame_event(r: FrameResult) -> dict[str, Any]:
+    index = {id(d): i for i, d in enumerate(r.detections)}
+    return {
+        "frame": r.frame.index,
+        "t": round(r.now, 6),
+        "mode": str(r.decision.mode),
+        "reason": r.decision.reason,
+        "detections": [d.as_dict() for d in r.detections],
+        "zones": [
+            {"det": index.get(id(h.detection)), "zone": h.zone, "level": str(h.level)}
+            for h in r.hits
+        ],
+        "command": r.command.as_dict() if r.command else None,
+        "robot": r.robot.as_dict(),
+        "faults": r.faults,
+        "timings_ms": {k: round(v, 3) for k, v in r.timings_ms.items()},
+    }
+
+
+def _timed(
+    timings: dict[str, float],
+    stage: str,
+    call: Callable[[], T],
+    faults: list[str],
+    label: str,
+) -> T | None:
+    t0 = time.perf_counter()
+    try:
+        return call()
+    except Exception as exc:
+        faults.append(f"{label} raised {type(exc).__name__}: {exc}")
+        return None
+    finally:
+        timings[stage] = (time.perf_counter() - t0) * 1e3
+
+
+def _safe_decide(policy: Policy, now: float, cause: str) -> Decision:
+    try:
+        decision = policy.decide([], now, cause)
+    except Exception:
+        return Decision(Mode.STOP, f"fault: {cause}")
+    if decision.mode != Mode.STOP:
+        return Decision(Mode.STOP, f"fault: {cause}")
+    return decision
+
+
+def _check_frame(frame: Frame, now: float, max_age: float | None) -> str | None:
+    px = frame.pixels
+    if not isinstance(px, np.ndarray) or px.dtype != np.uint8 or px.ndim != 3 or px.shape[2] != 3:
+        shape = getattr(px, "shape", None)
+        return f"source: bad frame {frame.index}: expected HxWx3 uint8, got {shape} {px.dtype}"
+    if px.shape[0] == 0 or px.shape[1] == 0:
+        return f"source: empty frame {frame.index}"
+    if max_age is not None and now - frame.t_capture > max_age:
+        return f"source: stale frame {frame.index}: {now - frame.t_capture:.3f} s old"
+    return None
+
+
+def _check_detections(got: object, faults: list[str]) -> list[Detection]:
+    if got is None:
+        return []
+    if not isinstance(got, list) or not all(isinstance(d, Detection) for d in got):
+        faults.append(f"detector returned {type(got).__name__}, not a list of Detection")
+        return []
+    for d in got:
+        values = (d.x1, d.y1, d.x2, d.y2, d.score)
+        if not all(math.isfinite(v) for v in values):
+            faults.append(f"detector returned a non-finite detection {values}")
+            return []
+    return got
+
+
+def _pace(frame: Frame, wall_start: float | None, t_first: float | None) -> tuple[float, float]:
+    if wall_start is None or t_first is None:
+        return time.monotonic(), frame.t_capture
+    delay = (frame.t_capture - t_first) - (time.monotonic() - wall_start)
+    if delay > 0:
+        time.sleep(delay)
+    return wall_start, t_first

@@ -1,0 +1,28 @@
+"""A network stream (RTSP, HTTP MJPEG) through OpenCV's FFmpeg backend."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from fencekit import hookimpl
+from fencekit.registry import PluginSettings
+from fencekit_plugins.sources._capture import CaptureSource
+
+
+class StreamSettings(PluginSettings):
+    url: str = Field(pattern=r"^(rtsp|rtsps|http|https|udp|tcp)://", description="stream URL")
+    fps: float | None = Field(None, gt=0)
+
+
+class StreamSource(CaptureSource):
+    """A live RTSP/HTTP stream, timestamped on the monotonic clock."""
+
+    live = True
+
+    def __init__(self, settings: StreamSettings):
+        super().__init__(settings.url, f"stream {settings.url}", settings.fps)
+
+
+@hookimpl
+def register_sources(register):
+    register("stream", StreamSource, StreamSettings)

@@ -1,0 +1,33 @@
+"""One zone covering the whole frame: the paper's immediate-stop baseline."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from fencekit import hookimpl
+from fencekit.registry import PluginSettings
+from fencekit.types import Detection, Mode, ZoneHit
+
+
+class WholeFrameSettings(PluginSettings):
+    level: Literal["slow", "stop"] = Field("stop", description="the mode any person demands")
+
+
+class WholeFrameZoner:
+    """Any person anywhere in the frame demands one mode (STOP by default)."""
+
+    def __init__(self, settings: WholeFrameSettings):
+        self.level = Mode[settings.level.upper()]
+
+    def layout(self, width: int, height: int) -> dict[str, object]:
+        return {"frame": [0.0, float(width)]}
+
+    def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]:
+        return [ZoneHit(det, "frame", self.level) for det in detections]
+
+
+@hookimpl
+def register_zoners(register):
+    register("whole-frame", WholeFrameZoner, WholeFrameSettings)
