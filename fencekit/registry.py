@@ -98,7 +98,7 @@ def _entry_points() -> list[tuple[metadata.EntryPoint, str, str]]:
         if not builtin and allowed is not None and not ({dist, ep.name} & allowed):
             continue
         found.append((ep, dist, version))
-    return found
+    return sorted(found, key=lambda item: item[1] != "fencekit")
 
 
 def _register_into(registry: Registry, kind: str, origin: _Origin) -> Callable[..., None]:
@@ -157,7 +157,10 @@ def load_registry(extra_modules: Iterable[object] = ()) -> Registry:
         _add(pm, module, name, _Origin(name, "(local)", "-"), origins, registry)
     for kind in KINDS:
         hook = getattr(pm.hook, f"register_{kind}")
-        for impl in hook.get_hookimpls():
+        impls = sorted(
+            hook.get_hookimpls(), key=lambda i: origins[i.plugin_name].distribution != "fencekit"
+        )
+        for impl in impls:
             origin = origins[impl.plugin_name]
             try:
                 impl.function(register=_register_into(registry, kind, origin))

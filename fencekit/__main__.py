@@ -1,0 +1,3 @@
+from fencekit.cli import main
+
+main()

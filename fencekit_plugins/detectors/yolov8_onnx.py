@@ -1,0 +1,581 @@
+"""YOLOv8 ONNX person detector: the paper's pre/post-processing on onnxruntime.
+
+Frame -> letterbox (default) or stretch to the model's input size, BGR->RGB, /255, NCHW
+float32 -> session.run -> (1, 4+nc, N): cx, cy, w, h in input pixels, then nc class scores.
+A candidate is kept when its best class is in `classes` and its best score > tau; boxes go
+back to frame pixels, are clipped to the frame, and then pass a per-class NMS.
+
+Whether the scores are probabilities or logits is read from the graph (the output's score
+path ends in Sigmoid or not) with a small protobuf reader, so `onnx` is not a run-time
+dependency; a probe run on a gray frame cross-checks the answer at start-up.
+"""
+
+from __future__ import annotations
+
+import ast
+import logging
+import math
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import onnxruntime as ort
+from pydantic import Field
+
+from fencekit import hookimpl
+from fencekit.registry import PluginSettings
+from fencekit.types import Detection, FencekitError, Frame, StageFault
+
+log = logging.getLogger("fencekit.detector")
+
+MODEL_ENV = "FENCEKIT_MODEL"
+PAD_VALUE = 114
+DEFAULT_IMGSZ = (640, 640)
+EXPORT_HINT = "export one with `yolo export model=yolov8n.pt format=onnx` (pip install ultralytics)"
+
+ScoreMode = Literal["auto", "probabilities", "logits"]
+F32 = npt.NDArray[np.float32]
+
+_OPT_LEVELS = {
+    "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+    "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+    "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+    "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+}
+_EXEC_MODES = {
+    "sequential": ort.ExecutionMode.ORT_SEQUENTIAL,
+    "parallel": ort.ExecutionMode.ORT_PARALLEL,
+}
+
+
+def _model_from_env() -> Path | None:
+    raw = os.environ.get(MODEL_ENV, "").strip()
+    return Path(raw) if raw else None
+
+
+class YoloV8Settings(PluginSettings):
+    """Settings of the `yolov8-onnx` detector (the paper's defaults)."""
+
+    model: Path | None = Field(
+        default_factory=_model_from_env,
+        description=f"YOLOv8 ONNX file; defaults to ${MODEL_ENV} when set",
+    )
+    tau: float = Field(0.65, gt=0, le=1, description="keep a candidate when best score > tau")
+    classes: list[Annotated[int, Field(ge=0)]] = Field(
+        default_factory=lambda: [0], min_length=1, description="class ids to keep (0 = person)"
+    )
+    score_mode: ScoreMode = Field(
+        "auto",
+        description="auto: probabilities if the output's score path ends in Sigmoid, "
+        "else logits (a sigmoid is applied)",
+    )
+    resize: Literal["letterbox", "stretch"] = Field(
+        "letterbox",
+        description="letterbox: keep aspect, pad 114, centred; stretch: the paper's plain resize",
+    )
+    nms_iou: float = Field(0.45, gt=0, le=1, description="NMS IoU threshold, after tau")
+    providers: list[str] = Field(
+        default_factory=lambda: ["CPUExecutionProvider"],
+        min_length=1,
+        description="onnxruntime execution providers, in order of preference",
+    )
+    intra_op_threads: int = Field(2, ge=0, description="0 = onnxruntime default")
+    inter_op_threads: int = Field(0, ge=0, description="0 = onnxruntime default")
+    graph_optimization: Literal["disable", "basic", "extended", "all"] = "all"
+    execution_mode: Literal["sequential", "parallel"] = "sequential"
+
+
+# --- a minimal ONNX protobuf reader: just enough to follow the output back to its ops ---
+
+_PASS_THROUGH = {
+    "Identity",
+    "Reshape",
+    "Transpose",
+    "Squeeze",
+    "Unsqueeze",
+    "Flatten",
+    "Cast",
+    "QuantizeLinear",
+    "DequantizeLinear",
+}
+_SIGMOIDS = {"Sigmoid", "QLinearSigmoid"}
+
+
+def _varint(buf: memoryview, pos: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if pos >= len(buf) or shift > 63:
+            raise ValueError("truncated varint")
+        byte = buf[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if not byte & 0x80:
+            return value, pos
+        shift += 7
+
+
+def _fields(buf: memoryview) -> Iterator[tuple[int, memoryview | None]]:
+    """(field number, bytes of a length-delimited field or None) for every field."""
+    pos = 0
+    while pos < len(buf):
+        key, pos = _varint(buf, pos)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            _, pos = _varint(buf, pos)
+            yield number, None
+        elif wire == 2:
+            size, pos = _varint(buf, pos)
+            if pos + size > len(buf):
+                raise ValueError("truncated field")
+            yield number, buf[pos : pos + size]
+            pos += size
+        elif wire in (1, 5):
+            pos += 8 if wire == 1 else 4
+            yield number, None
+        else:
+            raise ValueError(f"unsupported protobuf wire type {wire}")
+    if pos != len(buf):
+        raise ValueError("truncated message")
+
+
+@dataclass(frozen=True)
+class _Node:
+    op_type: str
+    inputs: tuple[str, ...]
+
+
+def _read_node(buf: memoryview) -> tuple[_Node, list[str]]:
+    """NodeProto: input = 1, output = 2, op_type = 4."""
+    text: dict[int, list[str]] = {1: [], 2: [], 4: []}
+    for number, value in _fields(buf):
+        if value is not None and number in text:
+            text[number].append(bytes(value).decode())
+    op = text[4][0] if text[4] else ""
+    return _Node(op, tuple(text[1])), text[2]
+
+
+def read_graph(data: bytes) -> tuple[dict[str, _Node], list[str]]:
+    """Producer of every tensor and the graph's output names, from ONNX ModelProto bytes."""
+    graph = next((v for n, v in _fields(memoryview(data)) if n == 7 and v is not None), None)
+    if graph is None:
+        raise ValueError("no graph in the file")
+    producers: dict[str, _Node] = {}
+    outputs: list[str] = []
+    for number, value in _fields(graph):
+        if value is None:
+            continue
+        if number == 1:
+            node, outs = _read_node(value)
+            producers.update(dict.fromkeys(outs, node))
+        elif number == 12:
+            name = next((bytes(v).decode() for n, v in _fields(value) if n == 1 and v), "")
+            outputs.append(name)
+    return producers, outputs
+
+
+def trace_score_mode(producers: dict[str, _Node], output: str) -> tuple[str, str]:
+    """Probabilities when the output's score path ends in Sigmoid, else logits, with why.
+
+    Shape-only ops are followed through; at a Concat the last input is followed, because the
+    class scores are the last rows of a YOLOv8 head (boxes first).
+    """
+    name, path = output, []
+    for _ in range(64):
+        node = producers.get(name)
+        if node is None:
+            break
+        path.append(node.op_type)
+        if node.op_type in _SIGMOIDS:
+            return "probabilities", f"the score path ends in {' <- '.join(path)}"
+        if node.op_type == "Concat" and node.inputs:
+            name = node.inputs[-1]
+        elif node.op_type in _PASS_THROUGH and node.inputs:
+            name = node.inputs[0]
+        else:
+            break
+    chain = " <- ".join(path) or "no node"
+    return "logits", f"no Sigmoid on the score path ({chain})"
+
+
+# --- geometry ---
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """How a frame of one size maps into the input tensor and back."""
+
+    scale_x: float
+    scale_y: float
+    left: int
+    top: int
+    new_w: int
+    new_h: int
+
+
+def letterbox_geometry(h: int, w: int, in_h: int, in_w: int) -> Geometry:
+    """Ultralytics LetterBox(auto=False, center=True): one gain, centred pad."""
+    r = min(in_h / h, in_w / w)
+    new_w, new_h = round(w * r), round(h * r)
+    left = round((in_w - new_w) / 2 - 0.1)
+    top = round((in_h - new_h) / 2 - 0.1)
+    return Geometry(r, r, left, top, new_w, new_h)
+
+
+def stretch_geometry(h: int, w: int, in_h: int, in_w: int) -> Geometry:
+    return Geometry(in_w / w, in_h / h, 0, 0, in_w, in_h)
+
+
+def nms(boxes: F32, scores: F32, classes: npt.NDArray[np.intp], iou: float) -> list[int]:
+    """Greedy per-class NMS (a box is dropped when IoU > iou with a better box of its class)."""
+    if classes.size and classes.min() != classes.max():
+        boxes = boxes + (classes.astype(np.float32) * (float(boxes.max()) + 1.0))[:, None]
+    x1, y1, x2, y2 = boxes.T
+    areas = np.maximum(x2 - x1, 0) * np.maximum(y2 - y1, 0)
+    order = np.argsort(-scores, kind="stable")
+    keep: list[int] = []
+    while order.size:
+        i, rest = int(order[0]), order[1:]
+        keep.append(i)
+        iw = np.minimum(x2[i], x2[rest]) - np.maximum(x1[i], x1[rest])
+        ih = np.minimum(y2[i], y2[rest]) - np.maximum(y1[i], y1[rest])
+        inter = np.maximum(iw, 0) * np.maximum(ih, 0)
+        union = np.maximum(areas[i] + areas[rest] - inter, 1e-9)
+        order = rest[inter / union <= iou]
+    return keep
+
+
+# --- model inspection ---
+
+
+def _parse_literal(meta: dict[str, str], key: str) -> Any:
+    raw = meta.get(key)
+    if raw is None:
+        return None
+    try:
+        return ast.literal_eval(raw)
+    except (ValueError, SyntaxError, MemoryError, RecursionError):
+        log.warning("model metadata %r is not a python literal: %.60r; ignored", key, raw)
+        return None
+
+
+def _class_names(meta: dict[str, str]) -> dict[int, str] | None:
+    names = _parse_literal(meta, "names")
+    if isinstance(names, list | tuple):
+        names = dict(enumerate(names))
+    if isinstance(names, dict) and all(isinstance(k, int) for k in names):
+        return {int(k): str(v) for k, v in names.items()}
+    if names is not None:
+        log.warning("model metadata 'names' is not a dict or list of names; using class<N>")
+    return None
+
+
+def _imgsz(meta: dict[str, str]) -> tuple[int, int] | None:
+    value = _parse_literal(meta, "imgsz")
+    if isinstance(value, int):
+        value = [value, value]
+    if (
+        isinstance(value, list | tuple)
+        and len(value) == 2
+        and all(isinstance(v, int) and v > 0 for v in value)
+    ):
+        return int(value[0]), int(value[1])
+    return None
+
+
+def _input_size(shape: list[Any], meta: dict[str, str], where: str) -> tuple[int, int]:
+    """[1, 3, H, W] with H, W from the shape, else metadata imgsz, else 640x640."""
+    batch_ok = len(shape) == 4 and (shape[0] == 1 or not isinstance(shape[0], int))
+    if not (batch_ok and shape[1] == 3):
+        raise FencekitError(
+            f"{where}: expected one image input of shape [1, 3, H, W] (RGB, NCHW), got {shape}"
+        )
+    h, w = shape[2], shape[3]
+    if isinstance(h, int) and isinstance(w, int) and h > 0 and w > 0:
+        return h, w
+    return _imgsz(meta) or DEFAULT_IMGSZ
+
+
+def _frame_error(pixels: object) -> str | None:
+    if not isinstance(pixels, np.ndarray):
+        return f"frame pixels are a {type(pixels).__name__}, expected a numpy array"
+    if pixels.ndim != 3 or pixels.shape[2] != 3 or pixels.dtype != np.uint8:
+        return f"expected an HxWx3 uint8 BGR frame, got shape {pixels.shape} {pixels.dtype}"
+    if pixels.shape[0] == 0 or pixels.shape[1] == 0:
+        return f"empty frame {pixels.shape}"
+    return None
+
+
+class YoloV8Detector:
+    """YOLOv8 ONNX on onnxruntime, letterboxed; the paper's default detector."""
+
+    def __init__(self, settings: YoloV8Settings):
+        self.settings = settings
+        self.model_path = self._model_path(settings)
+        self.session = self._open_session(self.model_path, settings)
+        where = f"detector.model: {self.model_path}"
+        inp = self.session.get_inputs()
+        if len(inp) != 1 or inp[0].type != "tensor(float)":
+            found = [(i.name, i.shape, i.type) for i in inp]
+            raise FencekitError(
+                f"{where}: expected one float32 image input [1, 3, H, W], got {found}"
+            )
+        outs = self.session.get_outputs()
+        if not outs:
+            raise FencekitError(f"{where}: the model has no outputs")
+        meta = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.input_name: str = inp[0].name
+        self.output_name: str = outs[0].name
+        self.input_size = _input_size(list(inp[0].shape), meta, where)
+        self.names = _class_names(meta)
+        self._geometry_fn = (
+            letterbox_geometry if settings.resize == "letterbox" else stretch_geometry
+        )
+        self._geometries: dict[tuple[int, int], Geometry] = {}
+        self._tensor: F32 = np.empty((1, 3, *self.input_size), np.float32)
+        self._tensor_for: tuple[int, int] | None = None
+        self._resized: npt.NDArray[np.uint8] = np.empty((0, 0, 3), np.uint8)
+        probe = self._probe(where)
+        self.num_classes = probe.shape[1] - 4
+        self._output_shape = probe.shape
+        self._check_classes(where)
+        self.score_mode, self.score_mode_reason = self._score_mode(probe[0, 4:], where)
+        logits = self.score_mode == "logits"
+        tau = settings.tau
+        self._tau_raw = (math.inf if tau >= 1 else math.log(tau / (1 - tau))) if logits else tau
+        self._class_mask = np.zeros(self.num_classes, bool)
+        self._class_mask[settings.classes] = True
+        self._log_start()
+
+    # --- start-up ---
+
+    @staticmethod
+    def _model_path(settings: YoloV8Settings) -> Path:
+        path = settings.model or _model_from_env()
+        if path is None:
+            raise FencekitError(
+                f"detector.model is not set: set detector.model in the config or the {MODEL_ENV} "
+                f"environment variable to a YOLOv8 ONNX file; {EXPORT_HINT}"
+            )
+        path = path.expanduser()
+        if not path.is_file():
+            what = "is a directory" if path.is_dir() else "does not exist"
+            raise FencekitError(
+                f"detector.model: {path} {what}; expected a YOLOv8 ONNX file ({EXPORT_HINT})"
+            )
+        return path
+
+    @staticmethod
+    def _open_session(path: Path, s: YoloV8Settings) -> ort.InferenceSession:
+        available = ort.get_available_providers()
+        missing = [p for p in s.providers if p not in available]
+        if missing:
+            raise FencekitError(
+                f"detector.providers: {missing} not available in this onnxruntime; "
+                f"available: {available}"
+            )
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = s.intra_op_threads
+        opts.inter_op_num_threads = s.inter_op_threads
+        opts.graph_optimization_level = _OPT_LEVELS[s.graph_optimization]
+        opts.execution_mode = _EXEC_MODES[s.execution_mode]
+        try:
+            return ort.InferenceSession(str(path), sess_options=opts, providers=s.providers)
+        except Exception as exc:  # onnxruntime raises its own RuntimeError subclasses
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise FencekitError(
+                f"detector.model: {path} is not a loadable ONNX model ({first[:200]}); "
+                f"expected a YOLOv8 ONNX export ({EXPORT_HINT})"
+            ) from None
+
+    def _probe(self, where: str) -> F32:
+        """One run on a gray frame: checks the real output shape and warms the session up."""
+        self._tensor.fill(PAD_VALUE / 255.0)
+        try:
+            (out,) = self.session.run([self.output_name], {self.input_name: self._tensor})
+        except Exception as exc:
+            raise FencekitError(f"{where}: a probe run failed: {exc}") from None
+        out = np.asarray(out)
+        ok = (
+            out.ndim == 3
+            and out.shape[0] == 1
+            and out.shape[1] >= 5
+            and out.shape[2] >= 1
+            and np.issubdtype(out.dtype, np.floating)
+        )
+        if not ok:
+            raise FencekitError(
+                f"{where}: expected output [1, 4+nc, N] (YOLOv8: [1, 84, 8400]: cx, cy, w, h, "
+                f"then class scores), got {list(out.shape)} {out.dtype}"
+            )
+        if self.names is not None and len(self.names) != out.shape[1] - 4:
+            raise FencekitError(
+                f"{where}: output {list(out.shape)} has {out.shape[1] - 4} class rows but the "
+                f"metadata names {len(self.names)} classes; expected [1, 4+nc, N] "
+                "(a transposed [1, N, 4+nc] export is not supported)"
+            )
+        if not np.isfinite(out).all():
+            raise FencekitError(f"{where}: NaN/Inf in the output of a probe run on a gray frame")
+        return out.astype(np.float32, copy=False)
+
+    def _check_classes(self, where: str) -> None:
+        bad = [c for c in self.settings.classes if c >= self.num_classes]
+        if bad:
+            raise FencekitError(
+                f"detector.classes: {bad} out of range; {where} has {self.num_classes} classes "
+                f"(0..{self.num_classes - 1})"
+            )
+
+    def _score_mode(self, probe_scores: F32, where: str) -> tuple[str, str]:
+        in_unit = bool(probe_scores.min() >= 0.0 and probe_scores.max() <= 1.0)
+        mode: str = self.settings.score_mode
+        if mode == "auto":
+            mode, reason = self._graph_score_mode(in_unit)
+            reason = f"auto: {reason}"
+        else:
+            reason = "set in the config"
+        if mode == "probabilities" and not in_unit:
+            raise FencekitError(
+                f"{where}: scores are treated as probabilities ({reason}) but a probe run gave "
+                f"scores in [{probe_scores.min():.3g}, {probe_scores.max():.3g}]; "
+                "set detector.score_mode: logits"
+            )
+        if mode == "logits" and in_unit and self.settings.score_mode == "auto":
+            log.warning(
+                "%s: no Sigmoid found but probe scores all lie in [0, 1]; if the model outputs "
+                "probabilities set detector.score_mode: probabilities",
+                self.model_path,
+            )
+        return mode, reason
+
+    def _graph_score_mode(self, in_unit: bool) -> tuple[str, str]:
+        try:
+            producers, _ = read_graph(self.model_path.read_bytes())
+        except (ValueError, UnicodeDecodeError, OSError) as exc:
+            mode = "probabilities" if in_unit else "logits"
+            where = "within" if in_unit else "outside"
+            return mode, f"graph not readable ({exc}); probe scores {where} [0, 1]"
+        return trace_score_mode(producers, self.output_name)
+
+    def _log_start(self) -> None:
+        s = self.settings
+        resize = "letterbox (pad 114, centred)" if s.resize == "letterbox" else "stretch"
+        log.info(
+            "yolov8-onnx: model %s, input %dx%d (HxW), output %s, score mode %s (%s), "
+            "resize %s, tau %g, classes %s, nms_iou %g, providers %s, threads intra %d inter %d",
+            self.model_path,
+            *self.input_size,
+            list(self._output_shape),
+            self.score_mode,
+            self.score_mode_reason,
+            resize,
+            s.tau,
+            s.classes,
+            s.nms_iou,
+            self.session.get_providers(),
+            s.intra_op_threads,
+            s.inter_op_threads,
+        )
+
+    # --- per frame ---
+
+    def geometry(self, h: int, w: int) -> Geometry:
+        geo = self._geometries.get((h, w))
+        if geo is None:
+            geo = self._geometries[(h, w)] = self._geometry_fn(h, w, *self.input_size)
+        return geo
+
+    def preprocess(self, frame: npt.NDArray[np.uint8]) -> F32:
+        """BGR uint8 HxWx3 -> the (reused) 1x3xHxW float32 RGB tensor in [0, 1]."""
+        error = _frame_error(frame)
+        if error:
+            raise StageFault(f"yolov8-onnx: {error}")
+        h, w = frame.shape[:2]
+        geo = self.geometry(h, w)
+        if self._tensor_for != (h, w):
+            self._tensor.fill(PAD_VALUE / 255.0)
+            self._resized = np.empty((geo.new_h, geo.new_w, 3), np.uint8)
+            self._tensor_for = (h, w)
+        src = frame if frame.flags.c_contiguous else np.ascontiguousarray(frame)
+        cv2.resize(src, (geo.new_w, geo.new_h), dst=self._resized, interpolation=cv2.INTER_LINEAR)
+        region = self._tensor[0, :, geo.top : geo.top + geo.new_h, geo.left : geo.left + geo.new_w]
+        np.multiply(self._resized.transpose(2, 0, 1)[::-1], np.float32(1 / 255), out=region)
+        return self._tensor
+
+    def run(self, tensor: F32) -> F32:
+        try:
+            (out,) = self.session.run([self.output_name], {self.input_name: tensor})
+        except Exception as exc:
+            raise StageFault(f"yolov8-onnx: onnxruntime failed: {exc}") from None
+        return np.asarray(out)
+
+    def _checked(self, raw: object) -> F32:
+        out = np.asarray(raw)
+        if out.shape != self._output_shape or not np.issubdtype(out.dtype, np.floating):
+            raise StageFault(
+                f"yolov8-onnx: model output {list(out.shape)} {out.dtype}, expected "
+                f"{list(self._output_shape)} float"
+            )
+        out2d = out[0]
+        if not np.isfinite(out2d).all():
+            bad_boxes = int((~np.isfinite(out2d[:4])).sum())
+            bad_scores = int((~np.isfinite(out2d[4:])).sum())
+            raise StageFault(
+                f"yolov8-onnx: model output has NaN/Inf: {bad_boxes} in boxes, "
+                f"{bad_scores} in scores"
+            )
+        return out2d
+
+    def postprocess(self, raw_output: object, frame_shape: tuple[int, ...]) -> list[Detection]:
+        """(1, 4+nc, N) model output -> detections in frame pixels, best score first."""
+        out = self._checked(raw_output)
+        scores = out[4:]
+        best = scores.max(axis=0)
+        if self.score_mode == "probabilities" and (best.max() > 1.0 or best.min() < 0.0):
+            raise StageFault(
+                f"yolov8-onnx: scores outside [0, 1] ({best.min():.3g}..{best.max():.3g}) "
+                "from a model whose scores are probabilities"
+            )
+        idx = np.flatnonzero(best > self._tau_raw)
+        if idx.size == 0:
+            return []
+        cls = scores[:, idx].argmax(axis=0)
+        keep = self._class_mask[cls]
+        idx, cls = idx[keep], cls[keep]
+        if idx.size == 0:
+            return []
+        conf = best[idx].astype(np.float64)
+        if self.score_mode == "logits":
+            conf = 1.0 / (1.0 + np.exp(-conf))
+        boxes = self._to_frame(out[:4, idx].astype(np.float32), frame_shape)
+        kept = nms(boxes, conf.astype(np.float32), cls, self.settings.nms_iou)
+        return [self._detection(boxes[i], float(conf[i]), int(cls[i])) for i in kept]
+
+    def _to_frame(self, cxcywh: F32, frame_shape: tuple[int, ...]) -> F32:
+        h, w = int(frame_shape[0]), int(frame_shape[1])
+        geo = self.geometry(h, w)
+        cx, cy, bw, bh = cxcywh
+        boxes = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1)
+        boxes[:, 0::2] = (boxes[:, 0::2] - geo.left) / geo.scale_x
+        boxes[:, 1::2] = (boxes[:, 1::2] - geo.top) / geo.scale_y
+        np.clip(boxes[:, 0::2], 0, w, out=boxes[:, 0::2])
+        np.clip(boxes[:, 1::2], 0, h, out=boxes[:, 1::2])
+        return boxes
+
+    def _detection(self, box: F32, score: float, class_id: int) -> Detection:
+        label = (self.names or {}).get(class_id, f"class{class_id}")
+        x1, y1, x2, y2 = (float(v) for v in box)
+        return Detection(x1, y1, x2, y2, score, class_id, label)
+
+    def detect(self, frame: Frame) -> list[Detection]:
+        tensor = self.preprocess(frame.pixels)
+        return self.postprocess(self.run(tensor), frame.pixels.shape)
+
+
+@hookimpl
+def register_detectors(register: Any) -> None:
+    register("yolov8-onnx", YoloV8Detector, YoloV8Settings)
