@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from functools import wraps
 from typing import Any, TypeVar
 
@@ -98,7 +100,9 @@ def run(
 
     _, config = load(config_path)
     config = config.with_telemetry(events=events, every=every)
-    summary = Pipeline(config, realtime=realtime, max_frames=max_frames).run()
+    pipeline = Pipeline(config, realtime=realtime, max_frames=max_frames)
+    with stop_on_signals(pipeline):
+        summary = pipeline.run()
     if config.telemetry.summary:
         click.echo(json.dumps({"summary": summary}, indent=2), err=config.telemetry.events == "-")
 
@@ -149,6 +153,46 @@ def plugins(as_json: bool) -> None:
 def schema() -> None:
     """Print a JSON Schema of the config, including every installed plugin's options."""
     click.echo(json.dumps(json_schema(registry_with_warnings()), indent=2))
+
+
+@contextmanager
+def stop_on_signals(pipeline: Any) -> Iterator[None]:
+    """SIGINT / SIGTERM end the run: the robot is stopped, the logs flushed, exit 0."""
+
+    def handler(signum: int, _frame: object) -> None:
+        pipeline.request_stop(f"signal {signal.Signals(signum).name}")
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+@cli.command()
+@click.argument("log_path", metavar="LOG", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
+@user_errors
+def audit(log_path: str, as_json: bool) -> None:
+    """Summarise an audit log for an operator: time per mode, faults, stops."""
+    from fencekit.audit import read_audit, summarise
+
+    records, torn = read_audit(log_path)
+    summary = summarise(records) | {"records": len(records), "torn_last_line": torn}
+    if as_json:
+        click.echo(json.dumps(summary, indent=2))
+        return
+    click.echo(
+        f"{log_path}: {summary['records']} records, {summary['runs']} run(s), "
+        f"config {str(summary['config_sha256'])[:12]}"
+    )
+    for mode, seconds in summary["time_per_mode_s"].items():
+        click.echo(f"  {mode:<7} {seconds:10.2f} s")
+    click.echo(f"  commands {summary['commands']}, stops {summary['stops']}")
+    for cause, count in summary["faults"].items() or [("none", 0)]:
+        click.echo(f"  fault {cause}: {count}")
+    click.echo(f"  ended: {summary['ended']}" + ("  (torn last line dropped)" if torn else ""))
 
 
 def main() -> None:

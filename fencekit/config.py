@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, cast
 
@@ -83,6 +83,45 @@ class TelemetryConfig(Section):
     )
     events_every: Literal["frame", "change"] = "frame"
     summary: bool = True
+    audit: str | None = Field(None, description="append-only write-ahead audit log (JSON lines)")
+    audit_fsync: bool = Field(True, description="fsync every audit record before acting on it")
+
+
+FAULT_KINDS: dict[str, tuple[str, ...]] = {
+    "source": ("eof", "stall", "disconnect", "bad_shape", "bad_dtype", "empty", "stale"),
+    "detector": ("raise", "nan", "inf", "wrong_type", "slow"),
+    "optimizer": ("raise", "nan", "status"),
+    "robot": ("disconnect", "raise", "timeout"),
+    "events": ("disk_full",),
+}
+
+
+class FaultSpec(Section):
+    """One injected fault (see fencekit.faults)."""
+
+    stage: Literal["source", "detector", "optimizer", "robot", "events"]
+    kind: str
+    at_frame: int = Field(0, ge=0, description="first frame (source read count) affected")
+    frames: int = Field(1, ge=1, description="how many frames are affected")
+    seconds: float = Field(0.5, gt=0, le=60, description="duration of a stall / slow call")
+
+    @model_validator(mode="after")
+    def _known(self) -> FaultSpec:
+        kinds = FAULT_KINDS[self.stage]
+        if self.kind not in kinds:
+            raise ValueError(
+                f"kind {self.kind!r} for stage {self.stage}: one of {', '.join(kinds)}"
+            )
+        return self
+
+    def active(self, frame: int) -> bool:
+        return self.at_frame <= frame < self.at_frame + self.frames
+
+
+class FaultsConfig(Section):
+    """Faults to inject, for tests and drills; empty in production."""
+
+    inject: list[FaultSpec] = Field(default_factory=list)
 
 
 class SafetyConfig(Section):
@@ -105,6 +144,7 @@ PLAIN_SECTIONS: dict[str, type[Section]] = {
     "motion": MotionConfig,
     "telemetry": TelemetryConfig,
     "safety": SafetyConfig,
+    "faults": FaultsConfig,
 }
 SECTIONS = (*PLUGIN_SECTIONS, *PLAIN_SECTIONS)
 
@@ -129,6 +169,7 @@ class Config:
     motion: MotionConfig
     telemetry: TelemetryConfig
     safety: SafetyConfig
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
     path: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -136,6 +177,7 @@ class Config:
         out["motion"] = self.motion.model_dump(mode="json")
         out["telemetry"] = self.telemetry.model_dump(mode="json")
         out["safety"] = self.safety.model_dump(mode="json")
+        out["faults"] = self.faults.model_dump(mode="json")
         return out
 
     @property
@@ -244,7 +286,7 @@ def parse_config(data: Any, registry: Registry) -> Config:
             errors.extend(_format_errors(exc, (section,)))
     if errors:
         raise ConfigError(errors)
-    return Config(stages, plain["motion"], plain["telemetry"], plain["safety"])
+    return Config(stages, plain["motion"], plain["telemetry"], plain["safety"], plain["faults"])
 
 
 def _resolve(

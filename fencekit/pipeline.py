@@ -17,6 +17,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from fencekit import faults
+from fencekit.audit import AuditLog
 from fencekit.config import Config
 from fencekit.controller import MotionController
 from fencekit.telemetry import EventSink, RunStats
@@ -36,6 +38,7 @@ from fencekit.types import (
     ZoneHit,
     Zoner,
 )
+from fencekit.watchdog import Watchdog
 
 log = logging.getLogger("fencekit")
 T = TypeVar("T")
@@ -64,6 +67,7 @@ def build_stages(config: Config) -> Stages:
                 f"{section}: plugin {choice.plugin.name!r} failed to start: "
                 f"{type(exc).__name__}: {exc}"
             ) from exc
+    built = faults.wrap(built, config.faults)
     return Stages(
         source=built["source"],
         detector=built["detector"],
@@ -87,6 +91,10 @@ class FrameResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
+class RunEnded(Exception):
+    """Raised inside the loop when the run cannot go on (e.g. the event sink failed)."""
+
+
 class Pipeline:
     def __init__(
         self,
@@ -102,47 +110,120 @@ class Pipeline:
         self.max_frames = max_frames
         self.on_frame = on_frame
         self.stats = RunStats()
-        self.events = EventSink(config.telemetry.events, config.telemetry.events_every)
+        events = EventSink(config.telemetry.events, config.telemetry.events_every)
+        self.events = faults.wrap({"events": events}, config.faults)["events"]
+        self.audit = AuditLog(config.telemetry.audit, config.telemetry.audit_fsync)
         self.mode: Mode | None = None
         self.robot_state = RobotState(t=0.0)
+        self.stop_requested: str | None = None
+        self.watchdog: Watchdog | None = None
+
+    def request_stop(self, reason: str) -> None:
+        """Ask the loop to end after the current frame (signal handlers call this)."""
+        self.stop_requested = reason
 
     def run(self) -> dict[str, Any]:
         s = self.stages
         wall0 = time.perf_counter()
         end_reason = "run aborted"
-        s.source.open()
+        self.audit.write(
+            "start",
+            config_sha256=self.config.sha256,
+            config=self.config.path,
+            plugins=self.config.plugin_versions(),
+        )
         try:
-            s.robot.connect()
+            s.source.open()
             try:
-                end_reason = self._loop()
+                s.robot.connect()
+                self.watchdog = self._start_watchdog()
+                try:
+                    end_reason = self._loop()
+                finally:
+                    if self.watchdog is not None:
+                        self.watchdog.stop()
+                    self._final_stop(end_reason)
+                    s.robot.close()
             finally:
-                self._final_stop(end_reason)
-                s.robot.close()
+                s.source.close()
         finally:
-            s.source.close()
             self.events.close()
+            self._audit("end", reason=end_reason, t=self.robot_state.t, frames=self.stats.frames)
+            self.audit.close()
         summary = self.stats.summary(time.perf_counter() - wall0)
         summary["end"] = end_reason
         return summary
+
+    def watchdog_timeout(self) -> float | None:
+        """The configured limit, else 3 frame periods (at most 0.2 s) when time is real."""
+        if self.config.safety.watchdog_s is not None:
+            return self.config.safety.watchdog_s
+        source = self.stages.source
+        if not (source.live or self.realtime):
+            return None
+        period = 1.0 / source.fps if source.fps and source.fps > 0 else 0.1
+        return min(3 * period, 0.2) if source.live else 3 * period
+
+    def _start_watchdog(self) -> Watchdog | None:
+        timeout = self.watchdog_timeout()
+        if timeout is None:
+            return None
+        dog = Watchdog(timeout, self._watchdog_trip)
+        dog.start()
+        return dog
+
+    def _watchdog_trip(self, cause: str) -> None:
+        self._audit("fault", cause=cause, t=self.robot_state.t)
+        self._halt(cause)
 
     def _loop(self) -> str:
         s = self.stages
         wall_start: float | None = None
         t_first: float | None = None
         while self.max_frames is None or self.stats.frames < self.max_frames:
+            if self.stop_requested:
+                return self.stop_requested
             t0 = time.perf_counter()
             try:
                 frame = s.source.read()
             except Exception as exc:
-                return f"source failed: {type(exc).__name__}: {exc}"
+                cause = f"source failed: {type(exc).__name__}: {exc}"
+                if not s.source.live:
+                    return cause
+                self._source_fault(cause)
+                continue
             if frame is None:
                 return "source ended"
             if self.realtime and not s.source.live:
                 wall_start, t_first = _pace(frame, wall_start, t_first)
-            result = self.step(frame, read_ms=(time.perf_counter() - t0) * 1e3)
+            try:
+                result = self.step(frame, read_ms=(time.perf_counter() - t0) * 1e3)
+            except RunEnded as exc:
+                return str(exc)
             if self.on_frame is not None:
                 self.on_frame(result)
         return f"max_frames {self.max_frames} reached"
+
+    def _source_fault(self, cause: str) -> None:
+        """A live source failed: STOP now, then reopen it with back-off."""
+        now = time.monotonic()
+        decision = _safe_decide(self.stages.policy, now, cause)
+        self._audit("fault", cause=cause, t=now)
+        log.warning("fault -> STOP: %s", cause)
+        self.stats.faults["source"] += 1
+        if self.stages.controller.last is None or self.stages.controller.last.mode != Mode.STOP:
+            self._send(self.stages.controller.force_stop(decision.reason, -1, now), [], {})
+        delay = 0.05
+        while not self.stop_requested:
+            try:
+                self.stages.source.close()
+                self.stages.source.open()
+                log.info("source reopened after: %s", cause)
+                return
+            except Exception as exc:
+                log.warning("source still unavailable (%s); retrying in %.2f s", exc, delay)
+                time.sleep(delay)
+                delay = min(delay * 2, 2.0)
 
     def step(self, frame: Frame, read_ms: float = 0.0) -> FrameResult:
         """Run one frame through every stage after the source."""
@@ -150,34 +231,36 @@ class Pipeline:
         faults: list[str] = []
         timings: dict[str, float] = {"source": read_ms}
         now = time.monotonic() if s.source.live else frame.t_capture
+        if self.watchdog is not None and (tripped := self.watchdog.take_trip()):
+            faults.append(tripped)
         state = _timed(timings, "robot_poll", lambda: s.robot.poll(now), faults, "robot poll")
         state = state or RobotState(t=now, fault="robot state unavailable")
         if state.fault:
             faults.append(f"robot: {state.fault}")
         self.robot_state = state
+        detections: list[Detection] = []
         if (problem := _check_frame(frame, now, self._max_age())) is not None:
             faults.append(problem)
-        detections: list[Detection] = []
-        if problem is None:
+        else:
             got = _timed(timings, "detect", lambda: s.detector.detect(frame), faults, "detector")
             detections = _check_detections(got, faults)
-        hits = (
-            _timed(
-                timings,
-                "zone",
-                lambda: s.zoner.zones(detections, frame.width, frame.height),
-                faults,
-                "zoner",
-            )
-            or []
+        hits = _timed(
+            timings,
+            "zone",
+            lambda: s.zoner.zones(detections, frame.width, frame.height),
+            faults,
+            "zoner",
         )
-        decision, command = self._decide(frame, now, hits, faults, timings)
+        decision, command = self._decide(frame, now, hits or [], faults, timings)
+        self._note_mode(decision, now, frame.index)
         if command is not None:
             self._send(command, faults, timings)
         result = FrameResult(
-            frame, now, detections, hits, decision, command, state, faults, timings
+            frame, now, detections, hits or [], decision, command, state, faults, timings
         )
         self._record(result)
+        if self.watchdog is not None:
+            self.watchdog.beat()
         return result
 
     def _decide(
@@ -193,6 +276,8 @@ class Pipeline:
         cause = "; ".join(faults) if faults else None
         try:
             decision = s.policy.decide(hits, now, cause)
+            if cause is not None and decision.mode != Mode.STOP:
+                raise StageFault(f"policy returned {decision.mode} during a fault")
         except Exception as exc:
             cause = f"policy raised {type(exc).__name__}: {exc}"
             faults.append(cause)
@@ -207,19 +292,37 @@ class Pipeline:
             decision = _safe_decide(s.policy, now, cause)
             command = s.controller.force_stop(decision.reason, frame.index, now)
         timings["control"] = (time.perf_counter() - t1) * 1e3
+        for fault in faults:
+            self._audit("fault", cause=fault, t=now, frame=frame.index)
         return decision, command
 
+    def _note_mode(self, decision: Decision, now: float, index: int) -> None:
+        if decision.mode != self.mode:
+            self._audit("mode", mode=str(decision.mode), reason=decision.reason, t=now, frame=index)
+
     def _send(self, command: Command, faults: list[str], timings: dict[str, float]) -> None:
+        """Write the command to the audit log first, then send it."""
         t0 = time.perf_counter()
+        self._audit("command", command=command.as_dict())
         try:
             self.stages.robot.execute(command)
         except Exception as exc:
             cause = f"robot execute raised {type(exc).__name__}: {exc}"
             faults.append(cause)
             log.error("%s; halting", cause)
+            self._audit("fault", cause=cause, t=command.t_decided)
             self._halt(cause)
         self.stats.commands += 1
         timings["robot_send"] = (time.perf_counter() - t0) * 1e3
+
+    def _audit(self, kind: str, **fields: Any) -> None:
+        try:
+            self.audit.write(kind, **fields)
+        except OSError as exc:
+            cause = f"audit log failed: {exc}"
+            log.critical("%s; halting", cause)
+            self._halt(cause)
+            raise RunEnded(cause) from exc
 
     def _halt(self, reason: str) -> None:
         try:
@@ -231,14 +334,19 @@ class Pipeline:
         cmd = self.stages.controller.force_stop(f"run ended: {reason}", -1, self.robot_state.t)
         log.info("stopping the robot: %s", reason)
         try:
+            self.audit.write("command", command=cmd.as_dict())
+        except OSError as exc:
+            log.critical("audit log failed at the final STOP: %s", exc)
+        try:
             self.stages.robot.execute(cmd)
         except Exception as exc:
             log.error("final STOP failed (%s); halting", exc)
             self._halt(cmd.reason)
 
     def _max_age(self) -> float | None:
-        safety = self.config.safety
-        return safety.max_frame_age_s or safety.watchdog_s
+        if not self.stages.source.live:
+            return self.config.safety.max_frame_age_s
+        return self.config.safety.max_frame_age_s or self.watchdog_timeout()
 
     def _record(self, r: FrameResult) -> None:
         changed = r.decision.mode != self.mode or r.command is not None or bool(r.faults)
@@ -249,7 +357,16 @@ class Pipeline:
             log.warning("frame %d: fault -> STOP: %s", r.frame.index, cause)
         self.mode = r.decision.mode
         self.stats.record_frame(r.now, r.decision.mode, r.timings_ms)
-        self.events.emit(frame_event(r), changed)
+        t0 = time.perf_counter()
+        try:
+            self.events.emit(frame_event(r), changed)
+        except OSError as exc:
+            cause = f"event sink failed: {exc}"
+            log.critical("%s; stopping", cause)
+            self._audit("fault", cause=cause, t=r.now, frame=r.frame.index)
+            self._halt(cause)
+            raise RunEnded(cause) from exc
+        r.timings_ms["events"] = (time.perf_counter() - t0) * 1e3
 
 
 def frame_event(r: FrameResult) -> dict[str, Any]:
