@@ -190,8 +190,8 @@ def audit(log_path: str, as_json: bool) -> None:
     for mode, seconds in summary["time_per_mode_s"].items():
         click.echo(f"  {mode:<7} {seconds:10.2f} s")
     click.echo(f"  commands {summary['commands']}, stops {summary['stops']}")
-    for cause, count in summary["faults"].items() or [("none", 0)]:
-        click.echo(f"  fault {cause}: {count}")
+    faults = ", ".join(f"{cause} x{n}" for cause, n in summary["faults"].items()) or "none"
+    click.echo(f"  faults: {faults}")
     click.echo(f"  ended: {summary['ended']}" + ("  (torn last line dropped)" if torn else ""))
 
 

@@ -113,7 +113,7 @@ class FaultyRobot(_Wrapper):
 
 class FaultyEvents(_Wrapper):
     def emit(self, event: dict[str, Any], changed: bool) -> None:
-        if self._fault() is not None:
+        if any(spec.active(event["frame"]) for spec in self._specs):
             raise OSError(errno.ENOSPC, "injected: No space left on device")
         self._inner.emit(event, changed)
 
@@ -133,6 +133,7 @@ def wrap(stages: dict[str, Any], config: FaultsConfig) -> dict[str, Any]:
     wrapped = dict(stages)
     for stage, cls in WRAPPERS.items():
         specs = [s for s in config.inject if s.stage == stage]
-        if specs and stage in wrapped:
+        counts_frames = stage == "source" and config.inject
+        if (specs or counts_frames) and stage in wrapped:
             wrapped[stage] = cls(wrapped[stage], specs, counter)
     return wrapped

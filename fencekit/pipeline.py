@@ -117,6 +117,7 @@ class Pipeline:
         self.robot_state = RobotState(t=0.0)
         self.stop_requested: str | None = None
         self.watchdog: Watchdog | None = None
+        self._replay_now = -math.inf
 
     def request_stop(self, reason: str) -> None:
         """Ask the loop to end after the current frame (signal handlers call this)."""
@@ -212,7 +213,7 @@ class Pipeline:
         log.warning("fault -> STOP: %s", cause)
         self.stats.faults["source"] += 1
         if self.stages.controller.last is None or self.stages.controller.last.mode != Mode.STOP:
-            self._send(self.stages.controller.force_stop(decision.reason, -1, now), [], {})
+            self._send(self.stages.controller.force_stop(decision.reason, -1, now), {})
         delay = 0.05
         while not self.stop_requested:
             try:
@@ -230,7 +231,7 @@ class Pipeline:
         s = self.stages
         faults: list[str] = []
         timings: dict[str, float] = {"source": read_ms}
-        now = time.monotonic() if s.source.live else frame.t_capture
+        now = self._clock(frame)
         if self.watchdog is not None and (tripped := self.watchdog.take_trip()):
             faults.append(tripped)
         state = _timed(timings, "robot_poll", lambda: s.robot.poll(now), faults, "robot poll")
@@ -252,9 +253,11 @@ class Pipeline:
             "zoner",
         )
         decision, command = self._decide(frame, now, hits or [], faults, timings)
+        if command is not None and (failure := self._send(command, timings)) is not None:
+            faults.append(failure)
+            decision = _safe_decide(s.policy, now, failure)
+            s.controller.force_stop(decision.reason, frame.index, now)
         self._note_mode(decision, now, frame.index)
-        if command is not None:
-            self._send(command, faults, timings)
         result = FrameResult(
             frame, now, detections, hits or [], decision, command, state, faults, timings
         )
@@ -296,24 +299,32 @@ class Pipeline:
             self._audit("fault", cause=fault, t=now, frame=frame.index)
         return decision, command
 
+    def _clock(self, frame: Frame) -> float:
+        """Wall-monotonic for live sources; for replays the file's timeline, never going back."""
+        if self.stages.source.live:
+            return time.monotonic()
+        self._replay_now = max(self._replay_now, frame.t_capture)
+        return self._replay_now
+
     def _note_mode(self, decision: Decision, now: float, index: int) -> None:
         if decision.mode != self.mode:
             self._audit("mode", mode=str(decision.mode), reason=decision.reason, t=now, frame=index)
 
-    def _send(self, command: Command, faults: list[str], timings: dict[str, float]) -> None:
-        """Write the command to the audit log first, then send it."""
+    def _send(self, command: Command, timings: dict[str, float]) -> str | None:
+        """Write the command to the audit log first, then send it; the failure, if any."""
         t0 = time.perf_counter()
         self._audit("command", command=command.as_dict())
+        failure = None
         try:
             self.stages.robot.execute(command)
         except Exception as exc:
-            cause = f"robot execute raised {type(exc).__name__}: {exc}"
-            faults.append(cause)
-            log.error("%s; halting", cause)
-            self._audit("fault", cause=cause, t=command.t_decided)
-            self._halt(cause)
+            failure = f"robot execute raised {type(exc).__name__}: {exc}"
+            log.error("%s; halting", failure)
+            self._audit("fault", cause=failure, t=command.t_decided)
+            self._halt(failure)
         self.stats.commands += 1
         timings["robot_send"] = (time.perf_counter() - t0) * 1e3
+        return failure
 
     def _audit(self, kind: str, **fields: Any) -> None:
         try:
@@ -325,6 +336,11 @@ class Pipeline:
             raise RunEnded(cause) from exc
 
     def _halt(self, reason: str) -> None:
+        """Halt the robot directly (also from the watchdog thread); never raises."""
+        try:
+            self.audit.write("halt", reason=reason)
+        except OSError as exc:
+            log.critical("audit log failed before a halt: %s", exc)
         try:
             self.stages.robot.halt(reason)
         except Exception as exc:

@@ -15,16 +15,18 @@ speed scaling) stretches the trajectory's time: the path advances at k x real ti
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 Vector = tuple[float, float, float, float, float, float]
 
 ZERO: Vector = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
-def vec(values: object) -> Vector:
+def vec(values: Iterable[Any]) -> Vector:
     """Six finite floats, or ValueError."""
-    items = [float(v) for v in values]  # type: ignore[attr-defined]
+    items = [float(v) for v in values]
     if len(items) != 6 or not all(math.isfinite(v) for v in items):
         raise ValueError(f"expected 6 finite numbers, got {values!r}")
     return (items[0], items[1], items[2], items[3], items[4], items[5])

@@ -12,6 +12,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 V, v_, M, O_, I_, S, P, U = (ord(c) for c in "VvMOISPU")
 TYPE_NAMES = {V: "V", v_: "v", M: "M", O_: "O", I_: "I", S: "S", P: "P", U: "U"}
@@ -152,19 +153,19 @@ class Recipe:
     def fmt(self) -> str:
         return ">" + "".join(FORMATS[t] for t in self.types)
 
-    def encode(self, values: dict[str, object]) -> bytes:
+    def encode(self, values: dict[str, Any]) -> bytes:
         flat: list[object] = []
         for name, kind in zip(self.names, self.types, strict=True):
             value = values[name]
             if kind.startswith("VECTOR"):
-                flat.extend(value)  # type: ignore[call-overload]
+                flat.extend(value)
             else:
                 flat.append(value)
         return struct.pack(">B", self.recipe_id) + struct.pack(self.fmt, *flat)
 
-    def decode(self, payload: bytes) -> dict[str, object]:
+    def decode(self, payload: bytes) -> dict[str, Any]:
         raw = struct.unpack(self.fmt, payload)
-        out: dict[str, object] = {}
+        out: dict[str, Any] = {}
         pos = 0
         for name, kind in zip(self.names, self.types, strict=True):
             width = len(FORMATS[kind])
@@ -173,7 +174,7 @@ class Recipe:
         return out
 
 
-InputSink = Callable[[dict[str, object]], None]
+InputSink = Callable[[dict[str, Any]], None]
 OwnerCheck = Callable[[str, object], bool]
 
 

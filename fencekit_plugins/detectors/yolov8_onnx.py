@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 import onnxruntime as ort
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
@@ -65,29 +65,48 @@ class YoloV8Settings(PluginSettings):
         default_factory=_model_from_env,
         description=f"YOLOv8 ONNX file; defaults to ${MODEL_ENV} when set",
     )
-    tau: float = Field(0.65, gt=0, le=1, description="keep a candidate when best score > tau")
+    tau: float = Field(
+        default=0.65, gt=0, le=1, description="keep a candidate when best score > tau"
+    )
     classes: list[Annotated[int, Field(ge=0)]] = Field(
         default_factory=lambda: [0], min_length=1, description="class ids to keep (0 = person)"
     )
     score_mode: ScoreMode = Field(
-        "auto",
+        default="auto",
         description="auto: probabilities if the output's score path ends in Sigmoid, "
         "else logits (a sigmoid is applied)",
     )
     resize: Literal["letterbox", "stretch"] = Field(
-        "letterbox",
+        default="letterbox",
         description="letterbox: keep aspect, pad 114, centred; stretch: the paper's plain resize",
     )
-    nms_iou: float = Field(0.45, gt=0, le=1, description="NMS IoU threshold, after tau")
+    nms_iou: float = Field(default=0.45, gt=0, le=1, description="NMS IoU threshold, after tau")
     providers: list[str] = Field(
         default_factory=lambda: ["CPUExecutionProvider"],
         min_length=1,
         description="onnxruntime execution providers, in order of preference",
     )
-    intra_op_threads: int = Field(2, ge=0, description="0 = onnxruntime default")
-    inter_op_threads: int = Field(0, ge=0, description="0 = onnxruntime default")
+    intra_op_threads: int = Field(default=2, ge=0, description="0 = onnxruntime default")
+    inter_op_threads: int = Field(default=0, ge=0, description="0 = onnxruntime default")
     graph_optimization: Literal["disable", "basic", "extended", "all"] = "all"
     execution_mode: Literal["sequential", "parallel"] = "sequential"
+
+    @field_validator("model")
+    @classmethod
+    def _model_is_a_file(cls, value: Path | None) -> Path | None:
+        """`fencekit validate` catches a wrong path; loading the file waits for the detector."""
+        if value is not None:
+            problem = _missing_model(value.expanduser())
+            if problem:
+                raise ValueError(problem)
+        return value
+
+
+def _missing_model(path: Path) -> str | None:
+    if path.is_file():
+        return None
+    what = "is a directory" if path.is_dir() else "does not exist"
+    return f"{path} {what}; expected a YOLOv8 ONNX file ({EXPORT_HINT})"
 
 
 # --- a minimal ONNX protobuf reader: just enough to follow the output back to its ops ---
@@ -362,11 +381,9 @@ class YoloV8Detector:
                 f"environment variable to a YOLOv8 ONNX file; {EXPORT_HINT}"
             )
         path = path.expanduser()
-        if not path.is_file():
-            what = "is a directory" if path.is_dir() else "does not exist"
-            raise FencekitError(
-                f"detector.model: {path} {what}; expected a YOLOv8 ONNX file ({EXPORT_HINT})"
-            )
+        problem = _missing_model(path)
+        if problem:
+            raise FencekitError(f"detector.model: {problem}")
         return path
 
     @staticmethod

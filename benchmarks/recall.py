@@ -1,0 +1,192 @@
+"""Person recall of yolov8-onnx on the shared footage: letterbox vs stretch, and its overhead.
+
+For every video in <shared>/video (*.mp4, *.gif) and each resize mode, the fraction of frames
+with at least one person above a score threshold (0.5 as in SOURCES.md, and the paper's 0.65).
+Then the framework's own cost per 1280x720 frame: preprocess and postprocess, timed apart from
+session.run.
+
+    /work/venv/bin/python benchmarks/recall.py [--shared DIR] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from functools import partial
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import onnxruntime
+
+from fencekit_plugins.detectors.yolov8_onnx import YoloV8Detector, YoloV8Settings
+
+RESIZES: tuple[Literal["letterbox", "stretch"], ...] = ("letterbox", "stretch")
+THRESHOLDS = (0.5, 0.65)
+FLOOR = 0.25
+"""Detectors run at this tau; a frame's best person score then answers every threshold above."""
+
+
+def default_shared() -> Path:
+    env = os.environ.get("FENCEKIT_SHARED")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared"
+
+
+def frames(path: Path) -> list[np.ndarray]:
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise SystemExit(f"cannot open {path}")
+    out = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        out.append(frame)
+    cap.release()
+    return out
+
+
+def best_person_scores(det: YoloV8Detector, video: list[np.ndarray]) -> list[float]:
+    scores = []
+    for frame in video:
+        raw = det.session.run(None, {det.input_name: det.preprocess(frame)})[0]
+        found = det.postprocess(raw, frame.shape)
+        scores.append(max((d.score for d in found), default=0.0))
+    return scores
+
+
+def recall(model: Path, shared: Path) -> list[dict[str, Any]]:
+    dets = {r: YoloV8Detector(YoloV8Settings(model=model, resize=r, tau=FLOOR)) for r in RESIZES}
+    rows = []
+    videos = sorted(p for p in (shared / "video").iterdir() if p.suffix in (".mp4", ".gif"))
+    for path in videos:
+        video = frames(path)
+        h, w = video[0].shape[:2]
+        for resize, det in dets.items():
+            t0 = time.perf_counter()
+            best = best_person_scores(det, video)
+            row: dict[str, Any] = {
+                "video": path.name,
+                "size": f"{w}x{h}",
+                "frames": len(video),
+                "resize": resize,
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
+            for thr in THRESHOLDS:
+                row[f"recall@{thr}"] = round(sum(s > thr for s in best) / len(best), 4)
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+    return rows
+
+
+def _median_ms(fn: Callable[[], object], n: int) -> float:
+    fn()
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return round(statistics.median(times) * 1e3, 3)
+
+
+def overhead(model: Path, shared: Path) -> list[dict[str, Any]]:
+    """Median ms per 1280x720 frame at the default settings (zidane.jpg: two people)."""
+    read = cv2.imread(str(shared / "images" / "zidane.jpg"))
+    if read is None or read.shape[:2] != (720, 1280):
+        read = np.random.default_rng(0).integers(0, 256, (720, 1280, 3), np.uint8)
+    image: npt.NDArray[np.uint8] = np.asarray(read, dtype=np.uint8)
+    rows = []
+    for resize in RESIZES:
+        det = YoloV8Detector(YoloV8Settings(model=model, resize=resize))
+        tensor = det.preprocess(image)
+        raw = det.session.run(None, {det.input_name: tensor})[0]
+        feed = {det.input_name: tensor}
+        pre = _median_ms(partial(det.preprocess, image), 500)
+        post = _median_ms(partial(det.postprocess, raw, image.shape), 500)
+        run = _median_ms(partial(det.session.run, None, feed), 30)
+        rows.append(
+            {
+                "resize": resize,
+                "preprocess_ms": pre,
+                "postprocess_ms": post,
+                "framework_ms": round(pre + post, 3),
+                "session_run_ms": run,
+                "detections": len(det.postprocess(raw, image.shape)),
+            }
+        )
+    return rows
+
+
+def machine() -> str:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
+
+
+def markdown(result: dict[str, Any]) -> str:
+    lines = [
+        f"{result['date']}, {result['machine']}, onnxruntime {result['onnxruntime']}, "
+        f"OpenCV {result['opencv']}, model {result['model']}",
+        "",
+        "| video | frames | resize | person > 0.5 | person > 0.65 |",
+        "|---|---|---|---|---|",
+    ]
+    for r in result["recall"]:
+        lines.append(
+            f"| {r['video']} ({r['size']}) | {r['frames']} | {r['resize']} | "
+            f"{r['recall@0.5']:.1%} | {r['recall@0.65']:.1%} |"
+        )
+    lines += [
+        "",
+        "| resize | preprocess | postprocess | framework total | session.run |",
+        "|---|---|---|---|---|",
+    ]
+    for r in result["overhead"]:
+        lines.append(
+            f"| {r['resize']} | {r['preprocess_ms']} ms | {r['postprocess_ms']} ms | "
+            f"{r['framework_ms']} ms | {r['session_run_ms']} ms |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--shared", type=Path, default=default_shared())
+    parser.add_argument("--model", type=Path, help="default: <shared>/models/yolov8n_int8.onnx")
+    parser.add_argument("--json", type=Path, help="also write the results here")
+    parser.add_argument("--overhead-only", action="store_true")
+    args = parser.parse_args(argv)
+    model = args.model or args.shared / "models" / "yolov8n_int8.onnx"
+    if not model.is_file():
+        raise SystemExit(f"needs the model {model} (pass --shared or --model)")
+    result: dict[str, Any] = {
+        "date": datetime.date.today().isoformat(),
+        "machine": machine(),
+        "onnxruntime": onnxruntime.__version__,
+        "opencv": cv2.__version__,
+        "model": model.name,
+        "overhead": overhead(model, args.shared),
+        "recall": [] if args.overhead_only else recall(model, args.shared),
+    }
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=1) + "\n")
+    print(markdown(result))
+
+
+if __name__ == "__main__":
+    main()

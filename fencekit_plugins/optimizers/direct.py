@@ -1,0 +1,39 @@
+"""The paper's "zone-based without SQP" configuration: the zone's duration, only clipped."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from fencekit import hookimpl
+from fencekit.registry import PluginSettings
+from fencekit.types import DurationProblem, Solution
+from fencekit_plugins.optimizers.closed_form import problem_fault, stationarity_multipliers
+
+
+class DirectSettings(PluginSettings):
+    """No options: the direct method has no weights and no tolerances."""
+
+
+class DirectSolver:
+    """Zone-based without the optimizer: d = clip(d_des, d_min, d_max), no smoothing.
+
+    The paper's no-SQP baseline (higher efficiency, jerky mode changes). It solves
+    min (d - d_des)^2 on the box, i.e. the QP with alpha = 1, beta = 0, and its
+    multipliers come from that problem's stationarity; d_prev is ignored.
+    """
+
+    def __init__(self, settings: DirectSettings):
+        self.settings = settings
+
+    def solve(self, problem: DurationProblem) -> Solution:
+        fault = problem_fault(problem)
+        if fault:
+            return Solution(None, fault)
+        d = min(max(problem.d_des, problem.d_min), problem.d_max)
+        mu_lower, mu_upper = stationarity_multipliers(d, problem, 1.0, 0.0)
+        return Solution(d, "optimal", mu_lower, mu_upper)
+
+
+@hookimpl
+def register_optimizers(register: Callable[..., None]) -> None:
+    register("direct", DirectSolver, DirectSettings)
