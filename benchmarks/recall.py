@@ -18,7 +18,7 @@ import platform
 import statistics
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from functools import partial
 from pathlib import Path
 from typing import Any, Literal
@@ -41,27 +41,23 @@ def default_shared() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[2] / "shared"
 
 
-def frames(path: Path) -> list[np.ndarray]:
+def frames(path: Path) -> Iterator[npt.NDArray[np.uint8]]:
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise SystemExit(f"cannot open {path}")
-    out = []
-    while True:
-        ok, frame = cap.read()
-        if not ok:
-            break
-        out.append(frame)
-    cap.release()
-    return out
+    try:
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                return
+            yield np.asarray(frame, dtype=np.uint8)
+    finally:
+        cap.release()
 
 
-def best_person_scores(det: YoloV8Detector, video: list[np.ndarray]) -> list[float]:
-    scores = []
-    for frame in video:
-        raw = det.session.run(None, {det.input_name: det.preprocess(frame)})[0]
-        found = det.postprocess(raw, frame.shape)
-        scores.append(max((d.score for d in found), default=0.0))
-    return scores
+def best_person_score(det: YoloV8Detector, frame: npt.NDArray[np.uint8]) -> float:
+    raw = det.session.run(None, {det.input_name: det.preprocess(frame)})[0]
+    return max((d.score for d in det.postprocess(raw, frame.shape)), default=0.0)
 
 
 def recall(model: Path, shared: Path) -> list[dict[str, Any]]:
@@ -69,20 +65,21 @@ def recall(model: Path, shared: Path) -> list[dict[str, Any]]:
     rows = []
     videos = sorted(p for p in (shared / "video").iterdir() if p.suffix in (".mp4", ".gif"))
     for path in videos:
-        video = frames(path)
-        h, w = video[0].shape[:2]
-        for resize, det in dets.items():
-            t0 = time.perf_counter()
-            best = best_person_scores(det, video)
+        best: dict[str, list[float]] = {r: [] for r in RESIZES}
+        size = ""
+        for frame in frames(path):
+            size = f"{frame.shape[1]}x{frame.shape[0]}"
+            for resize, det in dets.items():
+                best[resize].append(best_person_score(det, frame))
+        for mode, scores in best.items():
             row: dict[str, Any] = {
                 "video": path.name,
-                "size": f"{w}x{h}",
-                "frames": len(video),
-                "resize": resize,
-                "seconds": round(time.perf_counter() - t0, 1),
+                "size": size,
+                "frames": len(scores),
+                "resize": mode,
             }
             for thr in THRESHOLDS:
-                row[f"recall@{thr}"] = round(sum(s > thr for s in best) / len(best), 4)
+                row[f"recall@{thr}"] = round(sum(s > thr for s in scores) / len(scores), 4)
             rows.append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
     return rows

@@ -212,15 +212,22 @@ def _format_errors(exc: ValidationError, prefix: tuple[str | int, ...] = ()) -> 
     lines = []
     for err in exc.errors():
         loc = prefix + tuple(err["loc"])
-        path = ".".join(str(p) for p in loc) or "(top level)"
+        path = ".".join(_key(p) for p in loc) or "(top level)"
         template = _MESSAGES.get(err["type"])
-        message = template.format(**err.get("ctx", {})) if template else _plain(err["msg"])
-        if err["type"] not in ("missing", "extra_forbidden") and not isinstance(
+        ctx = {k: _show(v) for k, v in err.get("ctx", {}).items()}
+        message = template.format(**ctx) if template else _plain(err["msg"])
+        if err["type"] not in ("missing", "extra_forbidden", "value_error") and not isinstance(
             err.get("input"), dict
         ):
             message += f", got {_show(err.get('input'))}"
         lines.append(f"{path}: {message}")
     return lines
+
+
+def _key(part: object) -> str:
+    """A YAML key as it can be printed on one line of a path."""
+    text = str(part)
+    return text if text.isprintable() and text.strip() == text and text else repr(text)
 
 
 def _plain(msg: str) -> str:
@@ -231,7 +238,7 @@ def _plain(msg: str) -> str:
 
 def _show(value: Any) -> str:
     if isinstance(value, float) and math.isfinite(value) and value == int(value):
-        return repr(value)
+        return str(int(value))
     text = repr(value) if not isinstance(value, dict) else "a mapping"
     return text if len(text) <= 60 else text[:57] + "..."
 
@@ -264,7 +271,7 @@ def parse_config(data: Any, registry: Registry) -> Config:
         raise ConfigError([f"(top level): the config must be a mapping of sections, got {kind}"])
     data = {str(k): v for k, v in data.items()}
     errors = [
-        f"{k}: unknown section; expected one of {', '.join(SECTIONS)}"
+        f"{_key(k)}: unknown section; expected one of {', '.join(SECTIONS)}"
         for k in data
         if k not in SECTIONS
     ]

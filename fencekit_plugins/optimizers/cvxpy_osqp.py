@@ -30,7 +30,6 @@ from fencekit_plugins.optimizers.closed_form import (
     QPWeights,
     problem_fault,
     problem_values,
-    project,
 )
 
 Vector = npt.NDArray[np.float64]
@@ -206,24 +205,26 @@ class FastOsqp:
             )
         self._wrapper = solver
         self._n, self._m = n, m
+        self._q_varies = bool(form.gain[:n].any())
         self._raw = raw
         self._solved = int(osqp.SolverStatus.OSQP_SOLVED)
         self._cold = (np.zeros(n), np.zeros(m))
 
     def __call__(self, *theta: float) -> tuple[str, float, float, float]:
         """(OSQP status, d, mu_lower, mu_upper) for theta; status "solved" on success."""
-        f = self.form
-        n, m = self._n, self._m
+        f, n, m = self.form, self._n, self._m
         vec = f.offset + f.gain @ np.array(theta)
+        q = vec[:n] if self._q_varies else None
         raw = self._raw
-        if raw.update_data_vec(q=vec[:n], l=vec[n : n + m], u=vec[n + m :]) != 0:
+        if raw.update_data_vec(q=q, l=vec[n : n + m], u=vec[n + m :]) != 0:
             return "data update rejected", math.nan, math.nan, math.nan
         raw.solve()
         info = raw.info
         if info.status_val != self._solved:
             raw.warm_start(*self._cold)
             return str(info.status), math.nan, math.nan, math.nan
-        x, y = raw.solution.x, raw.solution.y
+        solution = raw.solution
+        x, y = solution.x, solution.y
         mu_lower = f.lower_scale * float(y[f.lower_row])
         mu_upper = f.upper_scale * float(y[f.upper_row])
         return "solved", float(x[f.column]), mu_lower, mu_upper
@@ -276,11 +277,16 @@ class CvxpyOsqpSolver:
         return self._answer(p, float(d), float(lower), float(upper), "cvxpy/osqp")
 
     def _answer(self, p: DurationProblem, d: float, mu_l: float, mu_u: float, who: str) -> Solution:
-        abs_slack, rel_slack = self._slack
-        inside = project(d, p, abs_slack + rel_slack * (1 + abs(p.d_min) + abs(p.d_max)))
-        if inside is None or not (math.isfinite(mu_l) and math.isfinite(mu_u)):
-            return Solution(None, f"{who} answer d = {d} (mu {mu_l}, {mu_u}) is not usable")
-        return Solution(inside, "optimal", max(mu_l, 0.0), max(mu_u, 0.0))
+        lo, hi = p.d_min, p.d_max
+        if not lo <= d <= hi:  # also NaN
+            abs_slack, rel_slack = self._slack
+            slack = abs_slack + rel_slack * (1 + abs(lo) + abs(hi))
+            if not lo - slack <= d <= hi + slack:
+                return Solution(None, f"{who} answer d = {d} is outside [{lo}, {hi}]")
+            d = min(max(d, lo), hi)
+        if not math.isfinite(mu_l + mu_u):
+            return Solution(None, f"{who} returned non-finite multipliers ({mu_l}, {mu_u})")
+        return Solution(d, "optimal", max(mu_l, 0.0), max(mu_u, 0.0))
 
     def _self_check(self) -> None:
         """Fail at start-up if the extracted OSQP data do not reproduce CVXPY's answer."""

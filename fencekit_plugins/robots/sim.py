@@ -34,14 +34,15 @@ class SimArmSettings(PluginSettings):
     a: Pose = Field(
         (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0), description="waypoint A, joint angles rad"
     )
-    b: Pose = Field(
-        (1.5708, -1.0472, 1.0472, -1.5708, -1.5708, 0.0), description="waypoint B, rad"
-    )
+    b: Pose = Field((1.5708, -1.0472, 1.0472, -1.5708, -1.5708, 0.0), description="waypoint B, rad")
     ramp_fraction: float = Field(
         0.2, gt=0, le=0.5, description="each speed blend lasts this fraction of the move's d"
     )
     stop_decel: float = Field(
-        2.0, gt=0, allow_inf_nan=False, description="STOP deceleration of the fastest joint, rad/s^2"
+        2.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="STOP deceleration of the fastest joint, rad/s^2",
     )
     reaction_delay_s: float = Field(
         0.002, ge=0, le=1, description="command transport delay before the next control tick"
@@ -242,13 +243,11 @@ class SimArm:
             return self._state(now, x, v)
 
     def _next_event(self) -> int | None:
+        """The tick of the next queued command or of arrival at the target, if any."""
         ticks = [p.tick for p in self.pending[:1]]
-        if self.plan.reaches_target and self.plan.segments or self._arrived_now():
+        if self.plan.reaches_target:
             ticks.append(math.ceil(self.plan.t_end * self.rate - 1e-6))
         return min(ticks) if ticks else None
-
-    def _arrived_now(self) -> bool:
-        return self.plan.reaches_target and not self.plan.segments and not self.awaiting
 
     def _apply(self, tick: int) -> None:
         t = tick / self.rate

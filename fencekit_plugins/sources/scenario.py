@@ -7,6 +7,7 @@ configured size, so the pipeline's frame checks pass) and the true boxes in
 
 from __future__ import annotations
 
+import itertools
 import math
 from functools import lru_cache
 from pathlib import Path
@@ -46,7 +47,7 @@ class Person(PluginSettings):
         times = [p[0] for p in path]
         if not all(math.isfinite(v) for p in path for v in p):
             raise ValueError("waypoints must be finite numbers")
-        if times[0] < 0 or any(b < a for a, b in zip(times, times[1:], strict=False)):
+        if times[0] < 0 or any(b < a for a, b in itertools.pairwise(times)):
             raise ValueError(f"waypoint times must be >= 0 and non-decreasing, got {times}")
         if times[-1] <= times[0]:
             raise ValueError("a path must span a positive time")
