@@ -140,11 +140,19 @@ class SafetyConfig(Section):
     )
 
 
+class RuntimeConfig(Section):
+    capture_thread: bool = Field(
+        True, description="read and decode frames in their own thread (live: latest frame only)"
+    )
+    prefetch_frames: int = Field(4, ge=1, le=64, description="replays: frames decoded ahead")
+
+
 PLAIN_SECTIONS: dict[str, type[Section]] = {
     "motion": MotionConfig,
     "telemetry": TelemetryConfig,
     "safety": SafetyConfig,
     "faults": FaultsConfig,
+    "runtime": RuntimeConfig,
 }
 SECTIONS = (*PLUGIN_SECTIONS, *PLAIN_SECTIONS)
 
@@ -170,6 +178,7 @@ class Config:
     telemetry: TelemetryConfig
     safety: SafetyConfig
     faults: FaultsConfig = field(default_factory=FaultsConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     path: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
@@ -178,6 +187,7 @@ class Config:
         out["telemetry"] = self.telemetry.model_dump(mode="json")
         out["safety"] = self.safety.model_dump(mode="json")
         out["faults"] = self.faults.model_dump(mode="json")
+        out["runtime"] = self.runtime.model_dump(mode="json")
         return out
 
     @property
@@ -293,7 +303,14 @@ def parse_config(data: Any, registry: Registry) -> Config:
             errors.extend(_format_errors(exc, (section,)))
     if errors:
         raise ConfigError(errors)
-    return Config(stages, plain["motion"], plain["telemetry"], plain["safety"], plain["faults"])
+    return Config(
+        stages,
+        plain["motion"],
+        plain["telemetry"],
+        plain["safety"],
+        plain["faults"],
+        plain["runtime"],
+    )
 
 
 def _resolve(

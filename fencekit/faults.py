@@ -22,12 +22,15 @@ from fencekit.config import FaultsConfig, FaultSpec
 from fencekit.types import Command, DurationProblem, Frame, RobotState, Solution
 
 
-class _Counter:
-    frame = -1
+class FrameCounter:
+    """The frame the pipeline is processing; the source counts its own reads."""
+
+    def __init__(self) -> None:
+        self.frame = -1
 
 
 class _Wrapper:
-    def __init__(self, inner: Any, specs: list[FaultSpec], counter: _Counter):
+    def __init__(self, inner: Any, specs: list[FaultSpec], counter: FrameCounter):
         self._inner = inner
         self._specs = specs
         self._counter = counter
@@ -40,15 +43,17 @@ class _Wrapper:
 
 
 class FaultySource(_Wrapper):
+    reads = -1
+
     def read(self) -> Frame | None:
-        self._counter.frame += 1
-        spec = self._fault()
+        self.reads += 1
+        spec = next((s for s in self._specs if s.active(self.reads)), None)
         if spec is None:
             return self._inner.read()
         if spec.kind == "eof":
             return None
         if spec.kind == "disconnect":
-            raise ConnectionError(f"injected: source disconnected at read {self._counter.frame}")
+            raise ConnectionError(f"injected: source disconnected at read {self.reads}")
         if spec.kind == "stall":
             time.sleep(spec.seconds)
         frame: Frame | None = self._inner.read()
@@ -127,13 +132,13 @@ WRAPPERS: dict[str, type[_Wrapper]] = {
 }
 
 
-def wrap(stages: dict[str, Any], config: FaultsConfig) -> dict[str, Any]:
+def wrap(
+    stages: dict[str, Any], config: FaultsConfig, counter: FrameCounter
+) -> dict[str, Any]:
     """Wrap the stages that have faults planned; the rest pass through untouched."""
-    counter = _Counter()
     wrapped = dict(stages)
     for stage, cls in WRAPPERS.items():
         specs = [s for s in config.inject if s.stage == stage]
-        counts_frames = stage == "source" and config.inject
-        if (specs or counts_frames) and stage in wrapped:
+        if specs and stage in wrapped:
             wrapped[stage] = cls(wrapped[stage], specs, counter)
     return wrapped

@@ -19,6 +19,7 @@ import numpy as np
 
 from fencekit import faults
 from fencekit.audit import AuditLog
+from fencekit.capture import CaptureThread
 from fencekit.config import Config
 from fencekit.controller import MotionController
 from fencekit.telemetry import EventSink, RunStats
@@ -52,6 +53,7 @@ class Stages:
     policy: Policy
     controller: MotionController
     robot: RobotBackend
+    frame_counter: faults.FrameCounter = field(default_factory=faults.FrameCounter)
 
 
 def build_stages(config: Config) -> Stages:
@@ -67,7 +69,8 @@ def build_stages(config: Config) -> Stages:
                 f"{section}: plugin {choice.plugin.name!r} failed to start: "
                 f"{type(exc).__name__}: {exc}"
             ) from exc
-    built = faults.wrap(built, config.faults)
+    counter = faults.FrameCounter()
+    built = faults.wrap(built, config.faults, counter)
     return Stages(
         source=built["source"],
         detector=built["detector"],
@@ -75,6 +78,7 @@ def build_stages(config: Config) -> Stages:
         policy=built["policy"],
         controller=MotionController(built["optimizer"], config.motion),
         robot=built["robot"],
+        frame_counter=counter,
     )
 
 
@@ -111,13 +115,16 @@ class Pipeline:
         self.on_frame = on_frame
         self.stats = RunStats()
         events = EventSink(config.telemetry.events, config.telemetry.events_every)
-        self.events = faults.wrap({"events": events}, config.faults)["events"]
+        counter = self.stages.frame_counter
+        self.events = faults.wrap({"events": events}, config.faults, counter)["events"]
         self.audit = AuditLog(config.telemetry.audit, config.telemetry.audit_fsync)
         self.mode: Mode | None = None
         self.robot_state = RobotState(t=0.0)
         self.stop_requested: str | None = None
         self.watchdog: Watchdog | None = None
         self._replay_now = -math.inf
+        self.capture: CaptureThread | None = None
+        self.dropped_frames = 0
 
     def request_stop(self, reason: str) -> None:
         """Ask the loop to end after the current frame (signal handlers call this)."""
@@ -135,6 +142,7 @@ class Pipeline:
         )
         try:
             s.source.open()
+            self._start_capture()
             try:
                 s.robot.connect()
                 self.watchdog = self._start_watchdog()
@@ -146,6 +154,7 @@ class Pipeline:
                     self._final_stop(end_reason)
                     s.robot.close()
             finally:
+                self._stop_capture()
                 s.source.close()
         finally:
             self.events.close()
@@ -153,7 +162,30 @@ class Pipeline:
             self.audit.close()
         summary = self.stats.summary(time.perf_counter() - wall0)
         summary["end"] = end_reason
+        summary["dropped_frames"] = self.dropped_frames
         return summary
+
+    def _start_capture(self) -> None:
+        if self.config.runtime.capture_thread:
+            self.capture = CaptureThread(self.stages.source, self.config.runtime.prefetch_frames)
+            self.capture.start()
+
+    def _stop_capture(self) -> None:
+        if self.capture is not None:
+            self.dropped_frames += self.capture.dropped
+            self.capture.close()
+            self.capture = None
+
+    def _read(self) -> Frame | None:
+        """The next frame, from the capture thread if there is one; None at the end."""
+        if self.capture is None:
+            return self.stages.source.read()
+        while True:
+            try:
+                return self.capture.read(timeout=0.1)
+            except TimeoutError:
+                if self.stop_requested:
+                    raise RunEnded(self.stop_requested) from None
 
     def watchdog_timeout(self) -> float | None:
         """The configured limit, else 3 frame periods (at most 0.2 s) when time is real."""
@@ -186,7 +218,9 @@ class Pipeline:
                 return self.stop_requested
             t0 = time.perf_counter()
             try:
-                frame = s.source.read()
+                frame = self._read()
+            except RunEnded as exc:
+                return str(exc)
             except Exception as exc:
                 cause = f"source failed: {type(exc).__name__}: {exc}"
                 if not s.source.live:
@@ -215,10 +249,12 @@ class Pipeline:
         if self.stages.controller.last is None or self.stages.controller.last.mode != Mode.STOP:
             self._send(self.stages.controller.force_stop(decision.reason, -1, now), {})
         delay = 0.05
+        self._stop_capture()
         while not self.stop_requested:
             try:
                 self.stages.source.close()
                 self.stages.source.open()
+                self._start_capture()
                 log.info("source reopened after: %s", cause)
                 return
             except Exception as exc:
@@ -232,6 +268,7 @@ class Pipeline:
         faults: list[str] = []
         timings: dict[str, float] = {"source": read_ms}
         now = self._clock(frame)
+        s.frame_counter.frame = frame.index
         if self.watchdog is not None and (tripped := self.watchdog.take_trip()):
             faults.append(tripped)
         state = _timed(timings, "robot_poll", lambda: s.robot.poll(now), faults, "robot poll")

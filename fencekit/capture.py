@@ -1,0 +1,81 @@
+"""Capture and decode in their own thread, so inference never waits for the camera.
+
+Live sources use the latest-frame policy: only the newest frame is kept and the
+ones the loop had no time for are dropped (and counted), never queued, so the
+latency is inference + overhead. Replays prefetch a few frames ahead without
+dropping any, so a replay stays deterministic.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import deque
+
+from fencekit.types import Frame, Source
+
+_END = object()
+
+
+class CaptureThread:
+    def __init__(self, source: Source, prefetch: int = 4):
+        self.source = source
+        self.latest_only = bool(source.live)
+        self.capacity = 1 if self.latest_only else max(1, prefetch)
+        self.dropped = 0
+        self._items: deque[object] = deque()
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="fencekit-capture", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def read(self, timeout: float = 0.1) -> Frame | None:
+        """The next frame (None at the end); raises what the source raised.
+
+        Waits at most `timeout`; raises TimeoutError when no frame came, so the
+        loop stays responsive to stop requests while the camera is stalled.
+        """
+        with self._cond:
+            if not self._items and not self._cond.wait_for(lambda: bool(self._items), timeout):
+                raise TimeoutError("no frame yet")
+            item = self._items.popleft()
+            self._cond.notify_all()
+        if item is _END:
+            with self._cond:
+                self._items.appendleft(_END)
+            return None
+        if isinstance(item, BaseException):
+            raise item
+        assert isinstance(item, Frame)
+        return item
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        if self._thread.is_alive():
+            self._thread.join(timeout=2.0)
+
+    def _run(self) -> None:
+        while True:
+            try:
+                item: object = self.source.read()
+            except BaseException as exc:  # handed to the loop, which decides
+                item = exc
+            if item is None:
+                item = _END
+            with self._cond:
+                if not self.latest_only:
+                    self._cond.wait_for(
+                        lambda: len(self._items) < self.capacity or self._closed
+                    )
+                elif self._items and isinstance(item, Frame):
+                    self.dropped += sum(isinstance(i, Frame) for i in self._items)
+                    self._items.clear()
+                if self._closed:
+                    return
+                self._items.append(item)
+                self._cond.notify_all()
+            if item is _END or isinstance(item, BaseException):
+                return
