@@ -195,5 +195,12 @@ def audit(log_path: str, as_json: bool) -> None:
     click.echo(f"  ended: {summary['ended']}" + ("  (torn last line dropped)" if torn else ""))
 
 
+def _add_commands() -> None:
+    from fencekit.bench import bench_command
+
+    cli.add_command(bench_command)
+
+
 def main() -> None:
+    _add_commands()
     cli()

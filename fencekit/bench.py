@@ -1,0 +1,307 @@
+"""`fencekit bench`: is the detector, not the framework, what sets the latency?
+
+Every ratio is measured in the same run on the same frames. Results go to a
+Markdown report (docs/PERFORMANCE.md by default) with the machine, the date and
+the exact command; nothing here is a pass/fail test.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import platform
+import resource
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import click
+import cv2
+import numpy as np
+
+from fencekit.config import Config, parse_config
+from fencekit.pipeline import Pipeline, build_stages
+from fencekit.registry import load_registry
+from fencekit.types import FencekitError, Frame
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+HD = (720, 1280)
+
+
+def _ms(values: list[float] | np.ndarray) -> dict[str, float]:
+    arr = np.asarray(values, dtype=float)
+    return {
+        "mean": round(float(arr.mean()), 3),
+        "p50": round(float(np.percentile(arr, 50)), 3),
+        "p99": round(float(np.percentile(arr, 99)), 3),
+        "n": int(arr.size),
+    }
+
+
+def machine() -> dict[str, str]:
+    cpu = platform.processor() or "?"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import onnxruntime as ort
+
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return {
+        "cpu": cpu,
+        "cores": str(os.cpu_count()),
+        "memory": f"{mem:.1f} GiB",
+        "os": f"{platform.system()} {platform.release()}",
+        "python": platform.python_version(),
+        "onnxruntime": ort.__version__,
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+    }
+
+
+def read_frames(video: Path, count: int, size: tuple[int, int] | None = None) -> list[np.ndarray]:
+    cap = cv2.VideoCapture(str(video))
+    frames = []
+    while len(frames) < count:
+        ok, px = cap.read()
+        if not ok:
+            if not frames:
+                raise FencekitError(f"bench: cannot read {video}")
+            cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+            continue
+        frames.append(cv2.resize(px, (size[1], size[0])) if size else px)
+    cap.release()
+    return frames
+
+
+@dataclass
+class Bench:
+    model: Path
+    video: Path
+    frames: int
+    workdir: Path
+
+    def config(self, **overrides: Any) -> Config:
+        detector = {"plugin": "yolov8-onnx", "model": str(self.model)}
+        detector.update(overrides.pop("detector", {}))
+        data = {
+            "source": {"plugin": "video", "path": str(self.video), "loop": True},
+            "detector": detector,
+            "robot": {"plugin": "log", "output": str(self.workdir / "robot.jsonl")},
+            "telemetry": {"events": str(self.workdir / "events.jsonl"), "summary": False},
+        }
+        data.update(overrides)
+        return parse_config(data, load_registry())
+
+    def ceiling(self) -> dict[str, Any]:
+        """The raw onnxruntime loop on pre-made tensors of the same frames."""
+        stages = build_stages(self.config())
+        det: Any = stages.detector
+        tensors = [det.preprocess(px).copy() for px in read_frames(self.video, self.frames)]
+        det.run(tensors[0])
+        t0 = time.perf_counter()
+        runs = []
+        for tensor in tensors:
+            t1 = time.perf_counter()
+            det.session.run([det.output_name], {det.input_name: tensor})
+            runs.append((time.perf_counter() - t1) * 1e3)
+        wall = time.perf_counter() - t0
+        return {"fps": round(len(tensors) / wall, 2), "session_run_ms": _ms(runs)}
+
+    def end_to_end(self) -> dict[str, Any]:
+        """`fencekit run` on the video, as fast as it goes (decode in its own thread)."""
+        pipeline = Pipeline(self.config(), max_frames=self.frames)
+        _time_session(pipeline)
+        t0 = time.perf_counter()
+        summary = pipeline.run()
+        wall = time.perf_counter() - t0
+        return {"fps": round(summary["frames"] / wall, 2), "stages": summary["stages"]}
+
+    def overhead(self) -> dict[str, Any]:
+        """Per 1280x720 frame: everything but decode and session.run."""
+        pipeline = Pipeline(self.config(), max_frames=self.frames)
+        runs = _time_session(pipeline)
+        frames = read_frames(self.video, self.frames, HD)
+        stages = pipeline.stages
+        stages.robot.connect()
+        totals, latencies = [], []
+        try:
+            for i, px in enumerate(frames):
+                before = len(runs)
+                t0 = time.perf_counter()
+                result = pipeline.step(Frame(px, i, i / 30.0))
+                total = (time.perf_counter() - t0) * 1e3
+                totals.append(total - sum(runs[before:]))
+                latencies.append(total)
+                del result
+        finally:
+            stages.robot.close()
+            pipeline.events.close()
+        warm = slice(min(5, len(totals) - 1), None)
+        return {
+            "overhead_ms": _ms(totals[warm]),
+            "capture_to_command_ms": _ms(latencies[warm]),
+            "session_run_ms": _ms(runs[warm]),
+        }
+
+    def sweep(self) -> list[dict[str, Any]]:
+        """onnxruntime settings for this machine's cores."""
+        tensors_src = read_frames(self.video, min(self.frames, 40))
+        rows = []
+        for threads in (1, 2, 4):
+            for mode in ("sequential", "parallel"):
+                for level in ("basic", "extended", "all"):
+                    det: Any = build_stages(self.config(detector={
+                        "intra_op_threads": threads, "execution_mode": mode,
+                        "graph_optimization": level,
+                    })).detector
+                    tensors = [det.preprocess(px).copy() for px in tensors_src]
+                    det.run(tensors[0])
+                    times = []
+                    for tensor in tensors:
+                        t0 = time.perf_counter()
+                        det.session.run([det.output_name], {det.input_name: tensor})
+                        times.append((time.perf_counter() - t0) * 1e3)
+                    rows.append({"intra_op_threads": threads, "execution_mode": mode,
+                                 "graph_optimization": level, **_ms(times)})
+        return sorted(rows, key=lambda r: r["p50"])
+
+    def memory(self, minutes: float, progress: Callable[[int], None]) -> dict[str, Any]:
+        """Peak RSS and RSS slope over a long looped replay."""
+        cfg = self.config(telemetry={"events": None, "summary": False})
+        fps = cv2.VideoCapture(str(self.video)).get(cv2.CAP_PROP_FPS) or 10.0
+        total = int(minutes * 60 * fps)
+        samples: list[tuple[int, float]] = []
+
+        def sample(result: Any) -> None:
+            if result.frame.index % 100 == 0:
+                samples.append((result.frame.index, _rss_mb()))
+                progress(100)
+
+        Pipeline(cfg, max_frames=total, on_frame=sample).run()
+        idx = np.array([s[0] for s in samples], float)
+        rss = np.array([s[1] for s in samples])
+        half = len(idx) // 2
+        slope = float(np.polyfit(idx[half:], rss[half:], 1)[0] * 1000) if half >= 2 else 0.0
+        return {
+            "frames": total,
+            "replay_minutes": minutes,
+            "rss_start_mb": round(float(rss[0]), 1) if rss.size else None,
+            "rss_end_mb": round(float(rss[-1]), 1) if rss.size else None,
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "slope_mb_per_1000_frames_second_half": round(slope, 3),
+        }
+
+
+def _rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def _time_session(pipeline: Pipeline) -> list[float]:
+    """Time the detector's session.run calls from inside the pipeline."""
+    det: Any = pipeline.stages.detector
+    inner = det.run
+    runs: list[float] = []
+
+    def timed(tensor: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return inner(tensor)
+        finally:
+            runs.append((time.perf_counter() - t0) * 1e3)
+
+    det.run = timed
+    return runs
+
+
+def _optional(name: str, run: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    try:
+        return run()
+    except Exception as exc:
+        return {"skipped": f"{name}: {type(exc).__name__}: {exc}"}
+
+
+def _solver_bench(steps: int) -> dict[str, Any]:
+    from fencekit.benchmarks import solver
+
+    return solver.run(steps)
+
+
+def _ur_bench() -> dict[str, Any]:
+    from fencekit.benchmarks import ur
+
+    return ur.run()
+
+
+def _sections(b: Bench, quick: bool, memory_minutes: float) -> Iterator[tuple[str, Any]]:
+    yield "ceiling", b.ceiling()
+    yield "end_to_end", b.end_to_end()
+    yield "overhead", b.overhead()
+    yield "solver", _optional("solver", lambda: _solver_bench(1000 if quick else 10_000))
+    if not quick:
+        yield "ort_sweep", b.sweep()
+        yield "ur", _optional("ur", _ur_bench)
+    if memory_minutes > 0:
+        with click.progressbar(length=int(memory_minutes * 60 * 10), label="memory soak",
+                               file=sys.stderr) as bar:
+            yield "memory", b.memory(memory_minutes, bar.update)
+
+
+@click.command("bench")
+@click.option("--model", type=click.Path(dir_okay=False, path_type=Path),
+              default=lambda: os.environ.get("FENCEKIT_MODEL",
+                                             str(SHARED / "models" / "yolov8n_int8.onnx")),
+              show_default="$FENCEKIT_MODEL or ../shared/models/yolov8n_int8.onnx")
+@click.option("--video", type=click.Path(dir_okay=False, path_type=Path),
+              default=str(SHARED / "video" / "one-by-one-person-detection.mp4"),
+              show_default="../shared/video/one-by-one-person-detection.mp4")
+@click.option("--frames", type=click.IntRange(min=10), default=300, show_default=True)
+@click.option("--memory-minutes", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="Loop the video for this many minutes of frames to measure RSS (10 = issue).")
+@click.option("--quick", is_flag=True, help="Skip the settings sweep and the UR emulator.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
+              default=Path("docs/PERFORMANCE.md"), show_default=True)
+@click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also write the raw results as JSON.")
+def bench_command(model: Path, video: Path, frames: int, memory_minutes: float, quick: bool,
+                  out: Path, json_out: Path | None) -> None:
+    """Benchmark the pipeline against the raw onnxruntime loop and write a report.
+
+    Measures: the session.run ceiling, end-to-end replay throughput (goal >= 0.95x
+    the ceiling), framework overhead per 1280x720 frame (goal median <= 2 ms, p99
+    <= 4 ms), capture -> command latency, the duration solvers, onnxruntime
+    settings, the UR emulator round trip, and memory over a long replay.
+    """
+    for path, what in ((model, "model"), (video, "video")):
+        if not path.is_file():
+            raise click.UsageError(f"--{what}: {path} not found")
+    command = "fencekit bench " + " ".join(sys.argv[2:])
+    with tempfile.TemporaryDirectory() as tmp:
+        b = Bench(model, video, frames, Path(tmp))
+        results: dict[str, Any] = {"machine": machine(), "command": command.strip(),
+                                   "date": dt.datetime.now().strftime("%Y-%m-%d %H:%M")}
+        for name, value in _sections(b, quick, memory_minutes):
+            click.echo(f"{name}: {json.dumps(value)[:300]}", err=True)
+            results[name] = value
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(render(results, model, video))
+    if json_out:
+        json_out.write_text(json.dumps(results, indent=2))
+    click.echo(f"wrote {out}")
+
+
+def render(r: dict[str, Any], model: Path, video: Path) -> str:
+    from fencekit.bench_report import render_report
+
+    return render_report(r, model, video)

@@ -1,0 +1,1 @@
+"""Benchmarks that `fencekit bench` runs; each module has `run(...) -> dict`."""
