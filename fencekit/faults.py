@@ -27,6 +27,8 @@ class FrameCounter:
 
     def __init__(self) -> None:
         self.frame = -1
+        self.onsets: dict[str, float] = {}
+        """`stage:kind` -> monotonic time the fault first struck (for drills)."""
 
 
 class _Wrapper:
@@ -38,8 +40,16 @@ class _Wrapper:
     def __getattr__(self, name: str) -> Any:
         return getattr(self._inner, name)
 
-    def _fault(self) -> FaultSpec | None:
-        return next((s for s in self._specs if s.active(self._counter.frame)), None)
+    def _active(self, number: int, kinds: tuple[str, ...] = ()) -> FaultSpec | None:
+        spec = next(
+            (s for s in self._specs if s.active(number) and (not kinds or s.kind in kinds)), None
+        )
+        if spec is not None:
+            self._counter.onsets.setdefault(f"{spec.stage}:{spec.kind}", time.monotonic())
+        return spec
+
+    def _fault(self, *kinds: str) -> FaultSpec | None:
+        return self._active(self._counter.frame, kinds)
 
 
 class FaultySource(_Wrapper):
@@ -47,7 +57,7 @@ class FaultySource(_Wrapper):
 
     def read(self) -> Frame | None:
         self.reads += 1
-        spec = next((s for s in self._specs if s.active(self.reads)), None)
+        spec = self._active(self.reads)
         if spec is None:
             return self._inner.read()
         if spec.kind == "eof":
@@ -102,13 +112,12 @@ class FaultySolver(_Wrapper):
 class FaultyRobot(_Wrapper):
     def poll(self, now: float) -> RobotState:
         state: RobotState = self._inner.poll(now)
-        spec = self._fault()
-        if spec is not None and spec.kind == "disconnect":
+        if self._fault("disconnect") is not None:
             state.fault = "injected: connection lost"
         return state
 
     def execute(self, command: Command) -> None:
-        spec = self._fault()
+        spec = self._fault("raise", "timeout")
         if spec is not None and spec.kind == "raise":
             raise ConnectionResetError("injected: robot refused the command")
         if spec is not None and spec.kind == "timeout":
@@ -118,7 +127,7 @@ class FaultyRobot(_Wrapper):
 
 class FaultyEvents(_Wrapper):
     def emit(self, event: dict[str, Any], changed: bool) -> None:
-        if any(spec.active(event["frame"]) for spec in self._specs):
+        if self._active(event["frame"]) is not None:
             raise OSError(errno.ENOSPC, "injected: No space left on device")
         self._inner.emit(event, changed)
 

@@ -279,7 +279,7 @@ class Pipeline:
         detections: list[Detection] = []
         if (problem := _check_frame(frame, now, self._max_age())) is not None:
             faults.append(problem)
-        else:
+        elif not faults:  # with a fault already known the answer is STOP: don't wait for it
             got = _timed(timings, "detect", lambda: s.detector.detect(frame), faults, "detector")
             detections = _check_detections(got, faults)
         hits = _timed(
