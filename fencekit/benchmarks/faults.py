@@ -109,6 +109,8 @@ def run(model: Path, empty_frame: Path) -> list[dict[str, Any]]:
             work = Path(tmp)
             (work / "scene").mkdir()
             pixels = cv2.imread(str(empty_frame))
+            if pixels is None:
+                raise FileNotFoundError(f"cannot read {empty_frame}")
             for i in range(80):
                 cv2.imwrite(str(work / "scene" / f"{i:03d}.png"), pixels)
             rows.append(drill(model, empty_frame, fault, safety, work))
