@@ -42,15 +42,18 @@ def gradient(d: float, p: DurationProblem, alpha: float, beta: float) -> float:
 
 
 def stationarity_multipliers(
-    d: float, p: DurationProblem, alpha: float, beta: float
+    d: float, p: DurationProblem, alpha: float, beta: float, active_tol: float = 0.0
 ) -> tuple[float, float]:
-    """(mu_lower, mu_upper) >= 0 solving grad - mu_lower + mu_upper = 0 at `d`.
+    """(mu_lower, mu_upper) >= 0 solving grad - mu_lower + mu_upper = 0 on the active bounds.
 
-    For solvers that return no bound multipliers. Stationarity and dual feasibility
-    hold exactly; complementary slackness holds as well as `d` is converged.
+    For solvers that return no bound multipliers. A bound within `active_tol` of d
+    counts as active; off the active set mu is 0 and stationarity holds as well as
+    d is converged.
     """
     grad = gradient(d, p, alpha, beta)
-    return max(grad, 0.0), max(-grad, 0.0)
+    mu_lower = max(grad, 0.0) if d - p.d_min <= active_tol else 0.0
+    mu_upper = max(-grad, 0.0) if p.d_max - d <= active_tol else 0.0
+    return mu_lower, mu_upper
 
 
 def project(d: float, p: DurationProblem, slack: float) -> float | None:
@@ -73,11 +76,7 @@ def solve_closed_form(p: DurationProblem, alpha: float, beta: float) -> Solution
     if not math.isfinite(unconstrained):
         return Solution(None, f"overflow in the weighted mean of {problem_values(p)}")
     d = min(max(unconstrained, p.d_min), p.d_max)
-    grad = gradient(d, p, alpha, beta)
-    # grad - mu_lower + mu_upper = 0 with mu >= 0 and complementary slackness
-    mu_lower = max(grad, 0.0) if d == p.d_min else 0.0
-    mu_upper = max(-grad, 0.0) if d == p.d_max else 0.0
-    return Solution(d, "optimal", mu_lower, mu_upper)
+    return Solution(d, "optimal", *stationarity_multipliers(d, p, alpha, beta))
 
 
 class ClosedFormSolver:

@@ -36,26 +36,33 @@ Vector = npt.NDArray[np.float64]
 
 PARAMETERS = ("d_des", "d_prev", "d_min", "d_max")
 MAX_MAGNITUDE = 1e9
-"""Inputs beyond this (seconds) are refused: OSQP treats 1e30 as infinity, and
-nothing near that is a move duration."""
+"""Inputs whose magnitudes sum beyond this (seconds) are refused: OSQP treats 1e30
+as infinity, and nothing near that is a move duration."""
+
+INFINITY = float(osqp.constant("OSQP_INFTY"))
 
 SELF_CHECK = ((10.0, 5.0, 4.0, 11.0), (1.0, 1.0, 4.0, 11.0), (20.0, 20.0, 4.0, 11.0))
 """Problems the fast path must answer as CVXPY does: interior, lower and upper bound active."""
 
 
 class CvxpyOsqpSettings(QPWeights):
-    """QPWeights plus OSQP's knobs; the defaults agree with the closed form to ~1e-13.
+    """QPWeights plus OSQP's knobs; the defaults agree with the closed form to ~1e-14.
 
-    `relaxation` (OSQP's alpha) and `check_termination` are tuned for this
-    problem: 1.2 and 10 need about 20 ADMM iterations per warm-started solve where
-    OSQP's 1.6 and 25 need 50 (see benchmarks/bench_solver.py).
+    Defaults come from stress runs over weights 0.01..100, degenerate problems
+    (d_des on a bound) and boxes down to 1e-4 s wide: no failures, at most 50
+    iterations. At eps 1e-9 ADMM stalls on degenerate problems instead; eps 1e-8
+    with polishing is exact. OSQP's adaptive rho was worse here: warm starts drive
+    its estimate to the floor, after which a change of active set takes thousands
+    of iterations; a fixed rho = 1 fits the cost scaled by 1 / (alpha + beta).
     """
 
-    eps_abs: float = Field(1e-9, gt=0, le=1e-3, allow_inf_nan=False, description="OSQP eps_abs")
-    eps_rel: float = Field(1e-9, gt=0, le=1e-3, allow_inf_nan=False, description="OSQP eps_rel")
-    max_iter: int = Field(10_000, ge=10, le=1_000_000, description="OSQP iteration limit")
+    eps_abs: float = Field(1e-8, gt=0, le=1e-3, allow_inf_nan=False, description="OSQP eps_abs")
+    eps_rel: float = Field(1e-8, gt=0, le=1e-3, allow_inf_nan=False, description="OSQP eps_rel")
+    max_iter: int = Field(4000, ge=10, le=1_000_000, description="OSQP iteration limit")
     polish: bool = Field(True, description="refine the ADMM answer on its active set")
-    relaxation: float = Field(1.2, gt=0, lt=2, description="OSQP's relaxation parameter alpha")
+    rho: float = Field(1.0, gt=0, le=1e6, allow_inf_nan=False, description="OSQP step size rho")
+    adaptive_rho: bool = Field(False, description="let OSQP adapt rho during a solve")
+    relaxation: float = Field(1.2, gt=0, lt=2, description="OSQP relaxation parameter alpha")
     check_termination: int = Field(10, ge=1, le=1000, description="OSQP checks every n steps")
     use_fast_path: bool = Field(
         True, description="update OSQP's vectors directly instead of calling problem.solve()"
@@ -67,6 +74,8 @@ class CvxpyOsqpSettings(QPWeights):
             "eps_rel": self.eps_rel,
             "max_iter": self.max_iter,
             "polishing": self.polish,
+            "rho": self.rho,
+            "adaptive_rho": self.adaptive_rho,
             "alpha": self.relaxation,
             "check_termination": self.check_termination,
         }
@@ -74,13 +83,19 @@ class CvxpyOsqpSettings(QPWeights):
 
 @dataclass(frozen=True)
 class DurationQP:
-    """The CVXPY problem and the handles a solve reads and writes."""
+    """The CVXPY problem and the handles a solve reads and writes.
+
+    The cost is J / (alpha + beta): the same minimiser, but OSQP's fixed rho fits
+    any weights, so the iteration count does not grow with them. The constraint
+    duals are therefore the bound multipliers divided by `scale` = alpha + beta.
+    """
 
     problem: cp.Problem
     d: cp.Variable
     params: tuple[cp.Parameter, ...]
     lower: cp.Constraint
     upper: cp.Constraint
+    scale: float
 
 
 def build_qp(alpha: float, beta: float) -> DurationQP:
@@ -88,11 +103,12 @@ def build_qp(alpha: float, beta: float) -> DurationQP:
     params = tuple(cp.Parameter(name=name) for name in PARAMETERS)
     d_des, d_prev, d_min, d_max = params
     lower, upper = d >= d_min, d <= d_max
-    cost = alpha * cp.square(d - d_des) + beta * cp.square(d - d_prev)
+    scale = alpha + beta
+    cost = alpha / scale * cp.square(d - d_des) + beta / scale * cp.square(d - d_prev)
     problem = cp.Problem(cp.Minimize(cost), [lower, upper])
     if not problem.is_dpp():
         raise FencekitError("cvxpy-osqp: the duration QP is not DPP; it would recompile per call")
-    return DurationQP(problem, d, params, lower, upper)
+    return DurationQP(problem, d, params, lower, upper, scale)
 
 
 @dataclass(frozen=True)
@@ -100,8 +116,8 @@ class OsqpForm:
     """OSQP data of the CVXPY problem: min 1/2 x'Px + q'x  s.t.  l <= Ax <= u.
 
     `offset + gain @ theta` is the stacked [q; l; u] for theta = (d_des, d_prev,
-    d_min, d_max); d is x[column]; the bound multipliers are
-    mu_lower = lower_scale * y[lower_row] and mu_upper = upper_scale * y[upper_row].
+    d_min, d_max). d is x[column]; row `bound_row` is d_min <= d <= d_max, and its
+    dual y times `scale` is mu_upper - mu_lower of J (OSQP: y > 0 on the upper side).
     """
 
     P: sp.csc_matrix
@@ -109,10 +125,8 @@ class OsqpForm:
     offset: Vector
     gain: npt.NDArray[np.float64]
     column: int
-    lower_row: int
-    lower_scale: float
-    upper_row: int
-    upper_scale: float
+    bound_row: int
+    scale: float
 
     @property
     def n(self) -> int:
@@ -129,52 +143,76 @@ def _csc(matrix: Any) -> sp.csc_matrix:
     return sp.csc_matrix((m.data, m.indices, m.indptr), shape=m.shape)
 
 
-def _osqp_data(qp: DurationQP, theta: Vector) -> tuple[sp.csc_matrix, sp.csc_matrix, Vector]:
+def osqp_data(qp: DurationQP, theta: Vector) -> tuple[sp.csc_matrix, sp.csc_matrix, Vector]:
     """P, A and stacked [q; l; u] at theta, laid out as CVXPY's OSQP interface lays them."""
     for param, value in zip(qp.params, theta, strict=True):
         param.value = float(value)
     data, _, _ = qp.problem.get_problem_data(cp.OSQP)
     s = cp.settings
     n_ineq = data[s.G].shape[0]
-    infinity = osqp.constant("OSQP_INFTY")
-    lower = np.concatenate([data[s.B], np.full(n_ineq, -infinity)])
+    lower = np.concatenate([data[s.B], np.full(n_ineq, -INFINITY)])
     upper = np.concatenate([data[s.B], data[s.G]])
     a = sp.vstack([data[s.A], data[s.F]])
     return _csc(sp.triu(data[s.P])), _csc(a), np.concatenate([data[s.Q], lower, upper])
 
 
-def _bound_row(a: sp.csc_matrix, u_gain: Vector, k: int) -> tuple[int, int, float]:
-    """(row, column, c) of the single row reading c * x[column] <= c * theta[k] + const."""
+def _affine_map(qp: DurationQP) -> tuple[sp.csc_matrix, sp.csc_matrix, Vector, Vector]:
+    """P, A and [q; l; u] = offset + gain @ theta, probed at 0 and the unit vectors."""
+    P, A, offset = osqp_data(qp, np.zeros(4))
+    columns = []
+    for k in range(4):
+        Pk, Ak, vec = osqp_data(qp, np.eye(4)[k])
+        if (Pk != P).nnz or (Ak != A).nnz:
+            raise FencekitError(f"cvxpy-osqp: OSQP's P or A depends on {PARAMETERS[k]}")
+        columns.append(vec - offset)
+    return P, A, offset, np.column_stack(columns)
+
+
+def _bound_row(a: Vector, lower: Vector, u_gain: Vector, k: int) -> tuple[int, int, float]:
+    """(row, column, c) of the one-sided row c * x[column] <= c * theta[k] + const."""
     rows = np.flatnonzero(u_gain[:, k])
     if rows.size != 1:
         raise FencekitError(f"cvxpy-osqp: {PARAMETERS[k]} enters {rows.size} OSQP rows, not 1")
     row = int(rows[0])
-    coeffs = a.getrow(row).toarray().ravel()
-    cols = np.flatnonzero(coeffs)
+    cols = np.flatnonzero(a[row])
     c = float(u_gain[row, k])
-    if cols.size != 1 or coeffs[cols[0]] != c:
+    if cols.size != 1 or a[row, cols[0]] != c or lower[row] != -INFINITY:
         raise FencekitError(f"cvxpy-osqp: the {PARAMETERS[k]} row is not a bound on one variable")
     return row, int(cols[0]), c
 
 
 def extract_osqp_form(qp: DurationQP) -> OsqpForm:
-    """Read OSQP's data off CVXPY at theta = 0 and the unit vectors (DPP makes it affine)."""
-    P, A, offset = _osqp_data(qp, np.zeros(4))
-    columns = []
-    for k in range(4):
-        Pk, Ak, vec = _osqp_data(qp, np.eye(4)[k])
-        if (Pk != P).nnz or (Ak != A).nnz:
-            raise FencekitError(f"cvxpy-osqp: OSQP's P or A depends on {PARAMETERS[k]}")
-        columns.append(vec - offset)
-    gain = np.column_stack(columns)
-    n, m = P.shape[0], A.shape[0]
+    """OSQP's data off CVXPY (DPP makes it affine in theta), bounds merged into one row.
+
+    CVXPY emits d >= d_min and d <= d_max as two one-sided rows. They become the
+    one row d_min <= d <= d_max, OSQP's native box: with two rows ADMM crawls when
+    the box is narrow (a third of stress problems with a 1e-4 s box hit max_iter),
+    with one row every stress problem solves in <= 50 iterations.
+    """
+    P, A_sparse, offset, gain = _affine_map(qp)
+    n, m = P.shape[0], A_sparse.shape[0]
+    A = A_sparse.toarray()
     if gain[: n + m, 2:].any():
         raise FencekitError("cvxpy-osqp: a bound parameter enters q or l; expected u only")
-    lower_row, col_lower, c_lower = _bound_row(A, gain[n + m :], 2)
-    upper_row, col_upper, c_upper = _bound_row(A, gain[n + m :], 3)
-    if col_lower != col_upper or c_lower >= 0 or c_upper <= 0:
+    low, col, c_low = _bound_row(A, offset[n : n + m], gain[n + m :], 2)
+    up, col_up, c_up = _bound_row(A, offset[n : n + m], gain[n + m :], 3)
+    if col != col_up or c_low >= 0 or c_up <= 0:
         raise FencekitError("cvxpy-osqp: the bound rows do not bound d from below and above")
-    return OsqpForm(P, A, offset, gain, col_lower, lower_row, -c_lower, upper_row, c_upper)
+    offset, gain = offset.copy(), gain.copy()
+    offset[n + up], gain[n + up] = offset[n + m + low] / c_low, gain[n + m + low] / c_low
+    offset[n + m + up], gain[n + m + up] = offset[n + m + up] / c_up, gain[n + m + up] / c_up
+    A[up] /= c_up
+    drop = [n + low, n + m + low]
+    bound_row = up - (low < up)
+    return OsqpForm(
+        P=P,
+        A=_csc(np.delete(A, low, axis=0)),
+        offset=np.delete(offset, drop),
+        gain=np.delete(gain, drop, axis=0),
+        column=col,
+        bound_row=bound_row,
+        scale=qp.scale,
+    )
 
 
 class FastOsqp:
@@ -194,16 +232,22 @@ class FastOsqp:
         vec = form.offset
         solver = osqp.OSQP()
         solver.setup(
-            form.P, vec[:n], form.A, vec[n : n + m], vec[n + m :],
-            verbose=False, warm_starting=True, **settings.osqp_options(),
+            form.P,
+            vec[:n],
+            form.A,
+            vec[n : n + m],
+            vec[n + m :],
+            verbose=False,
+            warm_starting=True,
+            **settings.osqp_options(),
         )
-        raw = getattr(solver, "_solver", None)
+        raw: Any = getattr(solver, "_solver", None)
         if not all(hasattr(raw, a) for a in ("update_data_vec", "solve", "info", "solution")):
             raise FencekitError(
                 f"cvxpy-osqp fast path does not know osqp {osqp.__version__}'s solver object; "
                 "set use_fast_path: false"
             )
-        self._wrapper = solver
+        self._wrapper = solver  # owns the extension object
         self._n, self._m = n, m
         self._q_varies = bool(form.gain[:n].any())
         self._raw = raw
@@ -224,10 +268,8 @@ class FastOsqp:
             raw.warm_start(*self._cold)
             return str(info.status), math.nan, math.nan, math.nan
         solution = raw.solution
-        x, y = solution.x, solution.y
-        mu_lower = f.lower_scale * float(y[f.lower_row])
-        mu_upper = f.upper_scale * float(y[f.upper_row])
-        return "solved", float(x[f.column]), mu_lower, mu_upper
+        y = f.scale * float(solution.y[f.bound_row])
+        return "solved", float(solution.x[f.column]), max(-y, 0.0), max(y, 0.0)
 
 
 class CvxpyOsqpSolver:
@@ -247,6 +289,8 @@ class CvxpyOsqpSolver:
         if settings.use_fast_path:
             self.fast = FastOsqp(extract_osqp_form(self.qp), settings)
             self._self_check()
+        else:
+            self._compile()
 
     def solve(self, problem: DurationProblem) -> Solution:
         p = problem
@@ -264,7 +308,12 @@ class CvxpyOsqpSolver:
         return self._answer(p, d, mu_lower, mu_upper, "osqp")
 
     def solve_plain(self, p: DurationProblem) -> Solution:
-        """The textbook CVXPY call; CVXPY keeps its OSQP solver and warm-starts it."""
+        """The textbook CVXPY call; CVXPY keeps its OSQP solver and warm-starts it.
+
+        CVXPY hands OSQP d >= d_min and d <= d_max as two one-sided rows; on boxes
+        narrower than ~0.1 s OSQP then often runs out of iterations (a non-optimal
+        Solution, so STOP). The fast path merges them and has no such limit.
+        """
         for param, value in zip(self.qp.params, problem_values(p), strict=True):
             param.value = value
         try:
@@ -273,8 +322,10 @@ class CvxpyOsqpSolver:
             return Solution(None, f"cvxpy/osqp failed: {exc}")
         if self.qp.problem.status != cp.OPTIMAL:
             return Solution(None, f"cvxpy/osqp: {self.qp.problem.status}")
-        d, lower, upper = self.qp.d.value, self.qp.lower.dual_value, self.qp.upper.dual_value
-        return self._answer(p, float(d), float(lower), float(upper), "cvxpy/osqp")
+        qp = self.qp
+        d = math.nan if qp.d.value is None else float(qp.d.value)
+        mu_lower, mu_upper = qp.scale * qp.lower.dual_value, qp.scale * qp.upper.dual_value
+        return self._answer(p, d, float(mu_lower), float(mu_upper), "cvxpy/osqp")
 
     def _answer(self, p: DurationProblem, d: float, mu_l: float, mu_u: float, who: str) -> Solution:
         lo, hi = p.d_min, p.d_max
@@ -288,16 +339,27 @@ class CvxpyOsqpSolver:
             return Solution(None, f"{who} returned non-finite multipliers ({mu_l}, {mu_u})")
         return Solution(d, "optimal", max(mu_l, 0.0), max(mu_u, 0.0))
 
+    def _compile(self) -> None:
+        """Canonicalise now, so the first move does not wait ~20 ms for CVXPY."""
+        for param, value in zip(self.qp.params, SELF_CHECK[0], strict=True):
+            param.value = value
+        self.qp.problem.get_problem_data(cp.OSQP)
+
     def _self_check(self) -> None:
         """Fail at start-up if the extracted OSQP data do not reproduce CVXPY's answer."""
         for values in SELF_CHECK:
             p = DurationProblem(*values)
             fast, plain = self.solve_fast(p), self.solve_plain(p)
+            if fast.d is None or plain.d is None:
+                raise FencekitError(
+                    f"cvxpy-osqp cannot solve the reference problem {values} with these settings "
+                    f"(fast path: {fast.status}; CVXPY: {plain.status}); raise max_iter or eps"
+                )
             got = (fast.d, fast.mult_lower, fast.mult_upper)
             want = (plain.d, plain.mult_lower, plain.mult_upper)
-            if not (fast.ok and plain.ok) or not np.allclose(got, want, rtol=1e-6, atol=1e-6):
+            if not np.allclose(got, want, rtol=1e-6, atol=1e-6):
                 raise FencekitError(
-                    f"cvxpy-osqp fast path disagrees with CVXPY on {values}: {fast} vs {plain}; "
+                    f"cvxpy-osqp fast path disagrees with CVXPY on {values}: {got} vs {want}; "
                     "set use_fast_path: false"
                 )
 

@@ -3,9 +3,10 @@
 Half the steps replay the paper's run per move (normal, then a person in attention,
 critical and attention zones, then gone; d_prev is the last answer), half are random
 (d_des, d_prev) around the box, so bounds are active too. Every solver gets the same
-problems, built through the plugin registry as the pipeline builds them.
+problems, built through the plugin registry as the pipeline builds them; the
+garbage collector is paused while a solver runs, as timeit does.
 
-    python benchmarks/bench_solver.py --steps 10000 --out bench_solver.json
+    python -m fencekit.benchmarks.solver --steps 10000 --out bench_solver.json  (also run by `fencekit bench`)
 """
 
 from __future__ import annotations
@@ -63,9 +64,9 @@ def _exact(p: DurationProblem) -> float:
     return d
 
 
-def _timed(solve: Callable[[DurationProblem], Solution], seq: list[DurationProblem]) -> tuple[
-    list[float], list[Solution]
-]:
+def _timed(
+    solve: Callable[[DurationProblem], Solution], seq: list[DurationProblem]
+) -> tuple[list[float], list[Solution]]:
     times, answers = [], []
     gc.disable()
     try:
