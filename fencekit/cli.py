@@ -197,7 +197,9 @@ def audit(log_path: str, as_json: bool) -> None:
 
 def _add_commands() -> None:
     from fencekit.bench import bench_command
+    from fencekit.experiment import experiment_command
 
+    cli.add_command(experiment_command())
     cli.add_command(bench_command)
 
 

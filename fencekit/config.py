@@ -218,7 +218,8 @@ _MESSAGES = {
 }
 
 
-def _format_errors(exc: ValidationError, prefix: tuple[str | int, ...] = ()) -> list[str]:
+def format_errors(exc: ValidationError, prefix: tuple[str | int, ...] = ()) -> list[str]:
+    """pydantic errors as `yaml.path: message` lines."""
     lines = []
     for err in exc.errors():
         loc = prefix + tuple(err["loc"])
@@ -300,7 +301,7 @@ def parse_config(data: Any, registry: Registry) -> Config:
         try:
             plain[section] = model.model_validate(data.get(section) or {})
         except ValidationError as exc:
-            errors.extend(_format_errors(exc, (section,)))
+            errors.extend(format_errors(exc, (section,)))
     if errors:
         raise ConfigError(errors)
     return Config(
@@ -333,7 +334,7 @@ def _resolve(
     try:
         settings = info.settings_model.model_validate(options)
     except ValidationError as exc:
-        errors.extend(_format_errors(exc, (section,)))
+        errors.extend(format_errors(exc, (section,)))
         return None
     return StageChoice(info, settings)
 

@@ -17,6 +17,8 @@ import numpy as np
 from fencekit.types import Command, Detection, Mode, Zoner
 
 TruthAt = Callable[[float], Sequence[Detection]]
+AFTER_COMMAND = frozenset({"events"})
+"""Stage timings measured after the command was sent: not part of the latency."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,7 +98,7 @@ class FrameLog:
             self.has_truth = False
         self.truth_level.append(self.level(frame.truth or ()))
         self.det_level.append(self.level(result.detections))
-        compute = float(sum(result.timings_ms.values()))
+        compute = float(sum(v for k, v in result.timings_ms.items() if k not in AFTER_COMMAND))
         self.compute_ms.append(compute)
         cmd: Command | None = result.command
         if cmd is not None:
@@ -171,22 +173,22 @@ def truth_intervals(log: FrameLog, truth_at: TruthAt | None, level: Mode) -> lis
 def operational_efficiency(
     trace: ArmTrace | None, legs_target: int, d_normal: float, t_end: float
 ) -> dict[str, Any]:
-    """Ideal time for the work done / time taken; the ideal is legs x d_normal."""
+    """Ideal time (legs x d_normal) / time the arm took to complete them; n/a if it did not."""
     ideal = legs_target * d_normal
-    if trace is None:
-        return {"oe": None, "ideal_s": ideal, "completed": False, "t_complete": None}
-    if len(trace.legs) >= legs_target:
+    legs = len(trace.legs) if trace is not None else 0
+    out: dict[str, Any] = {
+        "oe": None,
+        "ideal_s": ideal,
+        "completed": False,
+        "t_complete": None,
+        "legs": legs,
+        "legs_target": legs_target,
+        "t_end": t_end,
+    }
+    if trace is not None and legs >= legs_target:
         t_done = trace.legs[legs_target - 1]
-        return {"oe": ideal / t_done, "ideal_s": ideal, "completed": True, "t_complete": t_done}
-    progress = len(trace.legs)
-    if trace.q.size:
-        span = float(np.max(np.abs(trace.q.max(axis=0) - trace.q.min(axis=0))))
-        last_leg_start = trace.legs[-1] if trace.legs else 0.0
-        k0 = int(np.searchsorted(trace.t, last_leg_start))
-        moved = np.abs(trace.q[-1] - trace.q[min(k0, len(trace.q) - 1)]).max()
-        progress += float(moved / span) if span > 0 else 0.0
-    oe = ideal * progress / legs_target / t_end if t_end > 0 else 0.0
-    return {"oe": oe, "ideal_s": ideal, "completed": False, "t_complete": None}
+        out.update(oe=ideal / t_done, completed=True, t_complete=t_done)
+    return out
 
 
 def collision_avoidance(
@@ -195,32 +197,42 @@ def collision_avoidance(
     """An encounter is avoided when the arm stands still from start + budget to its end."""
     if trace is None or not trace.t.size:
         return {"car": None, "encounters": len(encounters), "avoided": None, "detail": []}
+    detail = [_encounter(enc, trace, budget_s, standstill) for enc in encounters]
+    avoided = sum(bool(d["avoided"]) for d in detail)
+    return {
+        "car": avoided / len(detail) if detail else None,
+        "encounters": len(detail),
+        "avoided": avoided,
+        "restarts": sum(int(d["restarts"]) for d in detail),
+        "detail": detail,
+    }
+
+
+def _encounter(
+    enc: Interval, trace: ArmTrace, budget_s: float, standstill: float
+) -> dict[str, Any]:
     speed = trace.speed
-    detail = []
-    for enc in encounters:
-        lo = np.searchsorted(trace.t, enc.start + budget_s - 1e-9)
-        hi = np.searchsorted(trace.t, enc.end, side="right")
-        window = speed[lo:hi]
-        moving = np.nonzero(speed[np.searchsorted(trace.t, enc.start) : hi] >= standstill)[0]
-        last_move = (
-            float(trace.t[np.searchsorted(trace.t, enc.start) + moving[-1]])
-            if moving.size
-            else None
-        )
-        detail.append(
-            {
-                "start": round(enc.start, 4),
-                "end": round(enc.end, 4),
-                "avoided": bool(window.size == 0 or window.max() < standstill),
-                "standstill_after_s": None
-                if last_move is None
-                else round(last_move + 1 / trace.rate_hz - enc.start, 4),
-                "max_speed_in_window": round(float(window.max()), 5) if window.size else 0.0,
-            }
-        )
-    avoided = sum(d["avoided"] for d in detail)
-    car = avoided / len(detail) if detail else None
-    return {"car": car, "encounters": len(detail), "avoided": avoided, "detail": detail}
+    k0 = int(np.searchsorted(trace.t, enc.start))
+    lo = int(np.searchsorted(trace.t, enc.start + budget_s - 1e-9))
+    hi = int(np.searchsorted(trace.t, enc.end, side="right"))
+    window = speed[lo:hi]
+    moving = np.nonzero(speed[k0:hi] >= standstill)[0]
+    still_after = (
+        None if not moving.size else float(trace.t[k0 + moving[-1]]) + 1 / trace.rate_hz - enc.start
+    )
+    restarts = sum(
+        1
+        for e in trace.effects
+        if e.mode not in ("stop", "halt") and enc.start + budget_s <= e.t_effect <= enc.end
+    )
+    return {
+        "start": round(enc.start, 4),
+        "end": round(enc.end, 4),
+        "avoided": bool(window.size == 0 or window.max() < standstill),
+        "standstill_after_s": None if still_after is None else round(still_after, 4),
+        "max_speed_in_window": round(float(window.max()), 5) if window.size else 0.0,
+        "restarts": restarts,
+    }
 
 
 def latency(
@@ -233,7 +245,8 @@ def latency(
     """
     effect_at = {e.seq: e.t_effect for e in trace.effects} if trace else {}
     by_row = {c.row: c for c in log.commands}
-    events, preempted, missed = [], 0, 0
+    events: list[dict[str, Any]] = []
+    preempted = missed = 0
     for t_entry, i, level in entries:
         if (log.mode[i - 1] if i > 0 else int(Mode.NORMAL)) >= level:
             preempted += 1
@@ -290,6 +303,10 @@ def _answer(
     return None
 
 
+def _at_least(log: FrameLog, truth_at: TruthAt, level: Mode) -> Callable[[float], bool]:
+    return lambda t: log.level(truth_at(t)) >= level
+
+
 def entries(log: FrameLog, truth_at: TruthAt | None) -> list[tuple[float, int, Mode]]:
     """Each frame where the true level rises, with the refined entry time."""
     out = []
@@ -299,7 +316,7 @@ def entries(log: FrameLog, truth_at: TruthAt | None) -> list[tuple[float, int, M
             mode = Mode(level)
             t = log.t[i]
             if i > 0 and truth_at is not None:
-                t = _refine(log.t[i - 1], t, lambda s, m=mode: log.level(truth_at(s)) >= m)
+                t = _refine(log.t[i - 1], t, _at_least(log, truth_at, mode))
             out.append((t, i, mode))
         prev = level
     return out
@@ -318,19 +335,73 @@ def phases(log: FrameLog, mode: Mode) -> dict[str, Any]:
 
 
 def smoothness(trace: ArmTrace | None, until: float | None = None) -> dict[str, Any]:
-    """Max |delta v| between ticks and RMS jerk of the fastest joint, up to `until`."""
+    """Max |delta v| between ticks and RMS jerk of the fastest joint, up to `until`.
+
+    The `_moving` variants leave out STOP decelerations (from a stop's first tick to
+    standstill), whose onset is a step in acceleration by design, so what remains
+    is the smoothness of the speed changes between moves.
+    """
     if trace is None or trace.t.size < 3:
-        return {"max_dv": None, "max_accel": None, "rms_jerk": None}
+        return {
+            k: None for k in ("max_dv", "max_accel", "rms_jerk", "max_dv_moving", "rms_jerk_moving")
+        }
     n = trace.t.size if until is None else int(np.searchsorted(trace.t, until, side="right"))
+    n = max(n, 3)
     joint = int(np.argmax(np.abs(trace.qd).max(axis=0)))
-    v = trace.qd[: max(n, 3), joint]
-    dv = np.diff(v)
+    v = trace.qd[:n, joint]
+    dv = np.abs(np.diff(v))
     jerk = np.diff(v, 2) * trace.rate_hz**2
+    keep = ~_stopping(trace, n)
+    keep_dv = keep[:-1] & keep[1:]
+    keep_jerk = keep_dv[:-1] & keep[2:]
+    steps = _reissue_steps(trace)
     return {
-        "max_dv": float(np.abs(np.diff(trace.qd[: max(n, 3)], axis=0)).max()),
-        "max_accel": float(np.abs(dv).max() * trace.rate_hz),
+        "reissues_moving": len(steps),
+        "reissue_step_max": max(steps, default=0.0),
+        "reissue_step_mean": float(np.mean(steps)) if steps else 0.0,
+        "max_dv": float(dv.max()),
+        "max_accel": float(dv.max() * trace.rate_hz),
         "rms_jerk": float(math.sqrt(np.mean(jerk**2))),
+        "max_dv_moving": float(dv[keep_dv].max()) if keep_dv.any() else 0.0,
+        "rms_jerk_moving": float(math.sqrt(np.mean(jerk[keep_jerk] ** 2)))
+        if keep_jerk.any()
+        else 0.0,
     }
+
+
+def _reissue_steps(trace: ArmTrace) -> list[float]:
+    """The speed change each re-issue of a running move asks for (rad/s).
+
+    Speed half-way through the re-issued move (or when the next command lands)
+    minus the speed when it took effect; moves from standstill are not re-issues.
+    """
+    speed, t = trace.speed, trace.t
+    moves = [e for e in trace.effects if e.mode not in ("stop", "halt")]
+    later = [e.t_effect for e in trace.effects]
+    steps = []
+    for e in moves:
+        k = int(np.searchsorted(t, e.t_effect - 1e-9))
+        if k >= t.size or speed[k] < 1e-3 or e.duration is None:
+            continue
+        nxt = min((x for x in later if x > e.t_effect + 1e-9), default=math.inf)
+        mid = min(e.t_effect + e.duration / 2, nxt)
+        j = min(int(np.searchsorted(t, mid - 1e-9)), t.size - 1)
+        steps.append(float(abs(speed[j] - speed[k])))
+    return steps
+
+
+def _stopping(trace: ArmTrace, n: int) -> np.ndarray:
+    """Ticks from each STOP's effect until the arm stands still (plus one tick)."""
+    mask = np.zeros(n, bool)
+    speed = trace.speed[:n]
+    for effect in trace.effects:
+        if effect.mode not in ("stop", "halt"):
+            continue
+        k = int(np.searchsorted(trace.t[:n], effect.t_effect - 1e-9))
+        still = np.nonzero(speed[k:] < 1e-9)[0]
+        end = k + (int(still[0]) if still.size else n - k) + 2
+        mask[max(k - 1, 0) : min(end, n)] = True
+    return mask
 
 
 def _mean(values: Sequence[float]) -> float | None:

@@ -17,6 +17,7 @@ import math
 import threading
 from bisect import bisect_right
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -48,6 +49,12 @@ class SimArmSettings(PluginSettings):
         0.002, ge=0, le=1, description="command transport delay before the next control tick"
     )
     rate_hz: float = Field(500.0, gt=0, le=10000, description="control and trace rate")
+    reissue: Literal["full", "scaled"] = Field(
+        "full",
+        description="full: every move takes d from where the arm is (the RobotBackend contract, "
+        "movej with t = d); scaled: a move takes d x the fraction of the leg left, at least "
+        "ramp_fraction x d (d as a speed; a what-if)",
+    )
 
     @model_validator(mode="after")
     def _distinct(self) -> SimArmSettings:
@@ -67,7 +74,8 @@ class Segment:
     vb: float
     smooth: bool
 
-    def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def at(self, t: Any) -> tuple[Any, Any]:
+        """Position and velocity at t (a float or an array)."""
         tau = self.t1 - self.t0
         u = (t - self.t0) / tau
         dv = self.vb - self.va
@@ -117,8 +125,13 @@ class Plan:
         return x, v
 
     def state(self, t: float) -> tuple[float, float]:
-        x, v = self.at(np.array([t]))
-        return float(x[0]), float(v[0])
+        for seg in self.segments:
+            if seg.t0 <= t < seg.t1:
+                x, v = seg.at(t)
+                return float(x), float(v)
+        if self.segments and t < self.segments[0].t0:
+            return self.x_start, self.segments[0].va
+        return self.x_end, 0.0
 
 
 def plan_move(
@@ -224,6 +237,8 @@ class SimArm:
             self._queue(-1, Mode.STOP, None, self.t)
 
     def _queue(self, seq: int, mode: Mode, duration: float | None, t_sent: float) -> None:
+        if seq < 0 and self.pending and self.pending[-1].mode == Mode.STOP:
+            return  # a halt behind a queued stop changes nothing (watchdog repeats)
         t_eff = max(t_sent, self.t) + self.settings.reaction_delay_s
         tick = max(math.ceil(t_eff * self.rate - 1e-6), self._n - 1, 0)
         self.pending.append(_Pending(tick, seq, mode, duration, t_sent))
@@ -258,9 +273,11 @@ class SimArm:
                 self.plan = plan_halt(t, x, v, self.target_x, self.settings.stop_decel)
             else:
                 assert cmd.duration is not None
-                self.plan = plan_move(
-                    t, x, v, self.target_x, cmd.duration, self.settings.ramp_fraction
-                )
+                d = cmd.duration
+                if self.settings.reissue == "scaled":
+                    left = abs(self.target_x - x) / self.length
+                    d *= max(left, self.settings.ramp_fraction)
+                self.plan = plan_move(t, x, v, self.target_x, d, self.settings.ramp_fraction)
                 self.awaiting = False
             name = "halt" if cmd.seq < 0 else str(cmd.mode)
             self.effects.append(CommandEffect(cmd.seq, name, cmd.duration, cmd.t_sent, t))

@@ -82,8 +82,9 @@ class Scenario:
             (np.array([w[0] for w in p.path]), np.array([w[1:] for w in p.path]), p.size)
             for p in spec.people
         ]
-        last = max((float(t[-1]) for t, _, _ in self._paths), default=0.0)
-        self.duration = spec.duration if spec.duration is not None else last
+        self.people_until = max((float(t[-1]) for t, _, _ in self._paths), default=0.0)
+        """The last time anyone is in the scene."""
+        self.duration = spec.duration if spec.duration is not None else self.people_until
         self.n_frames = max(1, math.ceil(self.duration * self.fps - 1e-9))
 
     def boxes_at(self, t: float) -> tuple[Detection, ...]:
@@ -194,6 +195,11 @@ class ScenarioSource:
     def truth_at(self, t: float) -> tuple[Detection, ...]:
         """Ground truth between frames, for metrics that refine event times."""
         return self.scenario.boxes_at(t)
+
+    @property
+    def people_until(self) -> float:
+        """The last time anyone is in the scene (an experiment runs at least this long)."""
+        return self.scenario.people_until
 
     def close(self) -> None:
         self._open = False
