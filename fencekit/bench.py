@@ -69,7 +69,7 @@ def machine() -> dict[str, str]:
 
 def read_frames(video: Path, count: int, size: tuple[int, int] | None = None) -> list[np.ndarray]:
     cap = cv2.VideoCapture(str(video))
-    frames = []
+    frames: list[np.ndarray] = []
     while len(frames) < count:
         ok, px = cap.read()
         if not ok:
@@ -159,10 +159,15 @@ class Bench:
         for threads in (1, 2, 4):
             for mode in ("sequential", "parallel"):
                 for level in ("basic", "extended", "all"):
-                    det: Any = build_stages(self.config(detector={
-                        "intra_op_threads": threads, "execution_mode": mode,
-                        "graph_optimization": level,
-                    })).detector
+                    det: Any = build_stages(
+                        self.config(
+                            detector={
+                                "intra_op_threads": threads,
+                                "execution_mode": mode,
+                                "graph_optimization": level,
+                            }
+                        )
+                    ).detector
                     tensors = [det.preprocess(px).copy() for px in tensors_src]
                     det.run(tensors[0])
                     times = []
@@ -170,8 +175,14 @@ class Bench:
                         t0 = time.perf_counter()
                         det.session.run([det.output_name], {det.input_name: tensor})
                         times.append((time.perf_counter() - t0) * 1e3)
-                    rows.append({"intra_op_threads": threads, "execution_mode": mode,
-                                 "graph_optimization": level, **_ms(times)})
+                    rows.append(
+                        {
+                            "intra_op_threads": threads,
+                            "execution_mode": mode,
+                            "graph_optimization": level,
+                            **_ms(times),
+                        }
+                    )
         return sorted(rows, key=lambda r: r["p50"])
 
     def memory(self, minutes: float, progress: Callable[[int], None]) -> dict[str, Any]:
@@ -253,29 +264,54 @@ def _sections(b: Bench, quick: bool, memory_minutes: float) -> Iterator[tuple[st
         yield "ort_sweep", b.sweep()
         yield "ur", _optional("ur", _ur_bench)
     if memory_minutes > 0:
-        with click.progressbar(length=int(memory_minutes * 60 * 10), label="memory soak",
-                               file=sys.stderr) as bar:
+        with click.progressbar(
+            length=int(memory_minutes * 60 * 10), label="memory soak", file=sys.stderr
+        ) as bar:
             yield "memory", b.memory(memory_minutes, bar.update)
 
 
 @click.command("bench")
-@click.option("--model", type=click.Path(dir_okay=False, path_type=Path),
-              default=lambda: os.environ.get("FENCEKIT_MODEL",
-                                             str(SHARED / "models" / "yolov8n_int8.onnx")),
-              show_default="$FENCEKIT_MODEL or ../shared/models/yolov8n_int8.onnx")
-@click.option("--video", type=click.Path(dir_okay=False, path_type=Path),
-              default=str(SHARED / "video" / "one-by-one-person-detection.mp4"),
-              show_default="../shared/video/one-by-one-person-detection.mp4")
+@click.option(
+    "--model",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=lambda: os.environ.get("FENCEKIT_MODEL", str(SHARED / "models" / "yolov8n_int8.onnx")),
+    show_default="$FENCEKIT_MODEL or ../shared/models/yolov8n_int8.onnx",
+)
+@click.option(
+    "--video",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=str(SHARED / "video" / "one-by-one-person-detection.mp4"),
+    show_default="../shared/video/one-by-one-person-detection.mp4",
+)
 @click.option("--frames", type=click.IntRange(min=10), default=300, show_default=True)
-@click.option("--memory-minutes", type=click.FloatRange(min=0), default=0.0, show_default=True,
-              help="Loop the video for this many minutes of frames to measure RSS (10 = issue).")
+@click.option(
+    "--memory-minutes",
+    type=click.FloatRange(min=0),
+    default=0.0,
+    show_default=True,
+    help="Loop the video for this many minutes of frames to measure RSS (10 = issue).",
+)
 @click.option("--quick", is_flag=True, help="Skip the settings sweep and the UR emulator.")
-@click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
-              default=Path("docs/PERFORMANCE.md"), show_default=True)
-@click.option("--json-out", type=click.Path(dir_okay=False, path_type=Path),
-              help="Also write the raw results as JSON.")
-def bench_command(model: Path, video: Path, frames: int, memory_minutes: float, quick: bool,
-                  out: Path, json_out: Path | None) -> None:
+@click.option(
+    "--out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=Path("docs/PERFORMANCE.md"),
+    show_default=True,
+)
+@click.option(
+    "--json-out",
+    type=click.Path(dir_okay=False, path_type=Path),
+    help="Also write the raw results as JSON.",
+)
+def bench_command(
+    model: Path,
+    video: Path,
+    frames: int,
+    memory_minutes: float,
+    quick: bool,
+    out: Path,
+    json_out: Path | None,
+) -> None:
     """Benchmark the pipeline against the raw onnxruntime loop and write a report.
 
     Measures: the session.run ceiling, end-to-end replay throughput (goal >= 0.95x
@@ -289,8 +325,11 @@ def bench_command(model: Path, video: Path, frames: int, memory_minutes: float, 
     command = "fencekit bench " + " ".join(sys.argv[2:])
     with tempfile.TemporaryDirectory() as tmp:
         b = Bench(model, video, frames, Path(tmp))
-        results: dict[str, Any] = {"machine": machine(), "command": command.strip(),
-                                   "date": dt.datetime.now().strftime("%Y-%m-%d %H:%M")}
+        results: dict[str, Any] = {
+            "machine": machine(),
+            "command": command.strip(),
+            "date": dt.datetime.now().strftime("%Y-%m-%d %H:%M"),
+        }
         for name, value in _sections(b, quick, memory_minutes):
             click.echo(f"{name}: {json.dumps(value)[:300]}", err=True)
             results[name] = value

@@ -115,8 +115,15 @@ def _sweep(r: dict[str, Any]) -> list[str]:
         _row("---", "---", "---", "---", "---"),
     ]
     for row in rows:
-        lines.append(_row(row["intra_op_threads"], row["execution_mode"],
-                          row["graph_optimization"], row["p50"], row["p99"]))
+        lines.append(
+            _row(
+                row["intra_op_threads"],
+                row["execution_mode"],
+                row["graph_optimization"],
+                row["p50"],
+                row["p99"],
+            )
+        )
     return [*lines, ""]
 
 

@@ -67,9 +67,7 @@ class CaptureThread:
                 item = _END
             with self._cond:
                 if not self.latest_only:
-                    self._cond.wait_for(
-                        lambda: len(self._items) < self.capacity or self._closed
-                    )
+                    self._cond.wait_for(lambda: len(self._items) < self.capacity or self._closed)
                 elif self._items and isinstance(item, Frame):
                     self.dropped += sum(isinstance(i, Frame) for i in self._items)
                     self._items.clear()

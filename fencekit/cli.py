@@ -198,8 +198,10 @@ def audit(log_path: str, as_json: bool) -> None:
 def _add_commands() -> None:
     from fencekit.bench import bench_command
     from fencekit.experiment import experiment_command
+    from fencekit.testing.ursim import emulate_ur_command
 
     cli.add_command(experiment_command())
+    cli.add_command(emulate_ur_command())
     cli.add_command(bench_command)
 
 

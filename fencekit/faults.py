@@ -141,9 +141,7 @@ WRAPPERS: dict[str, type[_Wrapper]] = {
 }
 
 
-def wrap(
-    stages: dict[str, Any], config: FaultsConfig, counter: FrameCounter
-) -> dict[str, Any]:
+def wrap(stages: dict[str, Any], config: FaultsConfig, counter: FrameCounter) -> dict[str, Any]:
     """Wrap the stages that have faults planned; the rest pass through untouched."""
     wrapped = dict(stages)
     for stage, cls in WRAPPERS.items():

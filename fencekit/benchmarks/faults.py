@@ -69,8 +69,9 @@ class StopClock:
         return next(((t, f) for t, f in self.stops if t >= onset), None)
 
 
-def drill(model: Path, empty_frame: Path, fault: dict[str, Any], safety: dict[str, Any],
-          workdir: Path) -> dict[str, Any]:
+def drill(
+    model: Path, empty_frame: Path, fault: dict[str, Any], safety: dict[str, Any], workdir: Path
+) -> dict[str, Any]:
     config = parse_config(
         {
             "source": {"plugin": "images", "path": str(workdir / "scene"), "fps": 10},
@@ -93,10 +94,10 @@ def drill(model: Path, empty_frame: Path, fault: dict[str, Any], safety: dict[st
     stop = clock.first_after(onset)
     return {
         "fault": f"{fault['stage']} {fault['kind']}",
-        "time_to_stop_ms": None if onset is None or stop is None
+        "time_to_stop_ms": None
+        if onset is None or stop is None
         else round((stop[0] - onset) * 1e3, 2),
-        "frames_to_stop": None if stop is None or stop[1] is None
-        else stop[1] - fault["at_frame"],
+        "frames_to_stop": None if stop is None or stop[1] is None else stop[1] - fault["at_frame"],
         "cause": causes[0] if causes else summary["end"],
         "end": summary["end"],
     }

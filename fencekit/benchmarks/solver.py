@@ -6,7 +6,9 @@ critical and attention zones, then gone; d_prev is the last answer), half are ra
 problems, built through the plugin registry as the pipeline builds them; the
 garbage collector is paused while a solver runs, as timeit does.
 
-    python -m fencekit.benchmarks.solver --steps 10000 --out bench_solver.json  (also run by `fencekit bench`)
+    python -m fencekit.benchmarks.solver --steps 10000 --out bench_solver.json
+
+`fencekit bench` runs it too.
 """
 
 from __future__ import annotations

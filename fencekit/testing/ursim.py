@@ -35,7 +35,7 @@ from typing import Any
 
 from fencekit.testing import ursim_rtde as rtde
 from fencekit.testing.ursim_dashboard import GREETING, DashboardView, reply
-from fencekit.testing.ursim_motion import JointModel, MoveSegment, Vector, lead, vec
+from fencekit.testing.ursim_motion import JointModel, MoveSegment, vec
 from fencekit.testing.ursim_script import (
     ModeData,
     Program,
@@ -82,9 +82,12 @@ def loopback_host() -> str:
 
 @dataclass
 class Event:
+    """`t` is controller time; `wall` is time.monotonic(), comparable across processes."""
+
     t: float
     kind: str
     detail: dict[str, Any] = field(default_factory=dict)
+    wall: float = 0.0
 
 
 @dataclass
@@ -287,7 +290,7 @@ class URControllerEmulator:
         """Events, programs and dashboard commands (as plain data, for the process proxy)."""
         with self._lock:
             return {
-                "events": [(e.t, e.kind, dict(e.detail)) for e in self.events[since:]],
+                "events": [(e.t, e.kind, dict(e.detail), e.wall) for e in self.events[since:]],
                 "programs": [dict(p) for p in self.programs],
                 "dashboard": list(self.dashboard_log),
                 "rtde": [list(x) for x in self.rtde_log],
@@ -468,6 +471,7 @@ class URControllerEmulator:
         with self._lock:
             record: dict[str, Any] = {
                 "t": self.t,
+                "wall": time.monotonic(),
                 "port": port,
                 "text": text,
                 "q": self.arm.q,
@@ -702,13 +706,9 @@ class URControllerEmulator:
         return int(self.t * 1e6)
 
     def _event(self, kind: str, **detail: Any) -> None:
-        self.events.append(Event(self.t, kind, detail))
+        self.events.append(Event(self.t, kind, detail, time.monotonic()))
         if len(self.events) > 20000:
             del self.events[:10000]
-
-
-def is_at(q: Vector, target: Vector, tol: float = 1e-3) -> bool:
-    return lead(vec(tuple(a - b for a, b in zip(q, target, strict=True)))) <= tol
 
 
 # ------------------------------------------------------------------ child process

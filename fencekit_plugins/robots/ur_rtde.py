@@ -10,10 +10,14 @@ See docs/UR.md. This is not a safety-rated function.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import ctypes
 import math
+import os
+import select
 import socket
+import stat
 import struct
 import threading
 import time
@@ -98,11 +102,22 @@ def _recv_exact(sock: socket.socket, n: int) -> bytes:
     return data
 
 
-def probe_rtde(host: str, timeout: float) -> tuple[int, int, int, int]:
-    """RTDE handshake with a plain socket: protocol v2 accepted, then the URControl version.
+def _package(sock: socket.socket, want: int) -> bytes:
+    """The payload of the next package of type `want`, skipping text messages."""
+    while True:
+        size, kind = struct.unpack(">HB", _recv_exact(sock, 3))
+        body = _recv_exact(sock, size - 3) if size > 3 else b""
+        if kind == want:
+            return body
+        if kind != ord("M"):
+            raise FencekitError(f"unexpected RTDE package {chr(kind)!r} (wanted {chr(want)!r})")
 
-    ur_rtde itself blocks without a timeout (holding the GIL) and ignores a refused
-    version, so fencekit asks first.
+
+def probe_rtde(host: str, timeout: float) -> tuple[int, int, int, int]:
+    """RTDE handshake with a plain socket: v2 accepted, URControl version, one data package.
+
+    ur_rtde blocks without a timeout (holding the GIL) and ignores a refused protocol
+    version, so fencekit asks first, and only hands over once data flows.
     """
     where = f"{host}:{RTDE_PORT}"
     try:
@@ -114,7 +129,7 @@ def probe_rtde(host: str, timeout: float) -> tuple[int, int, int, int]:
         try:
             sock.sendall(struct.pack(">HBH", 5, ord("V"), 2))
             size, kind = struct.unpack(">HB", _recv_exact(sock, 3))
-            body = _recv_exact(sock, size - 3) if size > 3 else b""
+            body = _recv_exact(sock, size - 3) if 3 < size < 64 else b""
             if kind != ord("V") or len(body) != 1:
                 raise FencekitError(f"{where} does not answer like a UR RTDE server")
             if body[0] != 1:
@@ -123,11 +138,19 @@ def probe_rtde(host: str, timeout: float) -> tuple[int, int, int, int]:
                     "(ur_rtde needs it; PolyScope >= 3.3 / 5.0 speaks it)"
                 )
             sock.sendall(struct.pack(">HB", 3, ord("v")))
-            size, kind = struct.unpack(">HB", _recv_exact(sock, 3))
-            body = _recv_exact(sock, size - 3)
-            if kind != ord("v") or len(body) < 16:
+            body = _package(sock, ord("v"))
+            if len(body) < 16:
                 raise FencekitError(f"{where} sent no URControl version")
             major, minor, bugfix, build = struct.unpack(">IIII", body[:16])
+            sock.sendall(struct.pack(">HBd", 3 + 8 + 9, ord("O"), 125.0) + b"timestamp")
+            if _package(sock, ord("O"))[:1] == b"\x00":
+                raise FencekitError(f"{where} refused an RTDE output recipe of 'timestamp'")
+            sock.sendall(struct.pack(">HB", 3, ord("S")))
+            if _package(sock, ord("S")) != b"\x01":
+                raise FencekitError(f"{where} refused to start RTDE synchronisation")
+            _package(sock, ord("U"))
+        except TimeoutError as exc:
+            raise FencekitError(f"RTDE handshake with {where} timed out after {timeout} s") from exc
         except (OSError, struct.error) as exc:
             raise FencekitError(f"RTDE handshake with {where} failed: {exc}") from exc
     return major, minor, bugfix, build
@@ -173,8 +196,12 @@ _KEEP: list[object] = []
 
 
 def _never_destroy(obj: object) -> None:
-    """Leak a reference: ur_rtde's RTDEIOInterface destructor throws on a dead socket,
-    which aborts the process (std::terminate)."""
+    """Leak a reference so ur_rtde's destructor never runs.
+
+    RTDEIOInterface's destructor throws on a dead socket (std::terminate: the process
+    aborts); RTDEReceiveInterface's sleeps 500 ms holding the GIL, freezing every
+    thread, the heartbeat included. One small object per reconnect is the price.
+    """
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
     _KEEP.append(obj)
 
@@ -244,11 +271,12 @@ class Link:
                 io.reconnect()
             elif s.watchdog_hz > 0 or s.control_mode == "speed-slider":
                 link.io = rtde_io.RTDEIOInterface(s.host)
-        except FencekitError:
-            link.close(healthy=False)
-            raise
+            link.info["rtde_nodelay_fixed"] = str(restore_nodelay(script.getpeername()[0]))
         except Exception as exc:
+            link.io = None
             link.close(healthy=False)
+            if isinstance(exc, FencekitError):
+                raise
             raise FencekitError(f"ur_rtde could not connect to {s.host}: {exc}") from exc
         return link
 
@@ -286,8 +314,10 @@ class Link:
         status = self.info["safety_status"].split(":")[-1].strip()
         if status not in SAFETY_OK.values():
             raise FencekitError(f"{s.host}: safety status {status}; clear it on the pendant")
-        if s.require_remote_control and not dash.isInRemoteControl():
-            raise FencekitError(f"{s.host} is in local control; enable remote control on the pendant")
+        if s.require_remote_control and self.version[:2] >= (5, 6):
+            self.info["remote_control"] = str(dash.isInRemoteControl())
+            if self.info["remote_control"] != "True":
+                raise FencekitError(f"{s.host} is in local control; enable remote control")
         return dash
 
     def send_script(self, text: str) -> None:
@@ -300,8 +330,8 @@ class Link:
         return Sample(
             time.monotonic(),
             r.getTimestamp(),
-            tuple(r.getActualQ()),  # type: ignore[arg-type]
-            tuple(r.getActualQd()),  # type: ignore[arg-type]
+            _joints(r.getActualQ()),
+            _joints(r.getActualQd()),
             r.getSpeedScaling(),
             r.getTargetSpeedFraction(),
             r.getRobotMode(),
@@ -314,11 +344,8 @@ class Link:
     def drain(self) -> list[str]:
         """Read what the script port sent; runtime exceptions come back as text."""
         chunks = []
-        while True:
-            try:
-                chunk = self.script.recv(65536, socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                break
+        while select.select([self.script], [], [], 0)[0]:
+            chunk = self.script.recv(65536)
             if not chunk:
                 raise ConnectionError("the controller closed the script port")
             chunks.append(chunk)
@@ -326,25 +353,74 @@ class Link:
         return errors
 
     def close(self, healthy: bool) -> None:
+        """Close everything; the IO interface only when the link is healthy (see _never_destroy)."""
         with contextlib.suppress(OSError):
             self.script.close()
         if self.dashboard is not None:
             with contextlib.suppress(RuntimeError):
                 self.dashboard.disconnect()
-        if self.io is not None:
-            if healthy:
-                with contextlib.suppress(RuntimeError):
-                    self.io.disconnect()
-            else:
-                _never_destroy(self.io)
-            self.io = None
+        io, self.io = self.io, None
+        if io is not None:
+            try:
+                if not healthy:
+                    raise RuntimeError("link is down")
+                io.disconnect()
+            except RuntimeError:
+                _never_destroy(io)
         receive, self.receive = self.receive, None
         if receive is not None:
-            threading.Thread(target=_disconnect_quietly, args=(receive,), daemon=True).start()
+            reaper = threading.Thread(target=_disconnect_quietly, args=(receive,), daemon=True)
+            reaper.start()
+            _REAPERS.append(reaper)
+
+
+def restore_nodelay(peer_ip: str, port: int = RTDE_PORT) -> int:
+    """Set TCP_NODELAY on this process's sockets to peer_ip:port; returns how many changed.
+
+    ur_rtde sets the option and then calls boost::asio::connect(socket, endpoints),
+    which closes and reopens the socket, so it is lost: each small RTDE input (speed
+    slider, watchdog heartbeat) then waits for the controller's delayed ACK, tens of
+    ms. Linux only (/proc/self/fd); elsewhere nothing changes.
+    """
+    changed = 0
+    with contextlib.suppress(OSError):
+        for name in os.listdir("/proc/self/fd"):
+            with contextlib.suppress(OSError, ValueError):
+                fd = int(name)
+                if not stat.S_ISSOCK(os.fstat(fd).st_mode):
+                    continue
+                sock = socket.socket(fileno=os.dup(fd))
+                with sock:
+                    if sock.type != socket.SOCK_STREAM or sock.family != socket.AF_INET:
+                        continue
+                    if sock.getpeername() != (peer_ip, port):
+                        continue
+                    if not sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY):
+                        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                        changed += 1
+    return changed
+
+
+def _joints(values: Any) -> Joints:
+    q = tuple(float(v) for v in values)
+    if len(q) != 6:
+        raise ConnectionError(f"RTDE sent {len(q)} joint values, not 6")
+    return (q[0], q[1], q[2], q[3], q[4], q[5])
+
+
+_REAPERS: list[threading.Thread] = []
+
+
+@atexit.register
+def _join_reapers() -> None:
+    """Exiting while a disconnect runs in C++ aborts the process (std::terminate)."""
+    for reaper in _REAPERS:
+        reaper.join(timeout=5.0)
 
 
 def _disconnect_quietly(receive: Any) -> None:
     """In its own thread: a stalled link makes this block for ur_rtde's 2.5 s read timeout."""
+    _never_destroy(receive)
     with contextlib.suppress(RuntimeError):
         receive.disconnect()
 
@@ -389,6 +465,7 @@ class URRtdeRobot:
         self._next_kick = 0.0
         self._kick_count = 0
         self._slider = 1.0
+        self._info: dict[str, str] = {}
 
     # ------------------------------------------------------------------ protocol
     def connect(self) -> None:
@@ -396,9 +473,10 @@ class URRtdeRobot:
             return
         link = Link.open(self.s, self._stop_text())
         self._io = link.io
-        sample = link.read()
+        sample = self._first_sample(link)
         with self._lock:
             self._link = link
+            self._info = dict(link.info)
             self._accept(sample)
             at_a = self._at(sample.q, 0)
             self._target = 1 if at_a else 0
@@ -407,10 +485,18 @@ class URRtdeRobot:
         self._thread = threading.Thread(target=self._monitor, name="ur-rtde-link", daemon=True)
         self._thread.start()
 
+    def _first_sample(self, link: Link) -> Sample:
+        try:
+            return link.read()
+        except (RuntimeError, OSError) as exc:
+            link.io = None  # self._io keeps it for the next attempt
+            link.close(healthy=False)
+            raise FencekitError(f"no RTDE state from {self.s.host}: {exc}") from exc
+
     def execute(self, command: Command) -> None:
         with self._lock:
             if command.mode == Mode.STOP:
-                self._halt_locked(command.reason, force=False)
+                self._halt_locked(command.reason)
                 return
             d = command.duration
             if d is None or not math.isfinite(d) or d <= 0:
@@ -420,20 +506,26 @@ class URRtdeRobot:
                 raise StageFault(f"ur-rtde cannot move: {blocker}")
             if self.s.control_mode == "speed-slider":
                 self._move_slider(d)
-            elif self._phase != "moving" or self._active_d is None or abs(d - self._active_d) > 1e-9:
+            elif (
+                self._phase != "moving" or self._active_d is None or abs(d - self._active_d) > 1e-9
+            ):
                 self._send(self._move_text(d), "move")
                 self._active_d = d
                 self._phase = "moving"
 
     def halt(self, reason: str) -> None:
+        """Send stopj now, from any thread; never raises (a failure shows as poll().fault)."""
         with self._lock:
-            self._halt_locked(reason, force=True)
+            try:
+                self._halt_locked(reason)
+            except StageFault as exc:
+                self._last_error = str(exc)
 
     def poll(self, now: float) -> RobotState:
         with self._lock:
             sample = self._sample
             if sample is None:
-                return RobotState(t=now, fault=self._link_fault or "ur-rtde: no RTDE data yet")
+                return RobotState(t=now, fault=f"ur-rtde: {self._link_fault or 'no RTDE data yet'}")
             self._advance(sample)
             fault = self._fault(sample)
             return RobotState(
@@ -455,21 +547,20 @@ class URRtdeRobot:
             self._thread = None
         with self._lock:
             link, self._link = self._link, None
+            io, self._io = self._io, None
             if link is not None:
                 with contextlib.suppress(OSError):
                     link.send_script(self._stop_text())
                 link.close(healthy=True)
-            elif self._io is not None:
-                _never_destroy(self._io)
-            self._io = None
+            elif io is not None:
+                _never_destroy(io)
 
     # ------------------------------------------------------------------ commands
-    def _halt_locked(self, reason: str, force: bool) -> None:
+    def _halt_locked(self, reason: str) -> None:
+        """stopj on every STOP, even when the arm should be at rest: it costs one packet."""
         self._latched = None
         if self._phase == "moving":
             self._phase = "stopped"
-        elif not force:
-            return
         self._active_d = None
         if self._link is None:
             raise StageFault(
@@ -528,7 +619,9 @@ class URRtdeRobot:
     # -------------------------------------------------------------------- state
     def _at(self, q: tuple[float, ...], index: int) -> bool:
         target = self.waypoints[index]
-        return max(abs(a - b) for a, b in zip(q, target, strict=True)) <= self.s.target_tolerance_rad
+        return (
+            max(abs(a - b) for a, b in zip(q, target, strict=True)) <= self.s.target_tolerance_rad
+        )
 
     def _advance(self, sample: Sample) -> None:
         """Leg bookkeeping: arrival flips the target; a vanished program is a fault."""
@@ -599,6 +692,8 @@ class URRtdeRobot:
             "phase": self._phase,
             "program_id": s.program_id,
             "last_error": self._last_error,
+            "controller": self._info.get("polyscope", ""),
+            "model": self._info.get("model", ""),
         }
 
     def _accept(self, sample: Sample) -> None:
@@ -615,16 +710,15 @@ class URRtdeRobot:
             if link is None:
                 self._reconnect()
                 continue
-            try:
-                sample = link.read()
-                errors = link.drain()
-                self._kick(link)
-            except (RuntimeError, OSError) as exc:
-                with self._lock:
-                    self._lose(str(exc))
-                continue
             with self._lock:
                 if link is not self._link:
+                    continue
+                try:
+                    sample = link.read()
+                    errors = link.drain()
+                    self._kick(link)
+                except (RuntimeError, OSError) as exc:
+                    self._lose(str(exc))
                     continue
                 self._accept(sample)
                 if errors:
@@ -655,28 +749,25 @@ class URRtdeRobot:
         if self._phase == "moving":
             self._phase = "stopped"
         self._active_d = None
-        link.close(healthy=False) if link.io is None else self._close_keep_io(link)
-        self._next_attempt = time.monotonic() + self._backoff
-
-    def _close_keep_io(self, link: Link) -> None:
-        """The IO interface survives to be reconnected (destroying it on a dead link aborts)."""
-        link.io = None
+        link.io = None  # kept in self._io, reconnected later: destroying it now would abort
         link.close(healthy=False)
+        self._next_attempt = time.monotonic() + self._backoff
 
     def _reconnect(self) -> None:
         if time.monotonic() < self._next_attempt:
             return
         try:
             link = Link.open(self.s, self._stop_text(), io=self._io)
-            sample = link.read()
-        except (FencekitError, RuntimeError, OSError) as exc:
+            self._io = link.io or self._io
+            sample = self._first_sample(link)
+        except FencekitError as exc:
             self._last_error = f"reconnect failed: {exc}"
             self._backoff = min(self._backoff * 2, self.s.reconnect_max_s)
             self._next_attempt = time.monotonic() + self._backoff
             return
         with self._lock:
             self._link = link
-            self._io = link.io
+            self._info = dict(link.info)
             self._link_fault = None
             self._reconnects += 1
             self._backoff = self.s.reconnect_initial_s
