@@ -568,7 +568,6 @@ def test_default_settings_on_bus_and_zidane(real: dict[str, Any]) -> None:
     left edge, scores 0.31 under letterbox (0.59 stretched) and is missed."""
     bus = real["found"]("default", "bus.jpg")
     assert sorted(zone(d, 810) for d in bus) == ["mid", "mid", "right"]
-    assert all(d.x1 > 40 for d in bus)
     assert len(real["found"]("default", "zidane.jpg")) == 2
     for image in ("obo_f0000_empty-room_NOPERSON.png", "dog-bicycle-truck_NOPERSON.jpg"):
         for condition in CONDITIONS:

@@ -358,6 +358,7 @@ class YoloV8Detector:
         self._tensor: F32 = np.empty((1, 3, *self.input_size), np.float32)
         self._tensor_for: tuple[int, int] | None = None
         self._resized: npt.NDArray[np.uint8] = np.empty((0, 0, 3), np.uint8)
+        self._planes: list[npt.NDArray[np.uint8]] = []
         probe = self._probe(where)
         self.num_classes = probe.shape[1] - 4
         self._output_shape = probe.shape
@@ -516,11 +517,14 @@ class YoloV8Detector:
         if self._tensor_for != (h, w):
             self._tensor.fill(PAD_VALUE / 255.0)
             self._resized = np.empty((geo.new_h, geo.new_w, 3), np.uint8)
+            self._planes = [np.empty((geo.new_h, geo.new_w), np.uint8) for _ in range(3)]
             self._tensor_for = (h, w)
         src = frame if frame.flags.c_contiguous else np.ascontiguousarray(frame)
         cv2.resize(src, (geo.new_w, geo.new_h), dst=self._resized, interpolation=cv2.INTER_LINEAR)
+        cv2.split(self._resized, self._planes)
         region = self._tensor[0, :, geo.top : geo.top + geo.new_h, geo.left : geo.left + geo.new_w]
-        np.multiply(self._resized.transpose(2, 0, 1)[::-1], np.float32(1 / 255), out=region)
+        for channel, plane in zip(region, reversed(self._planes), strict=True):  # BGR -> RGB
+            np.multiply(plane, np.float32(1 / 255), out=channel)
         return self._tensor
 
     def run(self, tensor: F32) -> F32:

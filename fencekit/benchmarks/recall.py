@@ -5,7 +5,7 @@ with at least one person above a score threshold (0.5 as in SOURCES.md, and the 
 Then the framework's own cost per 1280x720 frame: preprocess and postprocess, timed apart from
 session.run.
 
-    /work/venv/bin/python benchmarks/recall.py [--shared DIR] [--json out.json]
+    python -m fencekit.benchmarks.recall [--shared DIR] [--json out.json]
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ FLOOR = 0.25
 
 def default_shared() -> Path:
     env = os.environ.get("FENCEKIT_SHARED")
-    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared"
+    return Path(env) if env else Path(__file__).resolve().parents[3] / "shared"
 
 
 def frames(path: Path) -> Iterator[npt.NDArray[np.uint8]]:
