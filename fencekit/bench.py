@@ -8,6 +8,8 @@ the exact command; nothing here is a pass/fail test.
 from __future__ import annotations
 
 import datetime as dt
+import gc
+import itertools
 import json
 import os
 import platform
@@ -24,6 +26,7 @@ import click
 import cv2
 import numpy as np
 
+from fencekit.benchmarks import cpu_name
 from fencekit.config import Config, parse_config
 from fencekit.pipeline import Pipeline, build_stages
 from fencekit.registry import load_registry
@@ -44,19 +47,11 @@ def _ms(values: list[float] | np.ndarray) -> dict[str, float]:
 
 
 def machine() -> dict[str, str]:
-    cpu = platform.processor() or "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     import onnxruntime as ort
 
     mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     return {
-        "cpu": cpu,
+        "cpu": cpu_name(),
         "cores": str(os.cpu_count()),
         "memory": f"{mem:.1f} GiB",
         "os": f"{platform.system()} {platform.release()}",
@@ -153,37 +148,30 @@ class Bench:
         }
 
     def sweep(self) -> list[dict[str, Any]]:
-        """onnxruntime settings for this machine's cores."""
-        tensors_src = read_frames(self.video, min(self.frames, 40))
+        """onnxruntime settings for this machine's cores, timed on whole frames."""
+        frames = read_frames(self.video, min(self.frames, 40), HD)
         rows = []
-        for threads in (1, 2, 4):
-            for mode in ("sequential", "parallel"):
-                for level in ("basic", "extended", "all"):
-                    det: Any = build_stages(
-                        self.config(
-                            detector={
-                                "intra_op_threads": threads,
-                                "execution_mode": mode,
-                                "graph_optimization": level,
-                            }
-                        )
-                    ).detector
-                    tensors = [det.preprocess(px).copy() for px in tensors_src]
-                    det.run(tensors[0])
-                    times = []
-                    for tensor in tensors:
-                        t0 = time.perf_counter()
-                        det.session.run([det.output_name], {det.input_name: tensor})
-                        times.append((time.perf_counter() - t0) * 1e3)
-                    rows.append(
-                        {
-                            "intra_op_threads": threads,
-                            "execution_mode": mode,
-                            "graph_optimization": level,
-                            **_ms(times),
-                        }
-                    )
-        return sorted(rows, key=lambda r: r["p50"])
+        for threads, mode, level, spinning in itertools.product(
+            (1, 2, 4), ("sequential", "parallel"), ("basic", "all"), (True, False)
+        ):
+            options = {
+                "intra_op_threads": threads,
+                "execution_mode": mode,
+                "graph_optimization": level,
+                "allow_spinning": spinning,
+            }
+            det: Any = build_stages(self.config(detector=options)).detector
+            det.detect(Frame(frames[0], 0, 0.0))
+            runs = _time_detector(det)
+            totals = []
+            for i, px in enumerate(frames):
+                t0 = time.perf_counter()
+                det.detect(Frame(px, i, 0.0))
+                totals.append((time.perf_counter() - t0) * 1e3)
+            rows.append({**options, "frame": _ms(totals), "session_run": _ms(runs)})
+            del det
+            gc.collect()
+        return sorted(rows, key=lambda r: r["frame"]["p50"])
 
     def memory(self, minutes: float, progress: Callable[[int], None]) -> dict[str, Any]:
         """Peak RSS and RSS slope over a long looped replay."""
@@ -221,7 +209,10 @@ def _rss_mb() -> float:
 
 def _time_session(pipeline: Pipeline) -> list[float]:
     """Time the detector's session.run calls from inside the pipeline."""
-    det: Any = pipeline.stages.detector
+    return _time_detector(pipeline.stages.detector)
+
+
+def _time_detector(det: Any) -> list[float]:
     inner = det.run
     runs: list[float] = []
 

@@ -107,12 +107,22 @@ def _sweep(r: dict[str, Any]) -> list[str]:
     lines = [
         "## 5. onnxruntime settings on this machine",
         "",
-        f"Best: intra_op_threads {best['intra_op_threads']}, execution_mode "
-        f"{best['execution_mode']}, graph_optimization {best['graph_optimization']} "
-        f"(p50 {best['p50']} ms). Only the int8 model is at hand; no float model was compared.",
+        "Each setting timed on whole 1280x720 frames (preprocess + `session.run` + postprocess),",
+        "because busy-waiting worker threads (`allow_spinning`) speed up the run but take the",
+        "cores from the work around it. Only the int8 model is at hand; no float model was",
+        f"compared. Best: intra_op_threads {best['intra_op_threads']}, execution_mode "
+        f"{best['execution_mode']}, graph_optimization {best['graph_optimization']}, "
+        f"allow_spinning {best['allow_spinning']}.",
         "",
-        _row("intra-op threads", "execution mode", "graph opt", "p50 ms", "p99 ms"),
-        _row("---", "---", "---", "---", "---"),
+        _row(
+            "intra-op threads",
+            "execution mode",
+            "graph opt",
+            "spinning",
+            "frame p50 / p99 ms",
+            "session.run p50 ms",
+        ),
+        _row("---", "---", "---", "---", "---", "---"),
     ]
     for row in rows:
         lines.append(
@@ -120,8 +130,9 @@ def _sweep(r: dict[str, Any]) -> list[str]:
                 row["intra_op_threads"],
                 row["execution_mode"],
                 row["graph_optimization"],
-                row["p50"],
-                row["p99"],
+                row["allow_spinning"],
+                f"{row['frame']['p50']} / {row['frame']['p99']}",
+                row["session_run"]["p50"],
             )
         )
     return [*lines, ""]

@@ -26,6 +26,7 @@ import click
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from fencekit.cli import user_errors
 from fencekit.config import (
     DEFAULT_PLUGINS,
     PLAIN_SECTIONS,
@@ -53,7 +54,6 @@ from fencekit.pipeline import Pipeline, build_stages
 from fencekit.registry import Registry, load_registry
 from fencekit.types import FencekitError, Mode, Zoner
 
-EXIT_USAGE = 2
 PAPER_NOTE = "paper: UR16e + Jetson Orin Nano (GPU), real camera and person"
 
 
@@ -790,15 +790,9 @@ def experiment_command() -> click.Command:
         to --out (default runs/experiment-<timestamp>). --runs N adds N random scenes;
         --sweep-miss adds collision avoidance vs detector miss rate.
         """
-        try:
-            _experiment(config_path, out_dir, runs, seed, sweep_miss, time_limit, no_figures)
-        except ConfigError as exc:
-            for line in exc.errors:
-                click.echo(f"error: {line}", err=True)
-            sys.exit(EXIT_USAGE)
-        except FencekitError as exc:
-            click.echo(f"error: {exc}", err=True)
-            sys.exit(EXIT_USAGE)
+        user_errors(_experiment)(
+            config_path, out_dir, runs, seed, sweep_miss, time_limit, no_figures
+        )
 
     return experiment
 

@@ -28,7 +28,7 @@ import numpy as np
 import numpy.typing as npt
 import onnxruntime
 
-from fencekit_plugins.detectors.yolov8_onnx import YoloV8Detector, YoloV8Settings
+from fencekit.benchmarks import build_plugin, cpu_name
 
 RESIZES: tuple[Literal["letterbox", "stretch"], ...] = ("letterbox", "stretch")
 THRESHOLDS = (0.5, 0.65)
@@ -55,13 +55,16 @@ def frames(path: Path) -> Iterator[npt.NDArray[np.uint8]]:
         cap.release()
 
 
-def best_person_score(det: YoloV8Detector, frame: npt.NDArray[np.uint8]) -> float:
+def best_person_score(det: Any, frame: npt.NDArray[np.uint8]) -> float:
     raw = det.session.run(None, {det.input_name: det.preprocess(frame)})[0]
     return max((d.score for d in det.postprocess(raw, frame.shape)), default=0.0)
 
 
 def recall(model: Path, shared: Path) -> list[dict[str, Any]]:
-    dets = {r: YoloV8Detector(YoloV8Settings(model=model, resize=r, tau=FLOOR)) for r in RESIZES}
+    dets = {
+        r: build_plugin("detectors", "yolov8-onnx", model=model, resize=r, tau=FLOOR)
+        for r in RESIZES
+    }
     rows = []
     videos = sorted(p for p in (shared / "video").iterdir() if p.suffix in (".mp4", ".gif"))
     for path in videos:
@@ -103,7 +106,7 @@ def overhead(model: Path, shared: Path) -> list[dict[str, Any]]:
     image: npt.NDArray[np.uint8] = np.asarray(read, dtype=np.uint8)
     rows = []
     for resize in RESIZES:
-        det = YoloV8Detector(YoloV8Settings(model=model, resize=resize))
+        det = build_plugin("detectors", "yolov8-onnx", model=model, resize=resize)
         tensor = det.preprocess(image)
         raw = det.session.run(None, {det.input_name: tensor})[0]
         feed = {det.input_name: tensor}
@@ -124,15 +127,7 @@ def overhead(model: Path, shared: Path) -> list[dict[str, Any]]:
 
 
 def machine() -> str:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
+    return f"{cpu_name()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}"
 
 
 def markdown(result: dict[str, Any]) -> str:

@@ -26,7 +26,6 @@ from typing import Any
 
 from fencekit.registry import load_registry
 from fencekit.types import DurationProblem, Solution
-from fencekit_plugins.optimizers.closed_form import solve_closed_form
 
 D_MIN, D_MAX = 4.0, 11.0
 D_NORMAL, D_SLOW = 5.0, 10.0
@@ -60,10 +59,8 @@ def problems(steps: int, seed: int = 0) -> list[DurationProblem]:
 
 
 def _exact(p: DurationProblem) -> float:
-    d = solve_closed_form(p, ALPHA, BETA).d
-    if d is None:
-        raise ValueError(f"the closed form has no answer for {p}")
-    return d
+    """DESIGN.md's closed form, written out here as an independent reference."""
+    return min(max((ALPHA * p.d_des + BETA * p.d_prev) / (ALPHA + BETA), p.d_min), p.d_max)
 
 
 def _timed(

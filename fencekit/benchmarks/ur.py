@@ -16,9 +16,9 @@ import statistics
 import time
 from typing import Any
 
+from fencekit.benchmarks import build_plugin
 from fencekit.testing.ursim import EmulatorProcess, emulator
 from fencekit.types import Command, Mode
-from fencekit_plugins.robots.ur_rtde import URRtdeRobot, URRtdeSettings
 
 A = (0.0, -1.57, 1.57, -1.57, -1.57, 0.0)
 B = (1.2, -1.0, 1.0, -1.2, -1.57, 0.6)
@@ -39,14 +39,15 @@ def _summary(ms: list[float]) -> dict[str, float]:
     }
 
 
-def _robot(emu: EmulatorProcess, **kw: Any) -> URRtdeRobot:
-    s = URRtdeSettings(host=emu.host, waypoint_a=A, waypoint_b=B, acceleration=6.0, **kw)
-    robot = URRtdeRobot(s)
+def _robot(emu: EmulatorProcess, **kw: Any) -> Any:
+    robot = build_plugin(
+        "robots", "ur-rtde", host=emu.host, waypoint_a=A, waypoint_b=B, acceleration=6.0, **kw
+    )
     robot.connect()
     return robot
 
 
-def _wait(robot: URRtdeRobot, moving: bool, timeout: float = 10.0) -> None:
+def _wait(robot: Any, moving: bool, timeout: float = 10.0) -> None:
     deadline = time.monotonic() + timeout
     while robot.poll(0.0).moving != moving:
         if time.monotonic() > deadline:

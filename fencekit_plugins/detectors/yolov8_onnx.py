@@ -90,6 +90,11 @@ class YoloV8Settings(PluginSettings):
     inter_op_threads: int = Field(default=0, ge=0, description="0 = onnxruntime default")
     graph_optimization: Literal["disable", "basic", "extended", "all"] = "all"
     execution_mode: Literal["sequential", "parallel"] = "sequential"
+    allow_spinning: bool = Field(
+        default=True,
+        description="onnxruntime worker threads busy-wait after a run (faster run, but they "
+        "compete with the rest of the frame on few cores)",
+    )
 
     @field_validator("model")
     @classmethod
@@ -369,6 +374,7 @@ class YoloV8Detector:
         self._tau_raw = (math.inf if tau >= 1 else math.log(tau / (1 - tau))) if logits else tau
         self._class_mask = np.zeros(self.num_classes, bool)
         self._class_mask[settings.classes] = True
+        self._classes = np.asarray(settings.classes, np.intp)
         self._log_start()
 
     # --- start-up ---
@@ -401,6 +407,7 @@ class YoloV8Detector:
         opts.inter_op_num_threads = s.inter_op_threads
         opts.graph_optimization_level = _OPT_LEVELS[s.graph_optimization]
         opts.execution_mode = _EXEC_MODES[s.execution_mode]
+        opts.add_session_config_entry("session.intra_op.allow_spinning", str(int(s.allow_spinning)))
         try:
             return ort.InferenceSession(str(path), sess_options=opts, providers=s.providers)
         except Exception as exc:  # onnxruntime raises its own RuntimeError subclasses
@@ -542,7 +549,7 @@ class YoloV8Detector:
                 f"{list(self._output_shape)} float"
             )
         out2d = out[0]
-        if not np.isfinite(out2d).all():
+        if not math.isfinite(float(out2d.sum())):  # one pass, no temporary: NaN/Inf anywhere
             bad_boxes = int((~np.isfinite(out2d[:4])).sum())
             bad_scores = int((~np.isfinite(out2d[4:])).sum())
             raise StageFault(
@@ -552,24 +559,31 @@ class YoloV8Detector:
         return out2d
 
     def postprocess(self, raw_output: object, frame_shape: tuple[int, ...]) -> list[Detection]:
-        """(1, 4+nc, N) model output -> detections in frame pixels, best score first."""
+        """(1, 4+nc, N) model output -> detections in frame pixels, best score first.
+
+        The threshold runs first on the wanted classes' rows only; the argmax over all
+        classes (the paper's "best class is a person") is taken for those few candidates.
+        """
         out = self._checked(raw_output)
         scores = out[4:]
-        best = scores.max(axis=0)
-        if self.score_mode == "probabilities" and (best.max() > 1.0 or best.min() < 0.0):
+        idx = np.flatnonzero((scores[self._classes] > self._tau_raw).any(axis=0))
+        if idx.size == 0:
+            return []
+        candidates = scores[:, idx]
+        if self.score_mode == "probabilities" and (
+            candidates.max() > 1.0 or candidates.min() < 0.0
+        ):
             raise StageFault(
-                f"yolov8-onnx: scores outside [0, 1] ({best.min():.3g}..{best.max():.3g}) "
-                "from a model whose scores are probabilities"
+                f"yolov8-onnx: scores outside [0, 1] ({candidates.min():.3g}.."
+                f"{candidates.max():.3g}) from a model whose scores are probabilities"
             )
-        idx = np.flatnonzero(best > self._tau_raw)
+        cls = candidates.argmax(axis=0)
+        best = candidates[cls, np.arange(idx.size)]
+        keep = self._class_mask[cls] & (best > self._tau_raw)
+        idx, cls, best = idx[keep], cls[keep], best[keep]
         if idx.size == 0:
             return []
-        cls = scores[:, idx].argmax(axis=0)
-        keep = self._class_mask[cls]
-        idx, cls = idx[keep], cls[keep]
-        if idx.size == 0:
-            return []
-        conf = best[idx].astype(np.float64)
+        conf = best.astype(np.float64)
         if self.score_mode == "logits":
             conf = 1.0 / (1.0 + np.exp(-conf))
         boxes = self._to_frame(out[:4, idx].astype(np.float32), frame_shape)
