@@ -96,29 +96,58 @@ class Bench:
         data.update(overrides)
         return parse_config(data, load_registry())
 
-    def ceiling(self) -> dict[str, Any]:
+    def ceiling(self, frames: int) -> dict[str, Any]:
         """The raw onnxruntime loop on pre-made tensors of the same frames."""
-        stages = build_stages(self.config())
-        det: Any = stages.detector
-        tensors = [det.preprocess(px).copy() for px in read_frames(self.video, self.frames)]
+        det: Any = build_stages(self.config()).detector
+        tensors = [det.preprocess(px).copy() for px in read_frames(self.video, frames)]
         det.run(tensors[0])
-        t0 = time.perf_counter()
         runs = []
+        t0 = time.perf_counter()
         for tensor in tensors:
             t1 = time.perf_counter()
             det.session.run([det.output_name], {det.input_name: tensor})
             runs.append((time.perf_counter() - t1) * 1e3)
         wall = time.perf_counter() - t0
-        return {"fps": round(len(tensors) / wall, 2), "session_run_ms": _ms(runs)}
+        return {"fps": len(tensors) / wall, "session_run_ms": runs}
 
-    def end_to_end(self) -> dict[str, Any]:
-        """`fencekit run` on the video, as fast as it goes (decode in its own thread)."""
-        pipeline = Pipeline(self.config(), max_frames=self.frames)
-        _time_session(pipeline)
+    def end_to_end(self, frames: int) -> dict[str, Any]:
+        """`fencekit run` on the same frames, as fast as it goes (decode in its own thread)."""
+        pipeline = Pipeline(self.config(), max_frames=frames)
+        runs = _time_session(pipeline)
+        pipeline.stages.detector.detect(Frame(read_frames(self.video, 1)[0], 0, 0.0))
+        runs.clear()  # warmed up, as the ceiling is
         t0 = time.perf_counter()
         summary = pipeline.run()
         wall = time.perf_counter() - t0
-        return {"fps": round(summary["frames"] / wall, 2), "stages": summary["stages"]}
+        return {"fps": summary["frames"] / wall, "stages": summary["stages"], "runs": runs}
+
+    def throughput(self, rounds: int) -> dict[str, Any]:
+        """Ceiling and end to end in alternating rounds, so both see the same machine."""
+        per_round = max(10, self.frames // rounds)
+        rows, ceiling_runs, stages = [], [], {}
+        for _ in range(rounds):
+            c = self.ceiling(per_round)
+            e = self.end_to_end(per_round)
+            ceiling_runs += c["session_run_ms"]
+            stages = e["stages"]
+            rows.append(
+                {
+                    "ceiling_fps": round(c["fps"], 2),
+                    "fencekit_fps": round(e["fps"], 2),
+                    "ratio": round(e["fps"] / c["fps"], 3),
+                    "pipeline_session_run_p50_ms": round(float(np.median(e["runs"])), 2),
+                }
+            )
+        ratios = [r["ratio"] for r in rows]
+        return {
+            "rounds": rows,
+            "frames_per_round": per_round,
+            "ratio_median": round(float(np.median(ratios)), 3),
+            "ratio_min": min(ratios),
+            "ratio_max": max(ratios),
+            "ceiling_session_run_ms": _ms(ceiling_runs),
+            "stages": stages,
+        }
 
     def overhead(self) -> dict[str, Any]:
         """Per 1280x720 frame: everything but decode and session.run."""
@@ -247,8 +276,7 @@ def _ur_bench() -> dict[str, Any]:
 
 
 def _sections(b: Bench, quick: bool, memory_minutes: float) -> Iterator[tuple[str, Any]]:
-    yield "ceiling", b.ceiling()
-    yield "end_to_end", b.end_to_end()
+    yield "throughput", b.throughput(rounds=2 if quick else 5)
     yield "overhead", b.overhead()
     yield "solver", _optional("solver", lambda: _solver_bench(1000 if quick else 10_000))
     if not quick:
@@ -324,10 +352,10 @@ def bench_command(
         for name, value in _sections(b, quick, memory_minutes):
             click.echo(f"{name}: {json.dumps(value)[:300]}", err=True)
             results[name] = value
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render(results, model, video))
     if json_out:
         json_out.write_text(json.dumps(results, indent=2))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(render(results, model, video))
     click.echo(f"wrote {out}")
 
 

@@ -34,19 +34,42 @@ def _header(r: dict[str, Any], model: Path, video: Path) -> list[str]:
 
 
 def _throughput(r: dict[str, Any]) -> list[str]:
-    ceiling, e2e = r["ceiling"], r["end_to_end"]
-    ratio = e2e["fps"] / ceiling["fps"]
-    verdict = "meets" if ratio >= 0.95 else "MISSES"
-    return [
+    t = r["throughput"]
+    verdict = "meets" if t["ratio_median"] >= 0.95 else "MISSES"
+    lines = [
         "## 1. Throughput: fencekit vs the raw onnxruntime loop",
         "",
-        _row("loop", "frames/s"),
-        _row("---", "---"),
-        _row("ceiling: `session.run` on pre-made tensors", ceiling["fps"]),
-        _row("`fencekit run` replay, end to end (decode in its own thread)", e2e["fps"]),
-        _row("**ratio**", f"**{ratio:.3f}** ({verdict} the goal >= 0.95)"),
+        "Ceiling: `session.run` back to back on pre-made tensors of the same frames. fencekit:",
+        "`fencekit run` replaying the video end to end (decode in its own thread, every stage,",
+        "per-frame events written). The two alternate in rounds of "
+        f"{t['frames_per_round']} frames so that both see the same machine (this VM's speed",
+        "drifts by 10-20 % over minutes).",
         "",
-        f"session.run p50 / p99 ms: {_stat(ceiling['session_run_ms'])}.",
+        _row(
+            "round",
+            "ceiling frames/s",
+            "fencekit frames/s",
+            "ratio",
+            "session.run p50 inside fencekit, ms",
+        ),
+        _row("---", "---", "---", "---", "---"),
+    ]
+    for i, row in enumerate(t["rounds"], 1):
+        lines.append(
+            _row(
+                i,
+                row["ceiling_fps"],
+                row["fencekit_fps"],
+                row["ratio"],
+                row["pipeline_session_run_p50_ms"],
+            )
+        )
+    return [
+        *lines,
+        "",
+        f"**Median ratio {t['ratio_median']}** (range {t['ratio_min']}-{t['ratio_max']}; "
+        f"{verdict} the goal >= 0.95). Ceiling session.run p50 / p99 ms: "
+        f"{_stat(t['ceiling_session_run_ms'])}.",
         "",
     ]
 
@@ -71,7 +94,7 @@ def _overhead(r: dict[str, Any]) -> list[str]:
 
 
 def _latency(r: dict[str, Any]) -> list[str]:
-    o, stages = r["overhead"], r["end_to_end"]["stages"]
+    o, stages = r["overhead"], r["throughput"]["stages"]
     lines = [
         "## 3. Latency: frame captured -> command issued",
         "",

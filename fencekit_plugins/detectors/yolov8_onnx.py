@@ -548,28 +548,36 @@ class YoloV8Detector:
                 f"yolov8-onnx: model output {list(out.shape)} {out.dtype}, expected "
                 f"{list(self._output_shape)} float"
             )
-        out2d = out[0]
-        if not math.isfinite(float(out2d.sum())):  # one pass, no temporary: NaN/Inf anywhere
-            bad_boxes = int((~np.isfinite(out2d[:4])).sum())
-            bad_scores = int((~np.isfinite(out2d[4:])).sum())
-            raise StageFault(
-                f"yolov8-onnx: model output has NaN/Inf: {bad_boxes} in boxes, "
-                f"{bad_scores} in scores"
-            )
-        return out2d
+        return out[0]
+
+    @staticmethod
+    def _non_finite(out: F32) -> StageFault:
+        bad_boxes = int((~np.isfinite(out[:4])).sum())
+        bad_scores = int((~np.isfinite(out[4:])).sum())
+        return StageFault(
+            f"yolov8-onnx: model output has NaN/Inf: {bad_boxes} in boxes, {bad_scores} in scores"
+        )
 
     def postprocess(self, raw_output: object, frame_shape: tuple[int, ...]) -> list[Detection]:
         """(1, 4+nc, N) model output -> detections in frame pixels, best score first.
 
         The threshold runs first on the wanted classes' rows only; the argmax over all
         classes (the paper's "best class is a person") is taken for those few candidates.
+        Every value that can change the answer is checked for NaN / Inf (a NaN score would
+        otherwise compare as "no person").
         """
         out = self._checked(raw_output)
         scores = out[4:]
-        idx = np.flatnonzero((scores[self._classes] > self._tau_raw).any(axis=0))
+        wanted = scores[self._classes]
+        if not np.isfinite(wanted).all():
+            raise self._non_finite(out)
+        idx = np.flatnonzero((wanted > self._tau_raw).any(axis=0))
         if idx.size == 0:
             return []
         candidates = scores[:, idx]
+        raw_boxes = out[:4, idx]
+        if not (np.isfinite(candidates).all() and np.isfinite(raw_boxes).all()):
+            raise self._non_finite(out)
         if self.score_mode == "probabilities" and (
             candidates.max() > 1.0 or candidates.min() < 0.0
         ):
@@ -586,7 +594,7 @@ class YoloV8Detector:
         conf = best.astype(np.float64)
         if self.score_mode == "logits":
             conf = 1.0 / (1.0 + np.exp(-conf))
-        boxes = self._to_frame(out[:4, idx].astype(np.float32), frame_shape)
+        boxes = self._to_frame(raw_boxes[:, keep].astype(np.float32), frame_shape)
         kept = nms(boxes, conf.astype(np.float32), cls, self.settings.nms_iou)
         return [self._detection(boxes[i], float(conf[i]), int(cls[i])) for i in kept]
 
