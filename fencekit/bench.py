@@ -119,7 +119,12 @@ class Bench:
         t0 = time.perf_counter()
         summary = pipeline.run()
         wall = time.perf_counter() - t0
-        return {"fps": summary["frames"] / wall, "stages": summary["stages"], "runs": runs}
+        return {
+            "fps": summary["frames"] / wall,
+            "stages": summary["stages"],
+            "runs": runs,
+            "run_share": sum(runs) / 1e3 / wall,
+        }
 
     def throughput(self, rounds: int) -> dict[str, Any]:
         """Ceiling and end to end in alternating rounds, so both see the same machine."""
@@ -135,6 +140,7 @@ class Bench:
                     "ceiling_fps": round(c["fps"], 2),
                     "fencekit_fps": round(e["fps"], 2),
                     "ratio": round(e["fps"] / c["fps"], 3),
+                    "run_share": round(e["run_share"], 3),
                     "pipeline_session_run_p50_ms": round(float(np.median(e["runs"])), 2),
                 }
             )
@@ -142,6 +148,7 @@ class Bench:
         return {
             "rounds": rows,
             "frames_per_round": per_round,
+            "run_share_median": round(float(np.median([r["run_share"] for r in rows])), 3),
             "ratio_median": round(float(np.median(ratios)), 3),
             "ratio_min": min(ratios),
             "ratio_max": max(ratios),
@@ -341,12 +348,13 @@ def bench_command(
     for path, what in ((model, "model"), (video, "video")):
         if not path.is_file():
             raise click.UsageError(f"--{what}: {path} not found")
-    command = "fencekit bench " + " ".join(sys.argv[2:])
+    args = sys.argv[sys.argv.index("bench") + 1 :] if "bench" in sys.argv else []
+    command = " ".join(["fencekit bench", *args])
     with tempfile.TemporaryDirectory() as tmp:
         b = Bench(model, video, frames, Path(tmp))
         results: dict[str, Any] = {
             "machine": machine(),
-            "command": command.strip(),
+            "command": command,
             "date": dt.datetime.now().strftime("%Y-%m-%d %H:%M"),
         }
         for name, value in _sections(b, quick, memory_minutes):

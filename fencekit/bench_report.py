@@ -36,6 +36,14 @@ def _header(r: dict[str, Any], model: Path, video: Path) -> list[str]:
 def _throughput(r: dict[str, Any]) -> list[str]:
     t = r["throughput"]
     verdict = "meets" if t["ratio_median"] >= 0.95 else "MISSES"
+    header = (
+        "round",
+        "ceiling frames/s",
+        "fencekit frames/s",
+        "ratio",
+        "share of fencekit's time in session.run",
+        "session.run p50 in fencekit, ms",
+    )
     lines = [
         "## 1. Throughput: fencekit vs the raw onnxruntime loop",
         "",
@@ -45,14 +53,8 @@ def _throughput(r: dict[str, Any]) -> list[str]:
         f"{t['frames_per_round']} frames so that both see the same machine (this VM's speed",
         "drifts by 10-20 % over minutes).",
         "",
-        _row(
-            "round",
-            "ceiling frames/s",
-            "fencekit frames/s",
-            "ratio",
-            "session.run p50 inside fencekit, ms",
-        ),
-        _row("---", "---", "---", "---", "---"),
+        _row(*header),
+        _row(*["---"] * len(header)),
     ]
     for i, row in enumerate(t["rounds"], 1):
         lines.append(
@@ -61,6 +63,7 @@ def _throughput(r: dict[str, Any]) -> list[str]:
                 row["ceiling_fps"],
                 row["fencekit_fps"],
                 row["ratio"],
+                row["run_share"],
                 row["pipeline_session_run_p50_ms"],
             )
         )
@@ -70,6 +73,11 @@ def _throughput(r: dict[str, Any]) -> list[str]:
         f"**Median ratio {t['ratio_median']}** (range {t['ratio_min']}-{t['ratio_max']}; "
         f"{verdict} the goal >= 0.95). Ceiling session.run p50 / p99 ms: "
         f"{_stat(t['ceiling_session_run_ms'])}.",
+        "",
+        "Share of fencekit's wall time spent inside `session.run`, median "
+        f"**{t['run_share_median']}**. Measured on the same frames in the same process, it does",
+        'not drift with the machine the way two separate loops do, and it answers "does the',
+        'detector set the latency" directly (1.0 = the framework costs nothing).',
         "",
     ]
 
