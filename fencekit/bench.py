@@ -7,13 +7,13 @@ the exact command; nothing here is a pass/fail test.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import gc
 import itertools
 import json
 import os
 import platform
-import resource
 import sys
 import tempfile
 import time
@@ -183,31 +183,50 @@ class Bench:
             "session_run_ms": _ms(runs[warm]),
         }
 
-    def sweep(self) -> list[dict[str, Any]]:
-        """onnxruntime settings for this machine's cores, timed on whole frames."""
+    def sweep(self) -> dict[str, Any]:
+        """onnxruntime settings for this machine's cores, timed on whole frames.
+
+        One pass over every combination, then the four fastest again in alternating
+        rounds, because this machine drifts more than the settings differ.
+        """
         frames = read_frames(self.video, min(self.frames, 40), HD)
-        rows = []
-        for threads, mode, level, spinning in itertools.product(
-            (1, 2, 4), ("sequential", "parallel"), ("basic", "all"), (True, False)
-        ):
-            options = {
-                "intra_op_threads": threads,
-                "execution_mode": mode,
-                "graph_optimization": level,
-                "allow_spinning": spinning,
+        grid = [
+            {
+                "intra_op_threads": t,
+                "execution_mode": m,
+                "graph_optimization": g,
+                "allow_spinning": spin,
             }
-            det: Any = build_stages(self.config(detector=options)).detector
-            det.detect(Frame(frames[0], 0, 0.0))
-            runs = _time_detector(det)
-            totals = []
-            for i, px in enumerate(frames):
-                t0 = time.perf_counter()
-                det.detect(Frame(px, i, 0.0))
-                totals.append((time.perf_counter() - t0) * 1e3)
-            rows.append({**options, "frame": _ms(totals), "session_run": _ms(runs)})
-            del det
-            gc.collect()
-        return sorted(rows, key=lambda r: r["frame"]["p50"])
+            for t, m, g, spin in itertools.product(
+                (1, 2, 4), ("sequential", "parallel"), ("basic", "all"), (True, False)
+            )
+        ]
+        first = sorted(
+            (self._time_settings(o, frames) for o in grid), key=lambda r: r["frame"]["p50"]
+        )
+        finalists = [{k: r[k] for k in grid[0]} for r in first[:4]]
+        rounds: list[list[float]] = [[] for _ in finalists]
+        for _ in range(3):
+            for options, times in zip(finalists, rounds, strict=True):
+                times.append(self._time_settings(options, frames)["frame"]["p50"])
+        confirmed = [
+            {**o, "p50_rounds": t, "p50_median": float(np.median(t))}
+            for o, t in zip(finalists, rounds, strict=True)
+        ]
+        return {"first_pass": first, "confirmed": sorted(confirmed, key=lambda r: r["p50_median"])}
+
+    def _time_settings(self, options: dict[str, Any], frames: list[np.ndarray]) -> dict[str, Any]:
+        det: Any = build_stages(self.config(detector=options)).detector
+        det.detect(Frame(frames[0], 0, 0.0))
+        runs = _time_detector(det)
+        totals = []
+        for i, px in enumerate(frames):
+            t0 = time.perf_counter()
+            det.detect(Frame(px, i, 0.0))
+            totals.append((time.perf_counter() - t0) * 1e3)
+        del det
+        gc.collect()
+        return {**options, "frame": _ms(totals), "session_run": _ms(runs)}
 
     def memory(self, minutes: float, progress: Callable[[int], None]) -> dict[str, Any]:
         """Peak RSS and RSS slope over a long looped replay."""
@@ -221,6 +240,7 @@ class Bench:
                 samples.append((result.frame.index, _rss_mb()))
                 progress(100)
 
+        _reset_peak_rss()
         Pipeline(cfg, max_frames=total, on_frame=sample).run()
         idx = np.array([s[0] for s in samples], float)
         rss = np.array([s[1] for s in samples])
@@ -231,16 +251,26 @@ class Bench:
             "replay_minutes": minutes,
             "rss_start_mb": round(float(rss[0]), 1) if rss.size else None,
             "rss_end_mb": round(float(rss[-1]), 1) if rss.size else None,
-            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "peak_rss_mb": round(_status_mb("VmHWM"), 1),
             "slope_mb_per_1000_frames_second_half": round(slope, 3),
         }
 
 
-def _rss_mb() -> float:
+def _status_mb(field: str) -> float:
     for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith(f"{field}:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def _rss_mb() -> float:
+    return _status_mb("VmRSS")
+
+
+def _reset_peak_rss() -> None:
+    """Start the peak (VmHWM) afresh, so the soak's peak excludes the sections before it."""
+    with contextlib.suppress(OSError):
+        Path("/proc/self/clear_refs").write_text("5")
 
 
 def _time_session(pipeline: Pipeline) -> list[float]:

@@ -126,59 +126,139 @@ def _solver(r: dict[str, Any]) -> list[str]:
     s = r.get("solver", {})
     if "skipped" in s:
         return ["## 4. Duration solver", "", f"skipped: {s['skipped']}", ""]
-    lines = ["## 4. Duration solver", "", "```", _dump(s), "```", ""]
-    return lines
-
-
-def _sweep(r: dict[str, Any]) -> list[str]:
-    rows = r.get("ort_sweep")
-    if not rows:
-        return []
-    best = rows[0]
+    fast = s["solvers"]["cvxpy-osqp (fast)"]
+    ok = fast["median_us"] <= 50 and fast["speedup_vs_slsqp"] >= 10
     lines = [
-        "## 5. onnxruntime settings on this machine",
+        "## 4. Duration solver",
         "",
-        "Each setting timed on whole 1280x720 frames (preprocess + `session.run` + postprocess),",
-        "because busy-waiting worker threads (`allow_spinning`) speed up the run but take the",
-        "cores from the work around it. Only the int8 model is at hand; no float model was",
-        f"compared. Best: intra_op_threads {best['intra_op_threads']}, execution_mode "
-        f"{best['execution_mode']}, graph_optimization {best['graph_optimization']}, "
-        f"allow_spinning {best['allow_spinning']}.",
+        f"{s['steps']} solves each: half the paper's run replayed move by move, half random",
+        "(d_des, d_prev) around [4, 11] s so the bounds are active too. The default `cvxpy-osqp`",
+        "builds the QP once in CVXPY and then only updates OSQP's vectors and warm-starts.",
+        f"Default path: median **{fast['median_us']:.1f} us**, "
+        f"**{fast['speedup_vs_slsqp']:.1f}x** SLSQP ({'meets' if ok else 'MISSES'} <= 50 us and "
+        ">= 10x); the closed form is the floor.",
         "",
         _row(
-            "intra-op threads",
-            "execution mode",
-            "graph opt",
-            "spinning",
-            "frame p50 / p99 ms",
-            "session.run p50 ms",
+            "solver",
+            "median us",
+            "p99 us",
+            "vs SLSQP",
+            "max abs(d - closed form)",
+            "failures",
+            "build ms",
         ),
-        _row("---", "---", "---", "---", "---", "---"),
+        _row(*["---"] * 7),
     ]
-    for row in rows:
+    for name, v in s["solvers"].items():
         lines.append(
             _row(
-                row["intra_op_threads"],
-                row["execution_mode"],
-                row["graph_optimization"],
-                row["allow_spinning"],
-                f"{row['frame']['p50']} / {row['frame']['p99']}",
-                row["session_run"]["p50"],
+                name,
+                f"{v['median_us']:.1f}",
+                f"{v['p99_us']:.1f}",
+                f"{v['speedup_vs_slsqp']:.1f}x",
+                f"{v['max_abs_err_vs_closed_form']:.1e}",
+                v["failures"],
+                f"{v['build_ms']:.1f}",
             )
         )
     return [*lines, ""]
 
 
-def _other(r: dict[str, Any], key: str, title: str) -> list[str]:
-    if key not in r:
+def _ur(r: dict[str, Any]) -> list[str]:
+    u = r.get("ur")
+    if not u:
         return []
-    return [f"## {title}", "", "```", _dump(r[key]), "```", ""]
+    if "skipped" in u:
+        return ["## 6. UR backend against the emulator", "", f"skipped: {u['skipped']}", ""]
+    stop = u["stop_to_standstill"]
+    lines = [
+        "## 6. UR backend against the emulator",
+        "",
+        "The real ur_rtde client against `fencekit emulate-ur` on loopback: from `execute()` to",
+        "the emulated controller holding the new program or slider value (stamped with the",
+        "system-wide monotonic clock in the emulator's process). Loopback only; a real network",
+        "and controller add their own. Not safety figures.",
+        "",
+        _row("measurement", "p50 ms", "p99 ms", "max ms", "n"),
+        _row(*["---"] * 5),
+    ]
+    for key, label in (
+        ("reissue_execute_to_controller", "decision -> movej on the controller"),
+        ("speed_slider_execute_to_controller", "decision -> speed slider value"),
+    ):
+        v = u[key]
+        lines.append(_row(label, v["p50_ms"], v["p99_ms"], v["max_ms"], v["n"]))
+    still = stop["standstill"]
+    return [
+        *lines,
+        "",
+        f"STOP to standstill on the emulated arm (stopj at {stop['stop_deceleration_rad_s2']} "
+        f"rad/s^2 from cruise speed, n={still['n']}): p50 {still['p50_ms']} ms, max "
+        f"{still['max_ms']} ms, against the kinematic floor |v|/a = {stop['kinematic_floor_ms']}"
+        f" ms; braking distance of the lead joint {stop['braking_distance_lead_joint_rad']} rad.",
+        "",
+    ]
 
 
-def _dump(value: Any) -> str:
-    import json
+def _memory(r: dict[str, Any]) -> list[str]:
+    m = r.get("memory")
+    if not m:
+        return []
+    return [
+        "## 7. Memory over a long replay",
+        "",
+        f"The video looped for {m['replay_minutes']:g} minutes of frames ({m['frames']} frames),",
+        "the whole pipeline with the real model, RSS sampled every 100 frames.",
+        "",
+        _row("RSS at start", "RSS at end", "peak during the soak", "slope, second half"),
+        _row(*["---"] * 4),
+        _row(
+            f"{m['rss_start_mb']} MB",
+            f"{m['rss_end_mb']} MB",
+            f"{m['peak_rss_mb']} MB",
+            f"{m['slope_mb_per_1000_frames_second_half']} MB / 1000 frames",
+        ),
+        "",
+    ]
 
-    return json.dumps(value, indent=2)
+
+def _sweep(r: dict[str, Any]) -> list[str]:
+    sweep = r.get("ort_sweep")
+    if not sweep:
+        return []
+    best = sweep["confirmed"][0]
+    keys = ("intra_op_threads", "execution_mode", "graph_optimization", "allow_spinning")
+    header = ("intra-op threads", "execution mode", "graph opt", "spinning")
+    lines = [
+        "## 5. onnxruntime settings on this machine",
+        "",
+        "Each setting timed on whole 1280x720 frames (preprocess + `session.run` + postprocess),",
+        "because busy-waiting worker threads (`allow_spinning`) speed up the run but take the",
+        "cores from the work around it. One pass over all 24 combinations, then the four fastest",
+        "again in three alternating rounds. Only the int8 model is at hand; no float model was",
+        "compared.",
+        "",
+        f"**Best: {', '.join(f'{k} {best[k]}' for k in keys)}** (median frame p50 "
+        f"{best['p50_median']:.1f} ms). The detector's defaults are intra_op_threads 2,",
+        "sequential, graph optimisation all, spinning on.",
+        "",
+        _row(*header, "frame p50 ms, three rounds", "median"),
+        _row(*["---"] * 6),
+    ]
+    for row in sweep["confirmed"]:
+        rounds = ", ".join(f"{v:.1f}" for v in row["p50_rounds"])
+        lines.append(_row(*(row[k] for k in keys), rounds, f"{row['p50_median']:.1f}"))
+    lines += [
+        "",
+        "First pass:",
+        "",
+        _row(*header, "frame p50 / p99 ms", "session.run p50 ms"),
+        _row(*["---"] * 6),
+    ]
+    for row in sweep["first_pass"]:
+        frame = f"{row['frame']['p50']} / {row['frame']['p99']}"
+        lines.append(_row(*(row[k] for k in keys), frame, row["session_run"]["p50"]))
+    return [*lines, ""]
 
 
 def render_report(r: dict[str, Any], model: Path, video: Path) -> str:
@@ -189,7 +269,7 @@ def render_report(r: dict[str, Any], model: Path, video: Path) -> str:
         *_latency(r),
         *_solver(r),
         *_sweep(r),
-        *_other(r, "ur", "6. UR backend against the emulator"),
-        *_other(r, "memory", "7. Memory over a long replay"),
+        *_ur(r),
+        *_memory(r),
     ]
     return "\n".join(parts).rstrip() + "\n"

@@ -141,8 +141,11 @@ class SafetyConfig(Section):
 
 
 class RuntimeConfig(Section):
-    capture_thread: bool = Field(
-        True, description="read and decode frames in their own thread (live: latest frame only)"
+    capture_thread: bool | None = Field(
+        None,
+        description="read and decode frames in their own thread; null (auto) = for live sources "
+        "only, which then keep just the latest frame. Replays decode inline: on 2 cores a decode "
+        "thread only takes CPU from inference",
     )
     prefetch_frames: int = Field(4, ge=1, le=64, description="replays: frames decoded ahead")
 

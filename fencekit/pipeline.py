@@ -166,7 +166,8 @@ class Pipeline:
         return summary
 
     def _start_capture(self) -> None:
-        if self.config.runtime.capture_thread:
+        wanted = self.config.runtime.capture_thread
+        if wanted or (wanted is None and self.stages.source.live):
             self.capture = CaptureThread(self.stages.source, self.config.runtime.prefetch_frames)
             self.capture.start()
 

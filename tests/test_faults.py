@@ -226,3 +226,44 @@ def test_live_source_disconnect_and_reconnect(tmp_path, model, empty_scene, regi
     assert sum("source failed" in c for c in audit_causes(tmp_path)) == 3
     assert results[5].decision.mode == Mode.STOP, "the STOP is held after the source comes back"
     assert results[-1].decision.mode == Mode.NORMAL, "and released once the holds elapse"
+
+
+EXPLODING_ZONER = '''
+from fencekit import hookimpl
+from fencekit.registry import PluginSettings
+
+
+class ExplodingZoner:
+    """A third-party zoner that fails on the fourth frame."""
+
+    def __init__(self, settings):
+        self.calls = 0
+
+    def layout(self, width, height):
+        return {}
+
+    def zones(self, detections, width, height):
+        self.calls += 1
+        if self.calls == 4:
+            raise KeyError("third-party bug")
+        return []
+
+
+@hookimpl
+def register_zoners(register):
+    register("exploding", ExplodingZoner, PluginSettings)
+'''
+
+
+def test_exception_in_a_third_party_plugin_stops(tmp_path, model, empty_scene, monkeypatch):
+    import importlib
+
+    from fencekit.registry import load_registry
+
+    (tmp_path / "fk_exploding.py").write_text(EXPLODING_ZONER)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    registry = load_registry(extra_modules=[importlib.import_module("fk_exploding")])
+    results, summary = run(make_config(tmp_path, model, empty_scene, registry, zoner="exploding"))
+    assert results[3].decision.mode == Mode.STOP
+    assert results[3].faults == ["zoner raised KeyError: 'third-party bug'"]
+    assert results[2].decision.mode == Mode.NORMAL and summary["end"] == "source ended"
