@@ -48,8 +48,8 @@ def _throughput(r: dict[str, Any]) -> list[str]:
         "## 1. Throughput: fencekit vs the raw onnxruntime loop",
         "",
         "Ceiling: `session.run` back to back on pre-made tensors of the same frames. fencekit:",
-        "`fencekit run` replaying the video end to end (decode in its own thread, every stage,",
-        "per-frame events written). The two alternate in rounds of "
+        "`fencekit run` replaying the video end to end (decode included, inline as replays do",
+        "by default; every stage; per-frame events written). The two alternate in rounds of "
         f"{t['frames_per_round']} frames so that both see the same machine (this VM's speed",
         "drifts by 10-20 % over minutes).",
         "",
