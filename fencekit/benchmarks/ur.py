@@ -55,19 +55,25 @@ def _wait(robot: Any, moving: bool, timeout: float = 10.0) -> None:
         time.sleep(0.002)
 
 
+def _alternate_durations(robot: Any, n: int, first: Mode) -> list[float]:
+    """Start a move, then send n commands alternating d = 10 / 10.5 s; their send times."""
+    sent: list[float] = []
+    robot.execute(Command(first, 11.0, "bench", 0, 0.0))
+    _wait(robot, True)
+    for i in range(n):
+        t0 = time.monotonic()
+        robot.execute(Command(Mode.SLOW, 10.0 + (i % 2) * 0.5, "bench", i, t0))
+        sent.append(t0)
+        time.sleep(0.01)
+    time.sleep(0.1)
+    return sent
+
+
 def reissue_latency(n: int = 200) -> dict[str, float]:
     with emulator(q0=A) as emu:
         robot = _robot(emu)
-        sent: list[float] = []
         try:
-            robot.execute(Command(Mode.NORMAL, 11.0, "bench", 0, 0.0))
-            _wait(robot, True)
-            for i in range(n):
-                t0 = time.monotonic()
-                robot.execute(Command(Mode.SLOW, 10.0 + (i % 2) * 0.5, "bench", i, t0))
-                sent.append(t0)
-                time.sleep(0.01)
-            time.sleep(0.1)
+            sent = _alternate_durations(robot, n, Mode.NORMAL)
             moves = [p for p in emu.history()["programs"] if "movej" in p["text"]][1:]
         finally:
             robot.close()
@@ -77,16 +83,8 @@ def reissue_latency(n: int = 200) -> dict[str, float]:
 def slider_latency(n: int = 200) -> dict[str, float]:
     with emulator(q0=A) as emu:
         robot = _robot(emu, control_mode="speed-slider", nominal_duration_s=4.0)
-        sent: list[float] = []
         try:
-            robot.execute(Command(Mode.SLOW, 11.0, "bench", 0, 0.0))
-            _wait(robot, True)
-            for i in range(n):
-                t0 = time.monotonic()
-                robot.execute(Command(Mode.SLOW, 10.0 + (i % 2) * 0.5, "bench", i, t0))
-                sent.append(t0)
-                time.sleep(0.01)
-            time.sleep(0.1)
+            sent = _alternate_durations(robot, n, Mode.SLOW)
             changes = [e for e in emu.history()["events"] if e[1] == "slider"][1:]
         finally:
             robot.close()

@@ -396,18 +396,23 @@ class URControllerEmulator:
                 self.slider = min(max(fraction, 0.0), 1.0)
                 self._event("slider", fraction=self.slider)
 
-    def _serve_script(self, conn: _Conn) -> None:
-        conn.send(version_message(self._t_us(), self.version))
-        pending = ""
+    def _chunks(self, conn: _Conn, size: int) -> Iterator[bytes]:
+        """What a client sends, until it closes or the emulator stops."""
         while True:
             try:
-                chunk = conn.sock.recv(65536)
+                chunk = conn.sock.recv(size)
             except TimeoutError:
                 if self._stop.is_set() or not conn.alive:
                     return
                 continue
             if not chunk:
                 return
+            yield chunk
+
+    def _serve_script(self, conn: _Conn) -> None:
+        conn.send(version_message(self._t_us(), self.version))
+        pending = ""
+        for chunk in self._chunks(conn, 65536):
             programs, pending = split_programs(pending + chunk.decode(errors="replace"))
             for text in programs:
                 error = self._load(text, conn.kind)
@@ -417,15 +422,7 @@ class URControllerEmulator:
     def _serve_dashboard(self, conn: _Conn) -> None:
         conn.send((GREETING + "\n").encode())
         buffer = b""
-        while True:
-            try:
-                chunk = conn.sock.recv(4096)
-            except TimeoutError:
-                if self._stop.is_set() or not conn.alive:
-                    return
-                continue
-            if not chunk:
-                return
+        for chunk in self._chunks(conn, 4096):
             buffer += chunk
             while b"\n" in buffer:
                 line, buffer = buffer.split(b"\n", 1)
