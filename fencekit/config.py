@@ -101,7 +101,9 @@ class FaultSpec(Section):
 
     stage: Literal["source", "detector", "optimizer", "robot", "events"]
     kind: str
-    at_frame: int = Field(0, ge=0, description="first frame (source read count) affected")
+    at_frame: int = Field(
+        0, ge=0, description="first frame affected (for the source: its read count)"
+    )
     frames: int = Field(1, ge=1, description="how many frames are affected")
     seconds: float = Field(0.5, gt=0, le=60, description="duration of a stall / slow call")
 

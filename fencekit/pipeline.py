@@ -202,15 +202,18 @@ class Pipeline:
         timeout = self.watchdog_timeout()
         if timeout is None:
             return None
-        dog = Watchdog(timeout, self._watchdog_trip)
+        dog = Watchdog(timeout, self._halt)  # the loop records the fault when it gets the trip
         dog.start()
         return dog
 
-    def _watchdog_trip(self, cause: str) -> None:
-        self._audit("fault", cause=cause, t=self.robot_state.t)
-        self._halt(cause)
-
     def _loop(self) -> str:
+        """Run frames until the source ends, a stop is requested or the run cannot go on."""
+        try:
+            return self._frames()
+        except RunEnded as exc:
+            return str(exc)
+
+    def _frames(self) -> str:
         s = self.stages
         wall_start: float | None = None
         t_first: float | None = None
@@ -220,8 +223,8 @@ class Pipeline:
             t0 = time.perf_counter()
             try:
                 frame = self._read()
-            except RunEnded as exc:
-                return str(exc)
+            except RunEnded:
+                raise
             except Exception as exc:
                 cause = f"source failed: {type(exc).__name__}: {exc}"
                 if not s.source.live:
@@ -232,10 +235,7 @@ class Pipeline:
                 return "source ended"
             if self.realtime and not s.source.live:
                 wall_start, t_first = _pace(frame, wall_start, t_first)
-            try:
-                result = self.step(frame, read_ms=(time.perf_counter() - t0) * 1e3)
-            except RunEnded as exc:
-                return str(exc)
+            result = self.step(frame, read_ms=(time.perf_counter() - t0) * 1e3)
             if self.on_frame is not None:
                 self.on_frame(result)
         return f"max_frames {self.max_frames} reached"
@@ -283,21 +283,24 @@ class Pipeline:
         elif not faults:  # with a fault already known the answer is STOP: don't wait for it
             got = _timed(timings, "detect", lambda: s.detector.detect(frame), faults, "detector")
             detections = _check_detections(got, faults)
-        hits = _timed(
-            timings,
-            "zone",
-            lambda: s.zoner.zones(detections, frame.width, frame.height),
-            faults,
-            "zoner",
+        hits = (
+            _timed(
+                timings,
+                "zone",
+                lambda: s.zoner.zones(detections, frame.width, frame.height),
+                faults,
+                "zoner",
+            )
+            or []
         )
-        decision, command = self._decide(frame, now, hits or [], faults, timings)
+        decision, command = self._decide(frame, now, hits, faults, timings)
         if command is not None and (failure := self._send(command, timings)) is not None:
             faults.append(failure)
             decision = _safe_decide(s.policy, now, failure)
             s.controller.force_stop(decision.reason, frame.index, now)
         self._note_mode(decision, now, frame.index)
         result = FrameResult(
-            frame, now, detections, hits or [], decision, command, state, faults, timings
+            frame, now, detections, hits, decision, command, state, faults, timings
         )
         self._record(result)
         if self.watchdog is not None:
@@ -373,12 +376,16 @@ class Pipeline:
             self._halt(cause)
             raise RunEnded(cause) from exc
 
+    def _audit_or_log(self, kind: str, **fields: Any) -> None:
+        """An audit record on a path that must go on even if the log cannot be written."""
+        try:
+            self.audit.write(kind, **fields)
+        except OSError as exc:
+            log.critical("audit log failed writing a %s record: %s", kind, exc)
+
     def _halt(self, reason: str) -> None:
         """Halt the robot directly (also from the watchdog thread); never raises."""
-        try:
-            self.audit.write("halt", reason=reason)
-        except OSError as exc:
-            log.critical("audit log failed before a halt: %s", exc)
+        self._audit_or_log("halt", reason=reason)
         try:
             self.stages.robot.halt(reason)
         except Exception as exc:
@@ -387,10 +394,7 @@ class Pipeline:
     def _final_stop(self, reason: str) -> None:
         cmd = self.stages.controller.force_stop(f"run ended: {reason}", -1, self.robot_state.t)
         log.info("stopping the robot: %s", reason)
-        try:
-            self.audit.write("command", command=cmd.as_dict())
-        except OSError as exc:
-            log.critical("audit log failed at the final STOP: %s", exc)
+        self._audit_or_log("command", command=cmd.as_dict())
         try:
             self.stages.robot.execute(cmd)
         except Exception as exc:
