@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from fencekit.config import FaultsConfig, FaultSpec
-from fencekit.types import Command, DurationProblem, Frame, RobotState, Solution
+from fencekit.types import Command, Detection, DurationProblem, Frame, RobotState, Solution
 
 
 class FrameCounter:
@@ -91,8 +91,6 @@ class FaultyDetector(_Wrapper):
             return self._inner.detect(frame)
         if spec.kind == "wrong_type":
             return np.zeros((3, 6))
-        from fencekit.types import Detection
-
         value = float("nan") if spec.kind == "nan" else float("inf")
         return [Detection(value, 0.0, 10.0, 10.0, 0.9)]
 
