@@ -6,39 +6,17 @@ import json
 import logging
 import signal
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
-from functools import wraps
-from typing import Any, TypeVar
+from typing import Any
 
 import click
 import yaml
 
 from fencekit import __version__
-from fencekit.config import Config, ConfigError, json_schema, load_config
+from fencekit.config import Config, json_schema, load_config
+from fencekit.errors import user_errors
 from fencekit.registry import KINDS, Registry, load_registry
-from fencekit.types import FencekitError
-
-F = TypeVar("F", bound=Callable[..., Any])
-EXIT_USAGE = 2
-
-
-def user_errors(func: F) -> F:
-    """Print a FencekitError as one line per problem and exit 2, with no traceback."""
-
-    @wraps(func)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return func(*args, **kwargs)
-        except ConfigError as exc:
-            for line in exc.errors:
-                click.echo(f"error: {line}", err=True)
-            sys.exit(EXIT_USAGE)
-        except FencekitError as exc:
-            click.echo(f"error: {exc}", err=True)
-            sys.exit(EXIT_USAGE)
-
-    return wrapper  # type: ignore[return-value]
 
 
 def registry_with_warnings() -> Registry:
@@ -196,13 +174,10 @@ def audit(log_path: str, as_json: bool) -> None:
 
 
 def _add_commands() -> None:
-    from fencekit.bench import bench_command
-    from fencekit.experiment import experiment_command
-    from fencekit.testing.ursim import emulate_ur_command
-
-    cli.add_command(experiment_command())
-    cli.add_command(emulate_ur_command())
-    cli.add_command(bench_command)
+    """Let every installed tool add its subcommands (`register_commands`)."""
+    registry = load_registry()
+    for problem in registry.add_commands(cli):
+        click.echo(f"warning: {problem}", err=True)
 
 
 def main() -> None:

@@ -17,8 +17,8 @@ from typing import Any, Literal, cast
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
 
+from fencekit.errors import ConfigError
 from fencekit.registry import PluginInfo, Registry
-from fencekit.types import FencekitError
 
 PLUGIN_SECTIONS: dict[str, str] = {
     "source": "sources",
@@ -38,14 +38,6 @@ DEFAULT_PLUGINS: dict[str, str] = {
     "robot": "log",
 }
 """The paper's method; `source` has no default: fencekit never guesses a camera."""
-
-
-class ConfigError(FencekitError):
-    """One or more config problems, each `path: message`."""
-
-    def __init__(self, errors: list[str]):
-        self.errors = errors
-        super().__init__("\n".join(errors))
 
 
 class Section(BaseModel):

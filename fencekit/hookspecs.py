@@ -46,3 +46,8 @@ def register_optimizers(register: Any) -> None:
 @hookspec
 def register_robots(register: Any) -> None:
     """Register robot backends that execute commands."""
+
+
+@hookspec
+def register_commands(cli: Any) -> None:
+    """Add subcommands to the `fencekit` click group (the experiment, bench and UR tools do)."""

@@ -56,12 +56,28 @@ class Registry:
     errors: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
     """Entry-point name -> why it failed to import."""
+    plugin_manager: pluggy.PluginManager | None = None
 
     def get(self, kind: str, name: str) -> PluginInfo | None:
         return self.plugins[kind].get(name)
 
     def names(self, kind: str) -> list[str]:
         return sorted(self.plugins[kind])
+
+    def add_commands(self, cli: Any) -> list[str]:
+        """Call every `register_commands` hook with the click group; the problems, if any."""
+        problems: list[str] = []
+        if self.plugin_manager is None:
+            return problems
+        for impl in self.plugin_manager.hook.register_commands.get_hookimpls():
+            try:
+                impl.function(cli=cli)
+            except Exception as exc:
+                problems.append(
+                    f"plugin {impl.plugin_name!r} failed in register_commands: "
+                    f"{type(exc).__name__}: {exc}"
+                )
+        return problems
 
     def all(self) -> Iterable[PluginInfo]:
         for kind in KINDS:
@@ -139,7 +155,7 @@ def load_registry(extra_modules: Iterable[object] = ()) -> Registry:
     """Load every allowed entry-point plugin (and `extra_modules`) and collect registrations."""
     pm = pluggy.PluginManager(ENTRY_POINT_GROUP)
     pm.add_hookspecs(hookspecs)
-    registry = Registry()
+    registry = Registry(plugin_manager=pm)
     origins: dict[str, _Origin] = {}
     for ep, dist, version in _entry_points():
         try:

@@ -13,6 +13,9 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from fencekit.errors import FencekitError as FencekitError
+from fencekit.errors import StageFault as StageFault
+
 
 class Mode(IntEnum):
     """Robot mode; a larger value is more restrictive, so `max` is the safety rule."""
@@ -23,14 +26,6 @@ class Mode(IntEnum):
 
     def __str__(self) -> str:
         return self.name.lower()
-
-
-class FencekitError(Exception):
-    """An error a user can act on; the CLI prints it as one line, without a traceback."""
-
-
-class StageFault(FencekitError):
-    """A stage failed at run time; the pipeline turns it into STOP with this cause."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -174,6 +169,35 @@ class RobotState:
             out["fault"] = self.fault
         out.update(self.extra)
         return out
+
+
+@dataclass(frozen=True, slots=True)
+class CommandEffect:
+    """When a command (or a halt, seq -1) reached the arm's control loop."""
+
+    seq: int
+    mode: str
+    duration: float | None
+    t_sent: float
+    t_effect: float
+
+
+@dataclass(frozen=True)
+class ArmTrace:
+    """Joint positions (rad) and velocities (rad/s) at every control tick."""
+
+    rate_hz: float
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    effects: list[CommandEffect] = field(default_factory=list)
+    legs: list[float] = field(default_factory=list)
+    """Times at which each leg (A -> B or B -> A) completed."""
+
+    @property
+    def speed(self) -> np.ndarray:
+        """The fastest joint's speed |qd| at each tick."""
+        return np.abs(self.qd).max(axis=1) if self.qd.size else np.zeros(0)
 
 
 @runtime_checkable

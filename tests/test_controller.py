@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import pytest
+from fencekit_plugins.optimizers.closed_form import ClosedFormSolver, QPWeights
 
 from fencekit.config import MotionConfig
 from fencekit.controller import MotionController
 from fencekit.types import Decision, DurationProblem, Mode, RobotState, Solution
-from fencekit_plugins.optimizers.closed_form import ClosedFormSolver, QPWeights
 
 IDLE = RobotState(t=0.0)
 LEG_DONE = RobotState(t=0.0, awaiting_move=True)

@@ -23,6 +23,12 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
+from fencekit_plugins.detectors.yolov8_onnx import (
+    MODEL_ENV,
+    YoloV8Detector,
+    YoloV8Settings,
+    read_graph,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from onnx_fixture import FakeBox, build_model, output_array
@@ -30,12 +36,6 @@ from pydantic import ValidationError
 
 from fencekit.registry import load_registry
 from fencekit.types import Detection, FencekitError, Frame, StageFault
-from fencekit_plugins.detectors.yolov8_onnx import (
-    MODEL_ENV,
-    YoloV8Detector,
-    YoloV8Settings,
-    read_graph,
-)
 
 HERE = Path(__file__).resolve().parent
 REFERENCE = HERE / "data" / "reference_boxes.json"

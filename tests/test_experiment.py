@@ -10,8 +10,8 @@ from typing import Any
 import pytest
 import yaml
 from click.testing import CliRunner, Result
+from fencekit_tools.experiment import experiment_command, load_experiment, monte_carlo, run_method
 
-from fencekit.experiment import experiment_command, load_experiment, monte_carlo, run_method
 from fencekit.types import Mode
 
 ROOT = Path(__file__).resolve().parents[1]

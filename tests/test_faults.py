@@ -12,13 +12,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from fencekit_plugins.sources.images import ImagesSource
 from scene_model import build_scene_model, write_scene
 
 from fencekit.audit import read_audit
 from fencekit.config import parse_config
 from fencekit.pipeline import FrameResult, Pipeline
 from fencekit.types import Mode, StageFault
-from fencekit_plugins.sources.images import ImagesSource
 
 FPS = 10.0
 FAULT_AT = 5

@@ -11,6 +11,9 @@ import numpy as np
 import pytest
 import yaml
 from conftest import shared_path
+from fencekit_plugins.optimizers.closed_form import ClosedFormSolver, QPWeights
+from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
+from fencekit_plugins.zoners.vertical_three import VerticalThreeSettings, VerticalThreeZoner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scene_model import build_scene_model
@@ -19,9 +22,6 @@ from fencekit.config import SECTIONS, ConfigError, parse_config
 from fencekit.controller import MotionController
 from fencekit.pipeline import Pipeline, Stages
 from fencekit.types import Detection, FencekitError, Frame, Mode, RobotState
-from fencekit_plugins.optimizers.closed_form import ClosedFormSolver, QPWeights
-from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
-from fencekit_plugins.zoners.vertical_three import VerticalThreeSettings, VerticalThreeZoner
 
 scalars = st.one_of(
     st.none(),

@@ -13,12 +13,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
-from hypothesis import strategies as st
-from pydantic import BaseModel, ValidationError
-
-from fencekit.registry import load_registry
-from fencekit.types import DurationProblem, DurationSolver, FencekitError, Solution
 from fencekit_plugins.optimizers.closed_form import ClosedFormSolver, QPWeights, solve_closed_form
 from fencekit_plugins.optimizers.cvxpy_osqp import (
     CvxpyOsqpSettings,
@@ -29,6 +23,12 @@ from fencekit_plugins.optimizers.cvxpy_osqp import (
 )
 from fencekit_plugins.optimizers.direct import DirectSettings, DirectSolver
 from fencekit_plugins.optimizers.slsqp import SlsqpSettings, SlsqpSolver
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+from pydantic import BaseModel, ValidationError
+
+from fencekit.registry import load_registry
+from fencekit.types import DurationProblem, DurationSolver, FencekitError, Solution
 
 QP_SOLVERS = ("closed-form", "cvxpy-osqp", "cvxpy-osqp-plain", "slsqp")
 ALL_SOLVERS = (*QP_SOLVERS, "direct")

@@ -7,9 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from fencekit.config import ConfigError, parse_config
-from fencekit.types import Detection, Frame, Source, StageFault
 from fencekit_plugins.detectors.simulated import SimulatedDetector, SimulatedSettings
 from fencekit_plugins.sources.scenario import (
     ScenarioSettings,
@@ -17,6 +14,9 @@ from fencekit_plugins.sources.scenario import (
     ScenarioSpec,
     random_people,
 )
+
+from fencekit.config import ConfigError, parse_config
+from fencekit.types import Detection, Frame, Source, StageFault
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "examples" / "scenarios" / "paper.yaml"

@@ -7,11 +7,11 @@ import time
 
 import numpy as np
 import pytest
+from fencekit_plugins.robots.sim import SimArm, SimArmSettings
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fencekit.types import Command, Mode, RobotBackend, StageFault
-from fencekit_plugins.robots.sim import SimArm, SimArmSettings
 
 A = np.array(SimArmSettings().a)
 B = np.array(SimArmSettings().b)

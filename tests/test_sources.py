@@ -11,10 +11,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
-from fencekit.types import FencekitError
 from fencekit_plugins.sources.images import ImagesSettings, ImagesSource
 from fencekit_plugins.sources.stream import StreamSettings, StreamSource
+
+from fencekit.types import FencekitError
 
 FRAMES = 15
 

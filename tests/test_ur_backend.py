@@ -21,12 +21,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import pytest
+from fencekit_plugins.robots.ur_rtde import URRtdeRobot, URRtdeSettings
+from fencekit_tools.ursim.emulator import EmulatorProcess, emulator, loopback_host
 from pydantic import ValidationError
 
 from fencekit.registry import load_registry
-from fencekit.testing.ursim import EmulatorProcess, emulator, loopback_host
 from fencekit.types import Command, FencekitError, Mode, RobotState, StageFault
-from fencekit_plugins.robots.ur_rtde import URRtdeRobot, URRtdeSettings
 
 pytest.importorskip("rtde_receive", reason="ur_rtde is not installed")
 

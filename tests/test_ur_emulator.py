@@ -15,13 +15,12 @@ import time
 from collections.abc import Iterator
 
 import pytest
+from fencekit_tools.ursim import rtde
+from fencekit_tools.ursim.emulator import URControllerEmulator, emulator, loopback_host
+from fencekit_tools.ursim.motion import JointModel, plan
+from fencekit_tools.ursim.script import ScriptError, compile_program, parse_messages
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from fencekit.testing import ursim_rtde as rtde
-from fencekit.testing.ursim import URControllerEmulator, emulator, loopback_host
-from fencekit.testing.ursim_motion import JointModel, plan
-from fencekit.testing.ursim_script import ScriptError, compile_program, parse_messages
 
 rtde_receive = pytest.importorskip("rtde_receive", reason="ur_rtde is not installed")
 rtde_io = pytest.importorskip("rtde_io", reason="ur_rtde is not installed")
@@ -307,7 +306,7 @@ def test_protective_stop_aborts_the_program_and_refuses_new_ones() -> None:
 
 def test_emulate_ur_command_serves_until_interrupted() -> None:
     host = loopback_host()
-    code = "from fencekit.testing.ursim import emulate_ur_command; emulate_ur_command()()"
+    code = "from fencekit_tools.ursim.emulator import emulate_ur_command; emulate_ur_command()()"
     proc = subprocess.Popen(
         [sys.executable, "-c", code, "--host", host],
         stdout=subprocess.PIPE,

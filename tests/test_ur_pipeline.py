@@ -9,10 +9,10 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
+from fencekit_tools.ursim.emulator import EmulatorProcess, emulator
 
 from fencekit.config import parse_config
 from fencekit.pipeline import FrameResult, Pipeline
-from fencekit.testing.ursim import EmulatorProcess, emulator
 from fencekit.types import Mode
 
 pytest.importorskip("rtde_receive", reason="ur_rtde is not installed")

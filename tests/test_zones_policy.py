@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import math
 
+from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
+from fencekit_plugins.zoners.vertical_three import VerticalThreeSettings, VerticalThreeZoner
+from fencekit_plugins.zoners.whole_frame import WholeFrameSettings, WholeFrameZoner
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fencekit.types import Detection, Mode, ZoneHit
-from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
-from fencekit_plugins.zoners.vertical_three import VerticalThreeSettings, VerticalThreeZoner
-from fencekit_plugins.zoners.whole_frame import WholeFrameSettings, WholeFrameZoner
 
 W, H = 1280, 720
 

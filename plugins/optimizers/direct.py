@@ -7,7 +7,8 @@ from collections.abc import Callable
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
 from fencekit.types import DurationProblem, Solution
-from fencekit_plugins.optimizers.closed_form import problem_fault, stationarity_multipliers
+
+from .closed_form import problem_fault, stationarity_multipliers
 
 
 class DirectSettings(PluginSettings):

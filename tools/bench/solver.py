@@ -6,7 +6,7 @@ critical and attention zones, then gone; d_prev is the last answer), half are ra
 problems, built through the plugin registry as the pipeline builds them; the
 garbage collector is paused while a solver runs, as timeit does.
 
-    python -m fencekit.benchmarks.solver --steps 10000 --out bench_solver.json
+    python -m fencekit_tools.bench.solver --steps 10000 --out bench_solver.json
 
 `fencekit bench` runs it too.
 """

@@ -7,7 +7,8 @@ from pydantic import Field
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit_plugins.sources._capture import CaptureSource
+
+from ._capture import CaptureSource
 
 
 class CameraSettings(PluginSettings):

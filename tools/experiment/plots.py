@@ -11,7 +11,7 @@ import numpy as np
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-    from fencekit.experiment import Experiment, RunResult
+    from . import Experiment, RunResult
 
 MODE_COLOURS = {0: "#4caf50", 1: "#ffb300", 2: "#e53935"}
 MODE_NAMES = {0: "normal", 1: "slow", 2: "stop"}

@@ -11,7 +11,8 @@ from scipy.optimize import minimize
 
 from fencekit import hookimpl
 from fencekit.types import DurationProblem, Solution
-from fencekit_plugins.optimizers.closed_form import (
+
+from .closed_form import (
     QPWeights,
     problem_fault,
     project,

@@ -19,7 +19,7 @@ import struct
 from dataclasses import dataclass, field
 from typing import Any
 
-from fencekit.testing.ursim_motion import Vector, vec
+from .motion import Vector, vec
 
 ROBOT_STATE = 16
 ROBOT_MESSAGE = 20

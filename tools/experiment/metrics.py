@@ -9,45 +9,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from fencekit.types import Command, Detection, Mode, Zoner
+from fencekit.types import ArmTrace, Command, Detection, Mode, Zoner
 
 TruthAt = Callable[[float], Sequence[Detection]]
 AFTER_COMMAND = frozenset({"events"})
 """Stage timings measured after the command was sent: not part of the latency."""
-
-
-@dataclass(frozen=True, slots=True)
-class CommandEffect:
-    """When a command (or a halt, seq -1) reached the arm's control loop."""
-
-    seq: int
-    mode: str
-    duration: float | None
-    t_sent: float
-    t_effect: float
-
-
-@dataclass(frozen=True)
-class ArmTrace:
-    """Joint positions (rad) and velocities (rad/s) at every control tick."""
-
-    rate_hz: float
-    t: np.ndarray
-    q: np.ndarray
-    qd: np.ndarray
-    effects: list[CommandEffect] = field(default_factory=list)
-    legs: list[float] = field(default_factory=list)
-    """Times at which each leg (A -> B or B -> A) completed."""
-
-    @property
-    def speed(self) -> np.ndarray:
-        """The fastest joint's speed |qd| at each tick."""
-        return np.abs(self.qd).max(axis=1) if self.qd.size else np.zeros(0)
 
 
 @dataclass(frozen=True, slots=True)

@@ -5,7 +5,7 @@ with at least one person above a score threshold (0.5 as in SOURCES.md, and the 
 Then the framework's own cost per 1280x720 frame: preprocess and postprocess, timed apart from
 session.run.
 
-    python -m fencekit.benchmarks.recall [--shared DIR] [--json out.json]
+    python -m fencekit_tools.bench.recall [--shared DIR] [--json out.json]
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import numpy as np
 import numpy.typing as npt
 import onnxruntime
 
-from fencekit.benchmarks import build_plugin, cpu_name
+from .common import build_plugin, cpu_name
 
 RESIZES: tuple[Literal["letterbox", "stretch"], ...] = ("letterbox", "stretch")
 THRESHOLDS = (0.5, 0.65)

@@ -23,9 +23,8 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from fencekit import hookimpl
-from fencekit.metrics import ArmTrace, CommandEffect
 from fencekit.registry import PluginSettings
-from fencekit.types import Command, Mode, RobotState, StageFault
+from fencekit.types import ArmTrace, Command, CommandEffect, Mode, RobotState, StageFault
 
 Pose = tuple[float, float, float, float, float, float]
 EPS = 1e-9

@@ -26,7 +26,8 @@ from pydantic import Field
 
 from fencekit import hookimpl
 from fencekit.types import DurationProblem, FencekitError, Solution
-from fencekit_plugins.optimizers.closed_form import (
+
+from .closed_form import (
     QPWeights,
     problem_fault,
     problem_values,

@@ -26,11 +26,13 @@ import click
 import cv2
 import numpy as np
 
-from fencekit.benchmarks import cpu_name
+from fencekit import hookimpl
 from fencekit.config import Config, parse_config
 from fencekit.pipeline import Pipeline, build_stages
 from fencekit.registry import load_registry
 from fencekit.types import FencekitError, Frame
+
+from .common import cpu_name
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 HD = (720, 1280)
@@ -301,13 +303,13 @@ def _optional(name: str, run: Callable[[], dict[str, Any]]) -> dict[str, Any]:
 
 
 def _solver_bench(steps: int) -> dict[str, Any]:
-    from fencekit.benchmarks import solver
+    from . import solver
 
     return solver.run(steps)
 
 
 def _ur_bench() -> dict[str, Any]:
-    from fencekit.benchmarks import ur
+    from . import ur
 
     return ur.run()
 
@@ -398,6 +400,11 @@ def bench_command(
 
 
 def render(r: dict[str, Any], model: Path, video: Path) -> str:
-    from fencekit.bench_report import render_report
+    from .report import render_report
 
     return render_report(r, model, video)
+
+
+@hookimpl
+def register_commands(cli: click.Group) -> None:
+    cli.add_command(bench_command)

@@ -8,7 +8,8 @@ from pydantic import Field, field_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit_plugins.sources._capture import CaptureSource
+
+from ._capture import CaptureSource
 
 
 class VideoSettings(PluginSettings):

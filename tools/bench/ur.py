@@ -1,6 +1,6 @@
 """ur-rtde backend against the UR emulator: command latency and STOP-to-standstill.
 
-    python -m fencekit.benchmarks.ur   (also run by `fencekit bench`)
+    python -m fencekit_tools.bench.ur   (also run by `fencekit bench`)
 
 Latency is from the call to `execute()` to the emulated controller holding the
 program (re-issue) or the slider value (speed-slider), both stamped with the
@@ -16,9 +16,10 @@ import statistics
 import time
 from typing import Any
 
-from fencekit.benchmarks import build_plugin
-from fencekit.testing.ursim import EmulatorProcess, emulator
 from fencekit.types import Command, Mode
+
+from ..ursim.emulator import EmulatorProcess, emulator
+from .common import build_plugin
 
 A = (0.0, -1.57, 1.57, -1.57, -1.57, 0.0)
 B = (1.2, -1.0, 1.0, -1.2, -1.57, 0.6)

@@ -26,7 +26,7 @@ import click
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from fencekit.cli import user_errors
+from fencekit import hookimpl
 from fencekit.config import (
     DEFAULT_PLUGINS,
     PLAIN_SECTIONS,
@@ -37,7 +37,12 @@ from fencekit.config import (
     parse_config,
     read_yaml,
 )
-from fencekit.metrics import (
+from fencekit.errors import user_errors
+from fencekit.pipeline import Pipeline, build_stages
+from fencekit.registry import Registry, load_registry
+from fencekit.types import FencekitError, Mode, Zoner
+
+from .metrics import (
     ArmTrace,
     FrameLog,
     Interval,
@@ -50,9 +55,6 @@ from fencekit.metrics import (
     smoothness,
     truth_intervals,
 )
-from fencekit.pipeline import Pipeline, build_stages
-from fencekit.registry import Registry, load_registry
-from fencekit.types import FencekitError, Mode, Zoner
 
 PAPER_NOTE = "paper: UR16e + Jetson Orin Nano (GPU), real camera and person"
 
@@ -845,7 +847,7 @@ def _experiment(
             )
             click.echo("\n" + sweep_table(extra["sweep_miss"]))
     if not no_figures:
-        from fencekit import plots
+        from . import plots
 
         extra["figures"] = [str(p) for p in plots.write_all(exp, results, extra, out)]
     write_results(exp, out, results, extra)
@@ -857,3 +859,8 @@ def _with_bar(
 ) -> dict[str, Any]:
     with click.progressbar(length=total, label=label, file=sys.stderr) as bar:
         return work(bar.update)
+
+
+@hookimpl
+def register_commands(cli: click.Group) -> None:
+    cli.add_command(experiment_command())

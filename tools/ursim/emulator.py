@@ -33,10 +33,12 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
-from fencekit.testing import ursim_rtde as rtde
-from fencekit.testing.ursim_dashboard import GREETING, DashboardView, reply
-from fencekit.testing.ursim_motion import JointModel, MoveSegment, vec
-from fencekit.testing.ursim_script import (
+from fencekit import hookimpl
+
+from . import rtde
+from .dashboard import GREETING, DashboardView, reply
+from .motion import JointModel, MoveSegment, vec
+from .script import (
     ModeData,
     Program,
     ScriptError,
@@ -712,7 +714,7 @@ class URControllerEmulator:
 class EmulatorProcess:
     """The emulator in a child Python process, with the same fault-injection methods.
 
-    The child is `python -m fencekit.testing.ursim HOST OPTIONS_JSON`; calls travel as
+    The child is `python -m fencekit_tools.ursim.emulator HOST OPTIONS_JSON`; calls travel as
     JSON lines over its stdin/stdout, so tuples come back as lists.
     """
 
@@ -725,7 +727,13 @@ class EmulatorProcess:
 
     def start(self, timeout: float = 20.0) -> EmulatorProcess:
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "fencekit.testing.ursim", self.host, json.dumps(self.options)],
+            [
+                sys.executable,
+                "-m",
+                "fencekit_tools.ursim.emulator",
+                self.host,
+                json.dumps(self.options),
+            ],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
@@ -888,6 +896,11 @@ def emulate_ur_command() -> Any:
         click.echo("UR emulator stopped.")
 
     return command
+
+
+@hookimpl
+def register_commands(cli: Any) -> None:
+    cli.add_command(emulate_ur_command())
 
 
 if __name__ == "__main__":

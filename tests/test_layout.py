@@ -1,0 +1,63 @@
+"""The folders are the architecture: core, built-in plugins, tools, each a layer on the last."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from importlib import metadata
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE_DIRS = {"fencekit_plugins": ROOT / "plugins", "fencekit_tools": ROOT / "tools"}
+
+
+def _declared_modules() -> set[str]:
+    return {
+        ep.value for ep in metadata.entry_points(group="fencekit") if ep.dist.name == "fencekit"
+    }
+
+
+def _loaded_after(statement: str) -> set[str]:
+    code = f"import sys; {statement}; print('\\n'.join(sorted(sys.modules)))"
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT / "tests"
+    )
+    return set(out.stdout.split())
+
+
+def test_the_core_loads_no_plugin_no_tool_and_no_plotting():
+    loaded = _loaded_after("import fencekit.pipeline, fencekit.config, fencekit.cli")
+    leaked = {
+        m for m in loaded if m.split(".")[0] in ("fencekit_plugins", "fencekit_tools", "matplotlib")
+    }
+    assert not leaked
+
+
+def test_plugins_import_the_core_only_never_a_tool():
+    for path in (ROOT / "plugins").rglob("*.py"):
+        text = path.read_text()
+        assert "fencekit_tools" not in text, path
+
+
+def test_every_plugin_module_is_an_entry_point():
+    """A module in plugins/<kind>/ without an entry point would be silently absent."""
+    declared = _declared_modules()
+    for path in (ROOT / "plugins").glob("*/*.py"):
+        if path.name.startswith("_"):
+            continue
+        module = "fencekit_plugins." + ".".join(
+            path.relative_to(ROOT / "plugins").with_suffix("").parts
+        )
+        assert module in declared, f"{path} has no entry point in pyproject.toml"
+
+
+def test_every_package_folder_is_shipped():
+    import tomllib
+
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    packages = set(config["packages"])
+    for name, folder in {"fencekit": ROOT / "fencekit", **PACKAGE_DIRS}.items():
+        assert config["package-dir"][name] == folder.name
+        for init in folder.rglob("__init__.py"):
+            dotted = ".".join((name, *init.parent.relative_to(folder).parts))
+            assert dotted in packages, f"{init.parent} is not in [tool.setuptools] packages"
