@@ -1,0 +1,186 @@
+"""What a plugin may hand back to the core, checked completely before anything uses it.
+
+A detector, zoner, policy or robot backend is code fencekit did not write. Each
+value it returns is checked here field by field (type, finiteness, range); any
+violation raises ContractViolation, which the pipeline turns into a fault naming
+the plugin. Values are shown with `show`, which never renders more than a few
+dozen characters, whatever the plugin returned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+import reprlib
+from collections.abc import Sequence
+
+import numpy as np
+
+from fencekit.errors import StageFault
+from fencekit.types import Decision, Detection, Mode, RobotState, ZoneHit
+
+MAX_DETECTIONS = 10_000
+MAX_TEXT = 4_096
+"""Longest label, zone name, reason or robot fault accepted (they go into every log)."""
+
+
+class ContractViolation(StageFault):
+    """A plugin returned a value outside its contract; the pipeline treats it as a fault."""
+
+
+class _Shower(reprlib.Repr):
+    """reprlib that also bounds dataclasses, arrays and huge ints."""
+
+    def repr1(self, x: object, level: int) -> str:
+        if dataclasses.is_dataclass(x) and not isinstance(x, type):
+            if level <= 0:
+                return f"{type(x).__name__}(...)"
+            fields = dataclasses.fields(x)
+            parts = [
+                f"{f.name}={self.repr1(getattr(x, f.name, None), level - 1)}"
+                for f in fields[: self.maxlist + 4]
+            ]
+            return f"{type(x).__name__}({', '.join(parts)})"
+        if isinstance(x, np.ndarray):
+            return f"ndarray(shape={x.shape}, dtype={x.dtype})"
+        return super().repr1(x, level)
+
+    def repr_int(self, x: int, level: int) -> str:
+        if x.bit_length() > 128:
+            return f"<int of {x.bit_length()} bits>"
+        return super().repr_int(x, level)
+
+
+def show(value: object, limit: int = 80) -> str:
+    """A repr of `value` of at most `limit` characters, safe for any value."""
+    shower = _Shower()
+    shower.maxlevel, shower.maxlist, shower.maxtuple, shower.maxdict = 3, 4, 4, 4
+    shower.maxstring = shower.maxother = shower.maxlong = max(limit, 8)
+    try:
+        text = shower.repr(value)
+    except Exception as exc:
+        text = f"<{type(value).__name__}: repr raised {type(exc).__name__}>"
+    return text if len(text) <= limit else text[: max(limit - 3, 0)] + "..."
+
+
+def _violation(what: str, value: object) -> ContractViolation:
+    return ContractViolation(f"{what}: {show(value)}")
+
+
+def _number(value: object, what: str) -> float:
+    """`value` as a finite float; bools, strings and None are not numbers here."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        raise _violation(f"{what} is not a number", value)
+    try:
+        number = float(value)
+    except (OverflowError, ValueError, TypeError):
+        raise _violation(f"{what} is not a finite number", value) from None
+    if not math.isfinite(number):
+        raise _violation(f"{what} is not finite", value)
+    return number
+
+
+def _integer(value: object, what: str) -> int:
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):
+        raise _violation(f"{what} is not an integer", value)
+    if abs(int(value)) > 2**63:
+        raise _violation(f"{what} is out of range", value)
+    return int(value)
+
+
+def _text(value: object, what: str) -> str:
+    if not isinstance(value, str):
+        raise _violation(f"{what} is not a str", value)
+    if len(value) > MAX_TEXT:
+        raise ContractViolation(f"{what} is {len(value)} characters long (at most {MAX_TEXT})")
+    return value
+
+
+def _list(value: object, what: str, limit: int = MAX_DETECTIONS) -> list[object]:
+    if not isinstance(value, list):
+        raise ContractViolation(f"{what} is {type(value).__name__}, not a list: {show(value)}")
+    if len(value) > limit:
+        raise ContractViolation(f"{what} has {len(value)} items (at most {limit})")
+    return value
+
+
+def check_detections(value: object, width: int, height: int) -> list[Detection]:
+    """A detector's answer: a list of Detection with finite, ordered boxes in the frame."""
+    items = _list(value, "detections")
+    for i, d in enumerate(items):
+        if not isinstance(d, Detection):
+            raise _violation(f"detection {i} is {type(d).__name__}, not a Detection", d)
+        x1, y1, x2, y2 = (_number(getattr(d, k), f"detection {i} {k}") for k in _BOX)
+        score = _number(d.score, f"detection {i} score")
+        _integer(d.class_id, f"detection {i} class_id")
+        _text(d.label, f"detection {i} label")
+        if not 0.0 <= score <= 1.0:
+            raise _violation(f"detection {i} score outside [0, 1]", d)
+        if not (x1 <= x2 and y1 <= y2):
+            raise _violation(f"detection {i} box has x1 > x2 or y1 > y2", d)
+        if not (x1 <= width and x2 >= 0 and y1 <= height and y2 >= 0):
+            raise _violation(f"detection {i} box lies outside the {width}x{height} frame", d)
+    return value  # type: ignore[return-value]
+
+
+_BOX = ("x1", "y1", "x2", "y2")
+
+
+def check_zone_hits(value: object, detections: Sequence[Detection]) -> list[ZoneHit]:
+    """A zoner's answer: ZoneHits with a Mode level, each about one of `detections`."""
+    given = {id(d) for d in detections}
+    items = _list(value, "zone hits", limit=MAX_DETECTIONS * 16)
+    for i, h in enumerate(items):
+        if not isinstance(h, ZoneHit):
+            raise _violation(f"zone hit {i} is {type(h).__name__}, not a ZoneHit", h)
+        if not isinstance(h.level, Mode):
+            raise _violation(f"zone hit {i} level is not a Mode", h.level)
+        _text(h.zone, f"zone hit {i} zone")
+        if id(h.detection) not in given:
+            raise _violation(f"zone hit {i} is about a detection it was not given", h.detection)
+    return value  # type: ignore[return-value]
+
+
+def check_decision(value: object) -> Decision:
+    """A policy's answer: a Decision with a Mode and a str reason."""
+    if not isinstance(value, Decision):
+        raise _violation(f"{type(value).__name__}, not a Decision", value)
+    if not isinstance(value.mode, Mode):
+        raise _violation("a decision whose mode is not a Mode", value.mode)
+    _text(value.reason, "decision reason")
+    return value
+
+
+def check_robot_state(value: object) -> RobotState:
+    """A robot backend's poll: a RobotState with finite numbers and plain extras."""
+    if not isinstance(value, RobotState):
+        raise _violation(f"{type(value).__name__}, not a RobotState", value)
+    _number(value.t, "robot state t")
+    for name in ("q", "qd"):
+        joints = getattr(value, name)
+        if not isinstance(joints, tuple | list) or len(joints) > 64:
+            raise _violation(f"robot state {name} is not a short tuple", joints)
+        for v in joints:
+            _number(v, f"robot state {name}")
+    for name in ("moving", "awaiting_move"):
+        if not isinstance(getattr(value, name), bool):
+            raise _violation(f"robot state {name} is not a bool", getattr(value, name))
+    if _integer(value.legs_completed, "robot state legs_completed") < 0:
+        raise _violation("robot state legs_completed is negative", value.legs_completed)
+    _text(value.target, "robot state target")
+    if value.fault is not None:
+        _text(value.fault, "robot state fault")
+    _check_extra(value.extra)
+    return value
+
+
+def _check_extra(extra: object) -> None:
+    if not isinstance(extra, dict) or len(extra) > 64:
+        raise _violation("robot state extra is not a small dict", extra)
+    for key, v in extra.items():
+        _text(key, "robot state extra key")
+        if isinstance(v, str):
+            _text(v, f"robot state extra {show(key, 40)}")
+        elif v is not None and not isinstance(v, bool | numbers.Real):
+            raise _violation(f"robot state extra {show(key, 40)} is not a plain scalar", v)
