@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
+from array import array
 from collections import defaultdict
 from pathlib import Path
 from typing import IO, Any
@@ -41,11 +43,84 @@ class EventSink:
             self._out = None
 
 
-class RunStats:
-    """Per-stage timings (ms) and the time spent in each mode on the pipeline clock."""
+class TimingHistogram:
+    """Mean, max and quantiles of a stream of durations (ms) in fixed memory.
+
+    Why: a run may last for days; keeping every sample grows without bound. The
+    counts live in fixed log-spaced bins of relative width GAMMA = (1+ALPHA)/(1-ALPHA),
+    each read back at the point within ALPHA of everything in it, and quantiles
+    interpolate between order statistics exactly as numpy.percentile does. Error
+    bound, for samples in [0, HIGH_MS]: |estimate - exact| <= ALPHA * exact + LOW_MS / 2
+    (ALPHA = 1 %, LOW_MS = 1 us: samples below LOW_MS share one bin). Samples above
+    HIGH_MS (11.6 days) share one bin read back as the largest sample. Every estimate
+    lies within [min, max]; the mean and the max are exact.
+    """
+
+    ALPHA = 0.01
+    GAMMA = (1 + ALPHA) / (1 - ALPHA)
+    LOW_MS = 1e-3
+    HIGH_MS = 1e9
+    BINS = math.ceil(math.log(HIGH_MS / LOW_MS) / math.log(GAMMA))
+    _LOG_GAMMA = math.log(GAMMA)
 
     def __init__(self) -> None:
-        self.timings: dict[str, list[float]] = defaultdict(list)
+        self.counts = array("q", bytes(8 * (self.BINS + 2)))  # underflow, BINS, overflow
+        self.n = 0
+        self.total = 0.0
+        self.min = math.inf
+        self.max = -math.inf
+
+    def add(self, ms: float) -> None:
+        self.counts[self._bin(ms)] += 1
+        self.n += 1
+        self.total += ms
+        if ms < self.min:
+            self.min = ms
+        if ms > self.max:
+            self.max = ms
+
+    def _bin(self, ms: float) -> int:
+        if not ms >= self.LOW_MS:  # also NaN
+            return 0
+        if ms >= self.HIGH_MS:
+            return self.BINS + 1
+        return 1 + min(self.BINS - 1, int(math.log(ms / self.LOW_MS) / self._LOG_GAMMA))
+
+    def _value(self, index: int) -> float:
+        """The value a bin is read back as."""
+        if index == 0:
+            return self.LOW_MS / 2
+        if index == self.BINS + 1:
+            return self.max
+        return self.LOW_MS * self.GAMMA ** (index - 1) * 2 * self.GAMMA / (1 + self.GAMMA)
+
+    def quantile(self, q: float) -> float:
+        """The q-th percentile (0..100), linear between order statistics like numpy."""
+        if self.n == 0:
+            return math.nan
+        rank = (self.n - 1) * q / 100
+        below = math.floor(rank)
+        cumulative = np.cumsum(np.frombuffer(self.counts, dtype=np.int64))
+        lo, hi = np.searchsorted(cumulative, [below, min(below + 1, self.n - 1)], side="right")
+        low, high = self._value(int(lo)), self._value(int(hi))
+        estimate = low + (rank - below) * (high - low)
+        return min(max(estimate, self.min), self.max)
+
+    def summary(self) -> dict[str, float]:
+        return {
+            "mean_ms": round(self.total / self.n, 3),
+            "p50_ms": round(self.quantile(50), 3),
+            "p99_ms": round(self.quantile(99), 3),
+            "max_ms": round(self.max, 3),
+        }
+
+
+class RunStats:
+    """Per-stage timings (ms, as bounded histograms) and the time spent in each mode on the
+    pipeline clock."""
+
+    def __init__(self) -> None:
+        self.timings: dict[str, TimingHistogram] = defaultdict(TimingHistogram)
         self.mode_time: dict[str, float] = {str(m): 0.0 for m in Mode}
         self.frames = 0
         self.commands = 0
@@ -56,7 +131,7 @@ class RunStats:
     def record_frame(self, now: float, mode: Mode, timings_ms: dict[str, float]) -> None:
         self.frames += 1
         for stage, ms in timings_ms.items():
-            self.timings[stage].append(ms)
+            self.timings[stage].add(ms)
         if self._last is not None:
             t_prev, mode_prev = self._last
             self.mode_time[str(mode_prev)] += max(0.0, now - t_prev)
@@ -65,14 +140,6 @@ class RunStats:
         self._last = (now, mode)
 
     def summary(self, wall_s: float) -> dict[str, Any]:
-        stages = {}
-        for stage, values in self.timings.items():
-            arr = np.asarray(values)
-            stages[stage] = {
-                "mean_ms": round(float(arr.mean()), 3),
-                "p50_ms": round(float(np.percentile(arr, 50)), 3),
-                "p99_ms": round(float(np.percentile(arr, 99)), 3),
-            }
         return {
             "frames": self.frames,
             "wall_s": round(wall_s, 3),
@@ -81,5 +148,5 @@ class RunStats:
             "mode_changes": self.mode_changes,
             "commands": self.commands,
             "faults": dict(self.faults),
-            "stages": stages,
+            "stages": {stage: h.summary() for stage, h in self.timings.items()},
         }
