@@ -18,26 +18,13 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
 
 from fencekit.errors import ConfigError
-from fencekit.registry import PluginInfo, Registry
+from fencekit.registry import STAGE_KINDS, PluginInfo, Registry
 
-PLUGIN_SECTIONS: dict[str, str] = {
-    "source": "sources",
-    "detector": "detectors",
-    "zoner": "zoners",
-    "policy": "policies",
-    "optimizer": "optimizers",
-    "robot": "robots",
-}
+PLUGIN_SECTIONS: dict[str, str] = {k.section: k.name for k in STAGE_KINDS}
 """YAML section -> plugin kind."""
 
-DEFAULT_PLUGINS: dict[str, str] = {
-    "detector": "yolov8-onnx",
-    "zoner": "vertical-three",
-    "policy": "paper",
-    "optimizer": "cvxpy-osqp",
-    "robot": "log",
-}
-"""The paper's method; `source` has no default: fencekit never guesses a camera."""
+SECTION_DEFAULTS: dict[str, str] = {k.section: k.default for k in STAGE_KINDS if k.default}
+"""The plugin each section gets when the file leaves it out: the paper's method."""
 
 
 class Section(BaseModel):
@@ -287,7 +274,7 @@ def parse_config(data: Any, registry: Registry) -> Config:
         errors.append("source: required (fencekit never guesses a camera)")
     stages: dict[str, StageChoice] = {}
     for section, kind in PLUGIN_SECTIONS.items():
-        value = data.get(section, DEFAULT_PLUGINS.get(section))
+        value = data.get(section, SECTION_DEFAULTS.get(section))
         if value is None:
             continue
         choice = _resolve(section, kind, value, registry, errors)
@@ -317,16 +304,15 @@ def _resolve(
     if isinstance(value, str):
         value = {"plugin": value}
     if not isinstance(value, dict) or not isinstance(value.get("plugin"), str):
-        errors.append(f"{section}.plugin: required, the name of a {kind[:-1]} plugin")
+        errors.append(f"{section}.plugin: required, the name of a {section} plugin")
         return None
     options = {str(k): v for k, v in value.items() if k != "plugin"}
     name = value["plugin"]
     info = registry.get(kind, name)
     if info is None:
         choices = ", ".join(registry.names(kind)) or "none installed"
-        broken = registry.failed.get(name)
-        why = f"; it failed to load: {broken}" if broken else ""
-        errors.append(f"{section}.plugin: unknown {kind[:-1]} {name!r}{why}; installed: {choices}")
+        why = registry.why_missing(name)
+        errors.append(f"{section}.plugin: unknown {section} {name!r}{why}; installed: {choices}")
         return None
     try:
         settings = info.settings_model.model_validate(options)

@@ -7,11 +7,15 @@ are Protocols, so a plugin needs no base class from fencekit to satisfy them.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from pydantic import BaseModel
 
 from fencekit.errors import FencekitError as FencekitError
 from fencekit.errors import StageFault as StageFault
@@ -202,7 +206,19 @@ class ArmTrace:
 
 @runtime_checkable
 class Source(Protocol):
-    """Produces frames. `read` returns None at the end of a finite source."""
+    """Produces frames, one at a time, on the pipeline's clock.
+
+    Contract:
+    - `open()` before the first `read()`; `close()` always, also after a failure.
+    - `read()` returns the next `Frame`, or None at the end of a finite source (never None
+      for a live one: a live source that cannot deliver raises, and is reopened).
+    - `Frame.pixels` is an HxWx3 uint8 BGR array with H, W >= 1; anything else is a fault.
+    - `Frame.index` increases; `Frame.t_capture` is on the pipeline's clock:
+      `time.monotonic()` when the frame was captured for a `live` source, the file's timeline
+      (seconds from the start) for a replay. A frame older than `safety.max_frame_age_s` when
+      its command would be sent is a fault.
+    - `fps` is the nominal rate (> 0), used for the watchdog default and `--realtime`.
+    """
 
     fps: float
     live: bool
@@ -214,11 +230,36 @@ class Source(Protocol):
 
 @runtime_checkable
 class Detector(Protocol):
+    """Finds people (or other classes) in one frame.
+
+    Contract (checked on every frame by `fencekit.contracts.check_detections`; any breach is a
+    fault, so the arm stops):
+    - returns a `list` of `Detection`, empty when nobody is there. None, a tuple, an array or
+      anything else is a fault, never "nobody".
+    - every coordinate and the score are finite real numbers (not bool, not str);
+      `x1 <= x2`, `y1 <= y2`, in frame pixels, and the box intersects the frame;
+      `0 <= score <= 1`; `class_id` is an int and `label` a str.
+    - it may raise: that is a fault too. It may be slow: the watchdog stops the arm meanwhile,
+      and a result that arrives after its frame is too old is discarded.
+    """
+
     def detect(self, frame: Frame) -> list[Detection]: ...
 
 
 @runtime_checkable
 class Zoner(Protocol):
+    """Places detections in named zones, each zone demanding a mode.
+
+    Contract:
+    - `zones()` returns a `list` of `ZoneHit`; each hit's `detection` is one of the given
+      detections (the same object), `zone` a str, `level` a `Mode`. A detection may be in
+      several zones; the policy applies the most restrictive.
+    - a detection in no zone demands NORMAL; a zoner that wants "anywhere in view is
+      critical" says so with a zone (see `whole-frame`).
+    - `layout()` gives the zone geometry in pixels (JSON-serialisable), for events and views.
+    - pure: the same input gives the same hits.
+    """
+
     def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]: ...
 
     def layout(self, width: int, height: int) -> dict[str, object]:
@@ -228,11 +269,38 @@ class Zoner(Protocol):
 
 @runtime_checkable
 class Policy(Protocol):
+    """Turns zone hits over time into a mode.
+
+    Contract:
+    - returns a `Decision` whose `mode` is a `Mode` and `reason` a str a person can read.
+    - `fault` is not None when any stage failed this frame (or the watchdog tripped): the
+      answer must then be STOP; anything else is itself treated as a fault.
+    - escalation is immediate: a hit demanding SLOW or STOP gives at least that mode on the
+      same call. Only de-escalation may wait (the paper's `t_buffer_s`, `stop_release_s`).
+    - `now` never goes backwards within a run (seconds on the pipeline clock).
+    """
+
     def decide(self, hits: list[ZoneHit], now: float, fault: str | None) -> Decision: ...
 
 
 @runtime_checkable
 class DurationSolver(Protocol):
+    """Picks the next move's duration d.
+
+    The paper's problem: min alpha (d - d_des)^2 + beta (d - d_prev)^2 s.t. d_min <= d <= d_max,
+    with `d_prev` the duration of the last move issued (`motion.d_prev_update: per_move`) or
+    the last solve (`per_frame`), and `d_des` the mode's `motion.d_normal` / `d_slow`.
+
+    Contract:
+    - returns a `Solution`. The controller uses it only when `status` is exactly "optimal"
+      and `d` is finite and within [d_min, d_max] (1e-9 slack, then clipped); anything else is
+      a fault, so the arm stops. A solver that cannot answer says so in `status`.
+    - `mult_lower`, `mult_upper` are the KKT multipliers of the two bounds (>= 0, zero for an
+      inactive bound): grad - mult_lower + mult_upper = 0 at d. A solver of another objective
+      (e.g. rate limits) may leave them 0; it must still respect the bounds.
+    - called on the control thread once per issued move (or per frame): keep it fast.
+    """
+
     def solve(self, problem: DurationProblem) -> Solution: ...
 
 
@@ -240,10 +308,17 @@ class DurationSolver(Protocol):
 class RobotBackend(Protocol):
     """Executes commands on an arm that cycles between waypoints A and B.
 
-    `execute` with NORMAL/SLOW moves toward the current target taking `duration`
-    seconds from where the arm is now (interrupting any running move); with STOP
-    it halts. `halt` must be safe to call from another thread (the watchdog).
-    `poll(now)` advances simulated arms to `now` and returns the current state.
+    Contract:
+    - `connect()` before the first command; `close()` at the end, after which `execute`
+      must raise (never silently drop a command).
+    - `execute` with NORMAL/SLOW moves toward the current target taking `duration` seconds
+      from where the arm is now (interrupting any running move); with STOP it halts. Every
+      command is in the audit log before `execute` is called. The last command of every run
+      is a STOP with `frame_index` -1.
+    - `halt(reason)` stops the arm and must be safe to call from another thread at any time
+      (the watchdog and the signal handler call it), also during `execute` or `poll`.
+    - `poll(now)` returns the current `RobotState` (simulated arms advance to `now`); a
+      backend that cannot be trusted (disconnected, protective stop) sets `fault`.
     """
 
     def connect(self) -> None: ...
@@ -251,3 +326,26 @@ class RobotBackend(Protocol):
     def halt(self, reason: str) -> None: ...
     def poll(self, now: float) -> RobotState: ...
     def close(self) -> None: ...
+
+
+StageT_contra = TypeVar("StageT_contra", contravariant=True)
+SettingsT = TypeVar("SettingsT", bound="BaseModel")
+
+
+class Register(Protocol[StageT_contra]):
+    """The callable a `register_*` hook receives; `Register[Zoner]` registers zoners.
+
+    `register(name, factory, settings_model, description=None)`: `factory(settings)` builds
+    the stage from a validated, frozen instance of `settings_model` (a `PluginSettings`
+    subclass: unknown keys are errors) and must return an object satisfying the kind's
+    Protocol. `description` defaults to the first line of the factory's docstring; `name` is
+    what a config's `plugin:` key selects and must be unique within the kind.
+    """
+
+    def __call__(
+        self,
+        name: str,
+        factory: Callable[[SettingsT], StageT_contra],
+        settings_model: type[SettingsT],
+        description: str | None = None,
+    ) -> None: ...

@@ -13,7 +13,7 @@ from pydantic import Field, field_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import Detection, Frame, StageFault
+from fencekit.types import Detection, Detector, Frame, Register, StageFault
 
 
 class SimulatedSettings(PluginSettings):
@@ -101,5 +101,5 @@ def _box(
 
 
 @hookimpl
-def register_detectors(register):
+def register_detectors(register: Register[Detector]) -> None:
     register("simulated", SimulatedDetector, SimulatedSettings)

@@ -19,17 +19,18 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-import cv2
 import numpy as np
 import numpy.typing as npt
-import onnxruntime as ort
 from pydantic import Field, field_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import Detection, FencekitError, Frame, StageFault
+from fencekit.types import Detection, Detector, FencekitError, Frame, Register, StageFault
+
+if TYPE_CHECKING:  # onnxruntime and OpenCV load when a detector is built, not at start-up
+    import onnxruntime as ort
 
 log = logging.getLogger("fencekit.detector")
 
@@ -42,15 +43,12 @@ ScoreMode = Literal["auto", "probabilities", "logits"]
 F32 = npt.NDArray[np.float32]
 
 _OPT_LEVELS = {
-    "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
-    "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
-    "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
-    "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+    "disable": "ORT_DISABLE_ALL",
+    "basic": "ORT_ENABLE_BASIC",
+    "extended": "ORT_ENABLE_EXTENDED",
+    "all": "ORT_ENABLE_ALL",
 }
-_EXEC_MODES = {
-    "sequential": ort.ExecutionMode.ORT_SEQUENTIAL,
-    "parallel": ort.ExecutionMode.ORT_PARALLEL,
-}
+_EXEC_MODES = {"sequential": "ORT_SEQUENTIAL", "parallel": "ORT_PARALLEL"}
 
 
 def _model_from_env() -> Path | None:
@@ -395,6 +393,8 @@ class YoloV8Detector:
 
     @staticmethod
     def _open_session(path: Path, s: YoloV8Settings) -> ort.InferenceSession:
+        import onnxruntime as ort
+
         available = ort.get_available_providers()
         missing = [p for p in s.providers if p not in available]
         if missing:
@@ -405,8 +405,10 @@ class YoloV8Detector:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = s.intra_op_threads
         opts.inter_op_num_threads = s.inter_op_threads
-        opts.graph_optimization_level = _OPT_LEVELS[s.graph_optimization]
-        opts.execution_mode = _EXEC_MODES[s.execution_mode]
+        opts.graph_optimization_level = getattr(
+            ort.GraphOptimizationLevel, _OPT_LEVELS[s.graph_optimization]
+        )
+        opts.execution_mode = getattr(ort.ExecutionMode, _EXEC_MODES[s.execution_mode])
         opts.add_session_config_entry("session.intra_op.allow_spinning", str(int(s.allow_spinning)))
         try:
             return ort.InferenceSession(str(path), sess_options=opts, providers=s.providers)
@@ -526,6 +528,8 @@ class YoloV8Detector:
             self._resized = np.empty((geo.new_h, geo.new_w, 3), np.uint8)
             self._planes = [np.empty((geo.new_h, geo.new_w), np.uint8) for _ in range(3)]
             self._tensor_for = (h, w)
+        import cv2
+
         src = frame if frame.flags.c_contiguous else np.ascontiguousarray(frame)
         cv2.resize(src, (geo.new_w, geo.new_h), dst=self._resized, interpolation=cv2.INTER_LINEAR)
         cv2.split(self._resized, self._planes)
@@ -620,5 +624,5 @@ class YoloV8Detector:
 
 
 @hookimpl
-def register_detectors(register: Any) -> None:
+def register_detectors(register: Register[Detector]) -> None:
     register("yolov8-onnx", YoloV8Detector, YoloV8Settings)

@@ -8,7 +8,7 @@ from pydantic import Field
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import Decision, Mode, ZoneHit
+from fencekit.types import Decision, Mode, Policy, Register, ZoneHit
 
 
 class PaperPolicySettings(PluginSettings):
@@ -75,5 +75,5 @@ def _who(hits: list[ZoneHit], level: Mode) -> str:
 
 
 @hookimpl
-def register_policies(register):
+def register_policies(register: Register[Policy]) -> None:
     register("paper", PaperPolicy, PaperPolicySettings)

@@ -12,7 +12,7 @@ from pydantic import Field
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import Command, Mode, RobotState
+from fencekit.types import Command, Mode, Register, RobotBackend, RobotState
 
 
 class LogRobotSettings(PluginSettings):
@@ -87,5 +87,5 @@ class LogRobot:
 
 
 @hookimpl
-def register_robots(register):
+def register_robots(register: Register[RobotBackend]) -> None:
     register("log", LogRobot, LogRobotSettings)

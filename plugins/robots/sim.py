@@ -24,7 +24,16 @@ from pydantic import Field, model_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import ArmTrace, Command, CommandEffect, Mode, RobotState, StageFault
+from fencekit.types import (
+    ArmTrace,
+    Command,
+    CommandEffect,
+    Mode,
+    Register,
+    RobotBackend,
+    RobotState,
+    StageFault,
+)
 
 Pose = tuple[float, float, float, float, float, float]
 EPS = 1e-9
@@ -329,5 +338,5 @@ class SimArm:
 
 
 @hookimpl
-def register_robots(register):
+def register_robots(register: Register[RobotBackend]) -> None:
     register("sim", SimArm, SimArmSettings)

@@ -28,7 +28,15 @@ from pydantic import Field, field_validator, model_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import Command, FencekitError, Mode, RobotState, StageFault
+from fencekit.types import (
+    Command,
+    FencekitError,
+    Mode,
+    Register,
+    RobotBackend,
+    RobotState,
+    StageFault,
+)
 
 RTDE_PORT = 30004
 JOINT_NAMES = ("base", "shoulder", "elbow", "wrist 1", "wrist 2", "wrist 3")
@@ -778,5 +786,5 @@ class URRtdeRobot:
 
 
 @hookimpl
-def register_robots(register: Any) -> None:
+def register_robots(register: Register[RobotBackend]) -> None:
     register("ur-rtde", URRtdeRobot, URRtdeSettings)

@@ -8,7 +8,7 @@ from pydantic import Field, model_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import Detection, Mode, ZoneHit
+from fencekit.types import Detection, Mode, Register, ZoneHit, Zoner
 
 Rule = Literal["overlap", "center", "bottom-center"]
 
@@ -74,5 +74,5 @@ class VerticalThreeZoner:
 
 
 @hookimpl
-def register_zoners(register):
+def register_zoners(register: Register[Zoner]) -> None:
     register("vertical-three", VerticalThreeZoner, VerticalThreeSettings)

@@ -8,7 +8,7 @@ from pydantic import Field
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import Detection, Mode, ZoneHit
+from fencekit.types import Detection, Mode, Register, ZoneHit, Zoner
 
 
 class WholeFrameSettings(PluginSettings):
@@ -29,5 +29,5 @@ class WholeFrameZoner:
 
 
 @hookimpl
-def register_zoners(register):
+def register_zoners(register: Register[Zoner]) -> None:
     register("whole-frame", WholeFrameZoner, WholeFrameSettings)

@@ -28,9 +28,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from fencekit import hookimpl
 from fencekit.config import (
-    DEFAULT_PLUGINS,
     PLAIN_SECTIONS,
     PLUGIN_SECTIONS,
+    SECTION_DEFAULTS,
     Config,
     ConfigError,
     format_errors,
@@ -270,7 +270,7 @@ def merge(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for section, value in overrides.items():
         if section in PLUGIN_SECTIONS:
-            current = _as_section(out.get(section, DEFAULT_PLUGINS.get(section)))
+            current = _as_section(out.get(section, SECTION_DEFAULTS.get(section)))
             new = _as_section(value)
             same = isinstance(new, dict) and new.get(
                 "plugin", current.get("plugin")
