@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import signal
@@ -19,8 +20,14 @@ from fencekit.errors import user_errors
 from fencekit.registry import KINDS, Registry, load_registry
 
 
+@functools.cache
+def _registry() -> Registry:
+    """The plugins, loaded once per `fencekit` process (commands and configs share them)."""
+    return load_registry()
+
+
 def registry_with_warnings() -> Registry:
-    registry = load_registry()
+    registry = _registry()
     for problem in registry.errors:
         click.echo(f"warning: {problem}", err=True)
     return registry
@@ -175,8 +182,7 @@ def audit(log_path: str, as_json: bool) -> None:
 
 def _add_commands() -> None:
     """Let every installed tool add its subcommands (`register_commands`)."""
-    registry = load_registry()
-    for problem in registry.add_commands(cli):
+    for problem in _registry().add_commands(cli):
         click.echo(f"warning: {problem}", err=True)
 
 
