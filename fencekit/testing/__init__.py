@@ -1,1 +1,76 @@
-"""fencekit's conformance kit for plugin authors: hypothesis strategies and one check per kind."""
+"""fencekit's conformance kit: prove a plugin keeps the safety rules, with hypothesis.
+
+    pip install 'fencekit[testing]'
+
+    from fencekit.testing import check_zoner, plugin_factory
+
+    def test_my_zoner_keeps_the_rules():
+        check_zoner(plugin_factory("zoner", "my-zoner", {"margin_px": 20}))
+
+One check per plugin kind (`check_detector`, `check_zoner`, `check_policy`, `check_robot`,
+`check_duration_solver`), each a plain function that runs hypothesis itself with a modest
+budget (`max_examples=`, or FENCEKIT_MAX_EXAMPLES / `pytest --fencekit-max-examples` for all)
+and fails with a message naming the plugin, the rule and the shrunk input. The strategies they
+draw from are public, for an author's own properties. The rules are the stage Protocols'
+contracts in fencekit/types.py; the output checks are the pipeline's (fencekit/contracts.py).
+"""
+
+from fencekit.testing._checks import (
+    DEFAULT_EXAMPLES,
+    EXAMPLES_ENV,
+    DetectorRules,
+    PolicyRules,
+    RobotRules,
+    ZonerRules,
+    check_detector,
+    check_policy,
+    check_robot,
+    check_zoner,
+)
+from fencekit.testing._plugins import build_plugin, installed_registry, plugin_factory
+from fencekit.testing._strategies import (
+    BOX_KINDS,
+    EXTREME_SIZES,
+    Instant,
+    RobotStep,
+    command_scripts,
+    detection_lists,
+    detections,
+    frame_sizes,
+    frames,
+    mode_sequences,
+    modes,
+    timelines,
+    zone_hits,
+    zone_layouts,
+)
+
+__all__ = [
+    "BOX_KINDS",
+    "DEFAULT_EXAMPLES",
+    "EXAMPLES_ENV",
+    "EXTREME_SIZES",
+    "DetectorRules",
+    "Instant",
+    "PolicyRules",
+    "RobotRules",
+    "RobotStep",
+    "ZonerRules",
+    "build_plugin",
+    "check_detector",
+    "check_policy",
+    "check_robot",
+    "check_zoner",
+    "command_scripts",
+    "detection_lists",
+    "detections",
+    "frame_sizes",
+    "frames",
+    "installed_registry",
+    "mode_sequences",
+    "modes",
+    "plugin_factory",
+    "timelines",
+    "zone_hits",
+    "zone_layouts",
+]

@@ -1,0 +1,584 @@
+"""One conformance check per plugin kind: the safety rules, tried on many generated inputs.
+
+Each check is a plain function a plugin author calls from a test. It runs hypothesis itself
+(a modest budget by default; `max_examples=` or FENCEKIT_MAX_EXAMPLES raises it) and fails
+with an AssertionError that names the plugin, the broken rule and the (shrunk) input. The
+rules are the stage Protocols' contracts (fencekit/types.py); the output checks are the
+pipeline's own (fencekit/contracts.py), so a plugin that passes here is not a fault there.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fencekit import contracts
+from fencekit.contracts import ContractViolation, show
+from fencekit.testing._plugins import describe
+from fencekit.testing._strategies import (
+    EXTREME_SIZES,
+    Instant,
+    RobotStep,
+    command_scripts,
+    detection_lists,
+    detections,
+    finite_or_not,
+    frame_sizes,
+    frames,
+    timelines,
+    _pixels,
+)
+from fencekit.types import Command, Detection, Frame, Mode, RobotState, ZoneHit
+
+EXAMPLES_ENV = "FENCEKIT_MAX_EXAMPLES"
+DEFAULT_EXAMPLES = {"zoner": 50, "policy": 50, "detector": 10, "robot": 5}
+"""Per check: enough to find the usual mistakes in a second or two on a small machine."""
+
+
+# ---------------------------------------------------------------------------- the rules
+class ZonerRules:
+    OUTPUT = "zones() returns a list of ZoneHit, each about one of the given boxes, level a Mode"
+    EMPTY = "no people, no hits: zones([]) is []"
+    EVERY_BOX = "every box lands in a zone (pass covers_frame=False for a zoner with free space)"
+    ALONE = (
+        "the most restrictive wins: each box gets the zones it gets alone, whoever else is "
+        "in view (another person never hides or lowers it)"
+    )
+    PURE = "pure: the same boxes give the same hits"
+    UNTOUCHED = "zones() leaves the list of boxes it was given as it was"
+    LAYOUT = "layout() is a JSON-serialisable dict, the same every call, naming every hit's zone"
+    MONOTONE = "monotone: moving a box toward {toward} never lowers the mode it demands"
+
+
+class PolicyRules:
+    OUTPUT = "decide() returns a Decision whose mode is a Mode and reason a str"
+    FAULT = "fault => STOP, every time"
+    ESCALATION = "escalation is immediate: a hit demanding SLOW or STOP gets at least that at once"
+    HOLD = "de-escalation only after the holds: {mode} is kept {hold:g} s after it was last demanded"
+    RELEASE = "the holds are exactly as declared: once they have passed, the mode is what is demanded"
+    INSTANT = "never de-escalates within the same instant (two calls with the same now)"
+    ODD_NOW = (
+        "a NaN or infinite `now` releases nothing: the policy raises (the pipeline then STOPs) "
+        "or answers at least the previous mode, and later calls keep every hold"
+    )
+
+
+class RobotRules:
+    CONNECT = "connect() succeeds (the check needs a reachable arm or emulator)"
+    STATE = "poll() returns a RobotState (finite numbers, bool flags, plain extras)"
+    EXECUTE = "execute() accepts every valid command (NORMAL/SLOW with a duration, STOP)"
+    MOVES = "a move command makes the arm move (else the STOP rules would prove nothing)"
+    STOPS = "STOP => not moving: after a STOP, poll() says not moving within {within:g} s"
+    STILL = "after a STOP the arm stays still until the next move"
+    HALT_STOPS = "halt() stops a moving arm: not moving within {within:g} s"
+    HALT_THREAD = "halt() is safe from another thread while execute() and poll() run"
+    CLOSED = "execute() after close() raises (a command is never dropped silently)"
+    CLOSE_TWICE = "close() may be called twice (the pipeline closes after a failure too)"
+
+
+class DetectorRules:
+    NONE = "0 people is an empty list, never None"
+    OUTPUT = (
+        "detect() returns a list of Detection: finite ordered boxes in frame coordinates "
+        "(intersecting the frame), scores in [0, 1]"
+    )
+    EMPTY = "a frame with nobody in it (black, white, gray) gives a list"
+    EXTREME = "every frame size from 1x1 and 1 pixel high up to 4K gives a list"
+    RANDOM = "any frame (noise, gradients, blobs, any size) gives a list"
+    PIXELS = "detect() leaves the frame's pixels as they were (later stages draw on them)"
+
+
+# ------------------------------------------------------------------------------ machinery
+def _budget(max_examples: int | None, kind: str) -> int:
+    if max_examples is not None:
+        return max(int(max_examples), 1)
+    raw = os.environ.get(EXAMPLES_ENV, "").strip()
+    return max(int(raw), 1) if raw else DEFAULT_EXAMPLES[kind]
+
+
+_QUIET = [
+    HealthCheck.too_slow,
+    HealthCheck.data_too_large,
+    HealthCheck.filter_too_much,
+    HealthCheck.large_base_example,
+]
+
+
+def _run(body: Callable[[Any], None], strategy: st.SearchStrategy[Any], examples: int) -> None:
+    """Run `body` on `examples` values of `strategy`; hypothesis shrinks the first failure."""
+    test = settings(
+        max_examples=examples,
+        deadline=None,
+        suppress_health_check=_QUIET,
+        report_multiple_bugs=False,
+    )(
+        given(strategy)(body)
+    )
+    test()
+
+
+def _broke(who: str, rule: str, call: str, detail: str) -> str:
+    return f"{who} breaks the rule: {rule}\n  input: {call}\n  {detail}"
+
+
+def _call(who: str, rule: str, call: str, fn: Callable[..., Any], *args: Any) -> Any:
+    try:
+        return fn(*args)
+    except Exception as exc:
+        detail = f"raised {type(exc).__name__}: {show(str(exc), 300)}"
+        raise AssertionError(_broke(who, rule, call, detail)) from exc
+
+
+def _contract(who: str, rule: str, call: str, check: Callable[..., Any], *args: Any) -> None:
+    try:
+        check(*args)
+    except ContractViolation as exc:
+        raise AssertionError(_broke(who, rule, call, f"got {exc}")) from None
+
+
+def _instance(obj: Any, method: str, kind: str) -> Any:
+    """A plugin instance, or one built from a zero-argument factory."""
+    if hasattr(obj, method) and not isinstance(obj, type):
+        return obj
+    if callable(obj):
+        built = obj()
+        if not hasattr(built, method):
+            raise TypeError(f"{kind} factory {obj!r} built {built!r}, which has no {method}()")
+        return built
+    raise TypeError(f"expected a {kind} (with {method}()) or a factory of one, got {obj!r}")
+
+
+def _factory(obj: Any, method: str, kind: str) -> Callable[[], Any]:
+    if hasattr(obj, method) and not isinstance(obj, type):
+        raise TypeError(
+            f"check_{kind} needs a factory (a {kind} keeps state between calls, so each example "
+            f"starts a fresh one), e.g. plugin_factory({kind!r}, NAME) or lambda: My{kind.capitalize()}(...)"
+        )
+    if not callable(obj):
+        raise TypeError(f"expected a factory of {kind}s, got {obj!r}")
+    return obj  # type: ignore[no-any-return]
+
+
+def _who(obj: Any, kind: str, name: str | None, factory: Any = None) -> str:
+    if name:
+        return describe(obj, kind, name)
+    label = getattr(factory, "fencekit_label", None)
+    return label if isinstance(label, str) else describe(obj, kind)
+
+
+# ---------------------------------------------------------------------------------- zoner
+def _demand(hits: Sequence[ZoneHit]) -> Mode:
+    return max((h.level for h in hits), default=Mode.NORMAL)
+
+
+def _signature(hits: Sequence[ZoneHit]) -> list[tuple[int, str, int]]:
+    return sorted((id(h.detection), h.zone, int(h.level)) for h in hits)
+
+
+def check_zoner(
+    zoner: Any,
+    *,
+    covers_frame: bool = True,
+    monotone_toward: tuple[float | None, float | None] | None = None,
+    sizes: st.SearchStrategy[tuple[int, int]] | None = None,
+    max_examples: int | None = None,
+    name: str | None = None,
+) -> None:
+    """Check a zoner (or a zero-argument factory of one) against the zoner rules.
+
+    Boxes are drawn inside the frame, on its edges, crossing it and degenerate, in frames from
+    1x1 to 4K. `covers_frame`: every box must land in some zone (False for a layout with free
+    space, where a box demands NORMAL). `monotone_toward=(fx, fy)`: a point in fractions of W
+    and H (None: that axis is free) such that moving a box toward it never lowers its mode;
+    e.g. (0.5, None) for vertical bands whose strictest band holds the centre.
+    """
+    z = _instance(zoner, "zones", "zoner")
+    who = _who(z, "zoner", name, zoner)
+    examples = _budget(max_examples, "zoner")
+    sizes = sizes if sizes is not None else frame_sizes()
+
+    def zones(dets: list[Detection], w: int, h: int, rule: str) -> list[ZoneHit]:
+        call = f"zones({show(dets, 400)}, width={w}, height={h})"
+        given_list = list(dets)
+        hits = _call(who, rule, call, z.zones, given_list, w, h)
+        _contract(who, ZonerRules.OUTPUT, call, contracts.check_zone_hits, hits, dets)
+        untouched = len(given_list) == len(dets) and all(
+            a is b for a, b in zip(given_list, dets, strict=True)
+        )
+        assert untouched, _broke(who, ZonerRules.UNTOUCHED, call, f"list became {show(given_list)}")
+        return list(hits)
+
+    def layout_names(w: int, h: int) -> set[str]:
+        call = f"layout(width={w}, height={h})"
+        first = _call(who, ZonerRules.LAYOUT, call, z.layout, w, h)
+        assert isinstance(first, dict) and all(isinstance(k, str) for k in first), _broke(
+            who, ZonerRules.LAYOUT, call, f"got {show(first)}"
+        )
+        try:
+            text = json.dumps(first, allow_nan=False, sort_keys=True)
+        except (TypeError, ValueError) as exc:
+            raise AssertionError(_broke(who, ZonerRules.LAYOUT, call, f"{exc}")) from None
+        again = json.dumps(_call(who, ZonerRules.LAYOUT, call, z.layout, w, h), sort_keys=True)
+        assert again == text, _broke(who, ZonerRules.LAYOUT, call, "two calls differ")
+        return set(first)
+
+    for w, h in EXTREME_SIZES:
+        layout_names(w, h)
+        got = zones([], w, h, ZonerRules.EMPTY)
+        assert got == [], _broke(who, ZonerRules.EMPTY, f"zones([], {w}, {h})", f"got {show(got)}")
+
+    @st.composite
+    def cases(draw: st.DrawFn) -> tuple[int, int, list[Detection]]:
+        w, h = draw(sizes)
+        return w, h, draw(detection_lists(w, h))
+
+    def zoner_boxes(case: tuple[int, int, list[Detection]]) -> None:
+        w, h, dets = case
+        call = f"zones({show(dets, 400)}, width={w}, height={h})"
+        hits = zones(dets, w, h, ZonerRules.OUTPUT)
+        for det in dets:
+            mine = [hit for hit in hits if hit.detection is det]
+            if covers_frame:
+                assert mine, _broke(who, ZonerRules.EVERY_BOX, call, f"{show(det)} is in no zone")
+            alone = zones([det], w, h, ZonerRules.ALONE)
+            pairs = sorted((hit.zone, int(hit.level)) for hit in mine)
+            alone_pairs = sorted((hit.zone, int(hit.level)) for hit in alone)
+            assert pairs == alone_pairs, _broke(
+                who,
+                ZonerRules.ALONE,
+                call,
+                f"{show(det)} alone is in {alone_pairs}, with the others in {pairs}",
+            )
+        again = zones(dets, w, h, ZonerRules.PURE)
+        assert _signature(again) == _signature(hits), _broke(
+            who, ZonerRules.PURE, call, f"first {show(hits, 200)}, then {show(again, 200)}"
+        )
+        missing = {hit.zone for hit in hits} - layout_names(w, h)
+        assert not missing, _broke(
+            who, ZonerRules.LAYOUT, f"layout({w}, {h})", f"no entry for zones {sorted(missing)}"
+        )
+
+    _run(zoner_boxes, cases(), examples)
+    if monotone_toward is None:
+        return
+    fx, fy = monotone_toward
+    rule = ZonerRules.MONOTONE.format(toward=f"({fx}, {fy}) of the frame")
+
+    @st.composite
+    def moves(draw: st.DrawFn) -> tuple[int, int, Detection, float]:
+        w, h = draw(sizes)
+        return w, h, draw(detections(w, h)), draw(st.sampled_from([0.0, 1.0]) | st.floats(0, 1))
+
+    def zoner_moves(case: tuple[int, int, Detection, float]) -> None:
+        w, h, det, t = case
+        dx = 0.0 if fx is None else t * (fx * w - (det.x1 + det.x2) / 2)
+        dy = 0.0 if fy is None else t * (fy * h - (det.y1 + det.y2) / 2)
+        moved = Detection(det.x1 + dx, det.y1 + dy, det.x2 + dx, det.y2 + dy, det.score)
+        before = _demand(zones([det], w, h, rule))
+        after = _demand(zones([moved], w, h, rule))
+        assert after >= before, _broke(
+            who,
+            rule,
+            f"{show(det)} moved to {show(moved)} in {w}x{h}",
+            f"demanded {before}, then {after}",
+        )
+
+    _run(zoner_moves, moves(), examples)
+
+
+# --------------------------------------------------------------------------------- policy
+def check_policy(
+    policy_factory: Callable[[], Any],
+    *,
+    holds: Mapping[Mode, float] | None = None,
+    max_examples: int | None = None,
+    name: str | None = None,
+) -> None:
+    """Check a policy factory (each example starts a fresh policy) against the policy rules.
+
+    `holds` declares how long each mode is kept after it was last demanded (a fault demands
+    STOP), e.g. the paper's `{Mode.STOP: stop_release_s, Mode.SLOW: t_buffer_s}`; the check
+    then requires exactly those holds. Without it, the generic rule applies: the mode never
+    drops between two calls at the same instant. Odd inputs (NaN, infinite `now`) follow.
+    """
+    factory = _factory(policy_factory, "decide", "policy")
+    first = factory()
+    who = _who(first, "policy", name, factory)
+    examples = _budget(max_examples, "policy")
+    declared = {Mode(m): float(s) for m, s in (holds or {}).items()}
+    if any(m == Mode.NORMAL or not s >= 0 for m, s in declared.items()):
+        raise ValueError(f"holds are {{Mode.SLOW or Mode.STOP: seconds >= 0}}, got {holds!r}")
+
+    def run(timeline: list[Instant], odd: Mapping[int, float]) -> None:
+        p = factory()
+        last = {m: -math.inf for m in declared}
+        previous: Mode | None = None
+        previous_now = math.nan
+        for i, step in enumerate(timeline):
+            now = odd.get(i, step.now)
+            call = f"call {i + 1} of {len(timeline)}: decide({show(step.hits, 300)}, now={now!r}, "
+            call += f"fault={step.fault!r}), after {show(timeline[:i], 300)}"
+            is_odd = not math.isfinite(now)
+            try:
+                got = p.decide(list(step.hits), now, step.fault)
+            except Exception as exc:
+                if is_odd:
+                    continue  # refusing a NaN clock is fine: the pipeline STOPs
+                detail = f"raised {type(exc).__name__}: {show(str(exc), 300)}"
+                raise AssertionError(_broke(who, PolicyRules.OUTPUT, call, detail)) from exc
+            _contract(who, PolicyRules.OUTPUT, call, contracts.check_decision, got)
+            mode, demanded = got.mode, step.demanded
+            if step.fault is not None:
+                assert mode == Mode.STOP, _broke(who, PolicyRules.FAULT, call, f"got {got}")
+            assert mode >= demanded, _broke(
+                who, PolicyRules.ESCALATION, call, f"demanded {demanded}, got {got}"
+            )
+            if is_odd:
+                floor = previous or Mode.NORMAL
+                assert mode >= floor, _broke(
+                    who, PolicyRules.ODD_NOW, call, f"previous {floor}, got {got}"
+                )
+                previous = mode
+                continue
+            for m in declared:
+                if demanded >= m:
+                    last[m] = now
+            held = [m for m in declared if now - last[m] < declared[m]]
+            for m in held:
+                rule = PolicyRules.HOLD.format(mode=m, hold=declared[m])
+                if odd and i > min(odd):
+                    rule = f"{PolicyRules.ODD_NOW}; {rule}"
+                assert mode >= m, _broke(
+                    who, rule, call, f"last demanded at {last[m]!r}, got {got}"
+                )
+            if declared and not (odd and i > min(odd)):
+                floor = max([demanded, *held])
+                assert mode <= floor, _broke(
+                    who, PolicyRules.RELEASE, call, f"expected {floor}, got {got}"
+                )
+            if not declared and previous is not None and now == previous_now:
+                assert mode >= previous, _broke(
+                    who, PolicyRules.INSTANT, call, f"first {previous}, then {got}"
+                )
+            previous, previous_now = mode, now
+
+    gaps = sorted(set(declared.values()))
+    def policy_timeline(timeline: list[Instant]) -> None:
+        run(timeline, {})
+
+    _run(policy_timeline, timelines(gaps=gaps), examples)
+
+    @st.composite
+    def odd_cases(draw: st.DrawFn) -> tuple[list[Instant], dict[int, float]]:
+        timeline = draw(timelines(gaps=gaps, max_size=20))
+        where = draw(st.lists(st.integers(0, len(timeline) - 1), min_size=1, max_size=3))
+        return timeline, {i: draw(finite_or_not()) for i in sorted(set(where))}
+
+    def policy_odd_now(case: tuple[list[Instant], dict[int, float]]) -> None:
+        run(*case)
+
+    _run(policy_odd_now, odd_cases(), examples)
+
+
+# ---------------------------------------------------------------------------------- robot
+class _Clock:
+    """Simulated seconds from 0 (no sleeping), or the wall's monotonic clock."""
+
+    def __init__(self, realtime: bool):
+        self.realtime = realtime
+        self.t = 0.0
+
+    def now(self) -> float:
+        return time.monotonic() if self.realtime else self.t
+
+    def advance(self, seconds: float) -> None:
+        if self.realtime:
+            time.sleep(seconds)
+        else:
+            self.t += seconds
+
+
+def check_robot(
+    robot_factory: Callable[[], Any],
+    *,
+    realtime: bool = False,
+    durations: tuple[float, float] = (4.0, 11.0),
+    stop_within_s: float = 2.0,
+    poll_period_s: float = 0.02,
+    max_examples: int | None = None,
+    name: str | None = None,
+) -> None:
+    """Check a robot backend factory (a fresh, unconnected backend per example).
+
+    Each example connects, runs a random command script (optionally with a second thread
+    calling halt() all along), then a move, a STOP, a move and a halt, closes, and tries a
+    command after close. Time is simulated (`poll(now)` with now from 0, no sleeping) unless
+    `realtime`, for backends driven by the wall clock (a real arm or an emulator): then the
+    check sleeps, so keep `max_examples` small.
+    """
+    factory = _factory(robot_factory, "execute", "robot")
+    examples = _budget(max_examples, "robot")
+    lo, _ = durations
+    max_gap = 0.3 if realtime else 1.0
+
+    def robot_script(case: tuple[list[RobotStep], bool]) -> None:
+        script, with_halter = case
+        robot = factory()
+        me = _who(robot, "robot", name, factory)
+        clock = _Clock(realtime)
+        seq = 0
+
+        def poll(rule: str, call: str) -> RobotState:
+            now = clock.now()
+            state = _call(me, rule, f"poll({now!r}) {call}", robot.poll, now)
+            _contract(me, RobotRules.STATE, f"poll({now!r}) {call}", contracts.check_robot_state, state)
+            return state  # type: ignore[no-any-return]
+
+        def execute(mode: Mode, d: float | None, rule: str, call: str) -> Command:
+            nonlocal seq
+            seq += 1
+            command = Command(mode, d, "conformance check", seq, clock.now(), seq)
+            _call(me, rule, f"execute({show(command, 200)}) {call}", robot.execute, command)
+            return command
+
+        def settle(rule: str, call: str) -> None:
+            deadline = clock.now() + stop_within_s
+            while (state := poll(rule, call)).moving:
+                assert clock.now() < deadline, _broke(
+                    me, rule, call, f"still moving after {stop_within_s:g} s: {show(state, 300)}"
+                )
+                clock.advance(poll_period_s)
+            for _ in range(5):
+                clock.advance(poll_period_s)
+                state = poll(RobotRules.STILL, call)
+                assert not state.moving, _broke(me, RobotRules.STILL, call, show(state, 300))
+
+        def start_moving(call: str) -> None:
+            execute(Mode.NORMAL, lo, RobotRules.EXECUTE, call)
+            deadline = clock.now() + stop_within_s
+            while not (state := poll(RobotRules.MOVES, call)).moving:
+                assert clock.now() < deadline, _broke(
+                    me, RobotRules.MOVES, call, f"not moving {stop_within_s:g} s later: {show(state, 300)}"
+                )
+                clock.advance(poll_period_s)
+
+        story = f"script {show(script, 300)}" + (" with halt() from another thread" if with_halter else "")
+        _call(me, RobotRules.CONNECT, "connect()", robot.connect)
+        try:
+            poll(RobotRules.STATE, "after connect()")
+            halter = _Halter(robot) if with_halter else None
+            try:
+                for step in script:
+                    execute(step.mode, step.duration, RobotRules.EXECUTE, story)
+                    poll(RobotRules.STATE, story)
+                    if step.mode == Mode.STOP:
+                        settle(RobotRules.STOPS.format(within=stop_within_s), f"after STOP in {story}")
+                        continue
+                    waited = 0.0
+                    while waited < step.gap:
+                        clock.advance(min(poll_period_s * 5, step.gap - waited))
+                        waited += poll_period_s * 5
+                        poll(RobotRules.STATE, story)
+            finally:
+                problem = halter.stop() if halter is not None else None
+            assert problem is None, _broke(me, RobotRules.HALT_THREAD, story, problem or "")
+            tail = f"a move, then STOP, after {story}"
+            start_moving(tail)
+            execute(Mode.STOP, None, RobotRules.EXECUTE, tail)
+            settle(RobotRules.STOPS.format(within=stop_within_s), tail)
+            tail = f"a move, then halt(), after {story}"
+            start_moving(tail)
+            _call(me, RobotRules.HALT_STOPS, f"halt() {tail}", robot.halt, "conformance check")
+            settle(RobotRules.HALT_STOPS.format(within=stop_within_s), tail)
+        finally:
+            _call(me, RobotRules.CLOSE_TWICE, f"close() after {story}", robot.close)
+        command = Command(Mode.NORMAL, lo, "conformance check: after close", seq + 1, clock.now())
+        try:
+            robot.execute(command)
+        except Exception:
+            pass
+        else:
+            raise AssertionError(
+                _broke(me, RobotRules.CLOSED, f"close(), then execute({show(command, 200)})", "it returned")
+            )
+        _call(me, RobotRules.CLOSE_TWICE, "close() a second time", robot.close)
+
+    scripts = command_scripts(durations, max_size=3 if realtime else 6, max_gap=max_gap)
+    _run(robot_script, st.tuples(scripts, st.booleans()), examples)
+
+
+class _Halter:
+    """A thread calling halt() over and over, as a watchdog would, until stopped."""
+
+    def __init__(self, robot: Any):
+        self.robot = robot
+        self.problem: str | None = None
+        self.calls = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="conformance-halter", daemon=True)
+        self._thread.start()
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self.robot.halt("conformance check: halt from another thread")
+            except Exception as exc:
+                self.problem = f"halt() from another thread raised {type(exc).__name__}: {exc}"
+                return
+            self.calls += 1
+            self._stop.wait(0.002)
+
+    def stop(self) -> str | None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+        if self._thread.is_alive():
+            return "halt() from another thread did not return within 10 s"
+        return self.problem
+
+
+# ------------------------------------------------------------------------------- detector
+def check_detector(
+    detector: Any,
+    *,
+    truth: bool = False,
+    sizes: st.SearchStrategy[tuple[int, int]] | None = None,
+    max_examples: int | None = None,
+    name: str | None = None,
+) -> None:
+    """Check a detector (or a zero-argument factory of one) on blank, extreme and random frames.
+
+    One instance sees every frame, as in a run. `truth`: frames carry ground-truth people
+    (for detectors that read `Frame.truth`, like `simulated`).
+    """
+    d = _instance(detector, "detect", "detector")
+    who = _who(d, "detector", name, detector)
+    examples = _budget(max_examples, "detector")
+
+    def detect(frame: Frame, rule: str) -> None:
+        call = f"detect({show(frame, 300)})"
+        before = frame.pixels.copy()
+        got = _call(who, rule, call, d.detect, frame)
+        assert got is not None, _broke(who, DetectorRules.NONE, call, "returned None")
+        _contract(who, DetectorRules.OUTPUT, call, contracts.check_detections, got, frame.width, frame.height)
+        assert (frame.pixels == before).all(), _broke(who, DetectorRules.PIXELS, call, "pixels changed")
+
+    people: tuple[Detection, ...] | None = () if truth else None
+    for pattern in ("black", "white", "gray"):
+        detect(Frame(_pixels(640, 480, pattern, 0), 0, 0.0, people), DetectorRules.EMPTY)
+    for index, (w, h) in enumerate(EXTREME_SIZES, start=1):
+        for pattern in ("gray", "noise"):
+            frame = Frame(_pixels(w, h, pattern, index), index, index / 30, people)
+            detect(frame, DetectorRules.EXTREME)
+
+    def detector_frames(frame: Frame) -> None:
+        detect(frame, DetectorRules.RANDOM)
+
+    _run(detector_frames, frames(sizes, truth=truth), examples)
