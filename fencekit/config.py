@@ -14,11 +14,12 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, cast
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
 
+from fencekit.contracts import show
 from fencekit.errors import ConfigError
 from fencekit.registry import STAGE_KINDS, PluginInfo, Registry
+from fencekit.yamlfile import key_text, read_yaml_file
 
 PLUGIN_SECTIONS: dict[str, str] = {k.section: k.name for k in STAGE_KINDS}
 """YAML section -> plugin kind."""
@@ -191,6 +192,8 @@ class Config:
         }
 
 
+_SHOWN_CHARS = 60
+_LINE_CHARS = 400
 _MESSAGES = {
     "greater_than": "must be > {gt}",
     "greater_than_equal": "must be >= {ge}",
@@ -215,14 +218,19 @@ def format_errors(exc: ValidationError, prefix: tuple[str | int, ...] = ()) -> l
             err.get("input"), dict
         ):
             message += f", got {_show(err.get('input'))}"
-        lines.append(f"{path}: {message}")
+        lines.append(_one_line(f"{path}: {message}"))
     return lines
+
+
+def _one_line(text: str) -> str:
+    """An error as one line of bounded length, whatever a plugin's validator wrote."""
+    text = " ".join(text.split())
+    return text if len(text) <= _LINE_CHARS else text[: _LINE_CHARS - 3] + "..."
 
 
 def _key(part: object) -> str:
     """A YAML key as it can be printed on one line of a path."""
-    text = str(part)
-    return text if text.isprintable() and text.strip() == text and text else repr(text)
+    return key_text(part)
 
 
 def _plain(msg: str) -> str:
@@ -232,27 +240,15 @@ def _plain(msg: str) -> str:
 
 
 def _show(value: Any) -> str:
+    """A value inside an error line: bounded whatever it is (an alias bomb is never rendered)."""
     if isinstance(value, float) and math.isfinite(value) and value == int(value):
-        return str(int(value))
-    text = repr(value) if not isinstance(value, dict) else "a mapping"
-    return text if len(text) <= 60 else text[:57] + "..."
+        return show(int(value), _SHOWN_CHARS)
+    return "a mapping" if isinstance(value, dict) else show(value, _SHOWN_CHARS)
 
 
 def read_yaml(path: str | Path) -> Any:
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError([f"{p}: config file not found"]) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError([f"{p}: cannot read config: {exc}"]) from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        where = getattr(exc, "problem_mark", None)
-        at = f" (line {where.line + 1}, column {where.column + 1})" if where else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise ConfigError([f"{p}: invalid YAML{at}: {problem}"]) from None
+    """The YAML tree of a config file, read under fencekit.yamlfile's caps."""
+    return read_yaml_file(path)
 
 
 def load_config(path: str | Path, registry: Registry) -> Config:

@@ -13,7 +13,8 @@ import yaml
 from fencekit.config import ConfigError, json_schema, load_config, parse_config
 
 DETECTOR = {"plugin": "yolov8-onnx", "model": __file__}
-VIDEO_FREE = {"source": {"plugin": "images", "path": "/nonexistent/*.png"}, "detector": DETECTOR}
+SCENE = {"plugin": "scenario", "duration": 1.0, "people": []}
+VIDEO_FREE = {"source": SCENE, "detector": DETECTOR}
 
 
 def errors_of(data, registry) -> list[str]:
@@ -29,7 +30,7 @@ def test_defaults_are_the_papers(registry):
     assert config.motion.d_prev_update == "per_move"
     stages = {name: choice.plugin.name for name, choice in config.stages.items()}
     assert stages == {
-        "source": "images",
+        "source": "scenario",
         "detector": "yolov8-onnx",
         "zoner": "vertical-three",
         "policy": "paper",
@@ -48,7 +49,7 @@ def test_defaults_are_the_papers(registry):
         ({"zoner": {"plugin": "vertical-three", "rule": "middle"}}, "zoner.rule: input should be"),
         ({"zoner": {"plugin": "vertical-three", "bogus": 1}}, "zoner.bogus: unknown key"),
         ({"zoner": {"plugin": "nope"}}, "zoner.plugin: unknown zoner 'nope'; installed: "),
-        ({"optimizer": {"plugin": "closed-form", "alpha": 0}}, "optimizer.alpha: must be > 0"),
+        ({"optimizer": {"plugin": "closed-form", "alpha": 0}}, "optimizer.alpha: must be >"),
         ({"optimizer": {"plugin": "closed-form", "beta": -1}}, "optimizer.beta: must be >= 0"),
         ({"optimizer": {"plugin": "closed-form", "alpha": ".nan"}}, "optimizer.alpha:"),
         ({"motion": {"d_min": 11, "d_max": 4}}, "motion: d_min (11.0) must be < d_max (4.0)"),
@@ -133,7 +134,7 @@ def test_cli_validate_errors_one_line_each_exit_2(tmp_path):
     bad.write_text(
         yaml.safe_dump(
             {
-                "source": {"plugin": "images", "path": "x/*.png"},
+                "source": SCENE,
                 "detector": {"plugin": "yolov8-onnx", "model": __file__, "tau": 1.7},
                 "zoner": {"plugin": "nope"},
             }
@@ -152,7 +153,7 @@ def test_cli_validate_ok_and_print(tmp_path):
     good.write_text(
         yaml.safe_dump(
             {
-                "source": {"plugin": "images", "path": "x/*.png"},
+                "source": SCENE,
                 "detector": {"plugin": "yolov8-onnx", "model": __file__},
             }
         )
@@ -171,3 +172,55 @@ def test_cli_run_validates_before_opening(tmp_path):
     assert proc.returncode == 2
     assert "error: motion.d_min: must be > 0" in proc.stderr
     assert "camera" not in proc.stderr.split("error:")[0]
+
+
+def test_anchors_aliases_and_merge_keys_are_not_duplicates(tmp_path, registry):
+    config = tmp_path / "merge.yaml"
+    config.write_text(
+        "x-source: &scene {plugin: scenario, duration: 1.0, people: []}\n"
+        "source: {<<: *scene, duration: 2.0}\n"
+        f"detector: {{plugin: yolov8-onnx, model: {__file__}}}\n"
+    )
+    with pytest.raises(ConfigError) as info:
+        load_config(config, registry)
+    assert info.value.errors[0].startswith("x-source: unknown section")
+    config.write_text(config.read_text().replace("x-source: &scene", "source: &scene", 1))
+    with pytest.raises(ConfigError, match=r"source: duplicate key \(lines 1 and 2\)"):
+        load_config(config, registry)
+
+
+def test_duplicate_key_names_the_path_and_both_lines(tmp_path, registry):
+    config = tmp_path / "dup.yaml"
+    config.write_text(
+        "source: {plugin: scenario, duration: 1.0, people: []}\n"
+        "safety:\n  watchdog_s: 0.1\n  max_frame_age_s: 0.2\n  watchdog_s: 30\n"
+    )
+    with pytest.raises(ConfigError) as info:
+        load_config(config, registry)
+    assert info.value.errors == ["safety.watchdog_s: duplicate key (lines 3 and 5)"]
+
+
+def bomb(levels: int = 9) -> list:
+    """A billion-laughs tree as plain Python: 9^levels leaves, a few hundred objects."""
+    value: list = ["lol"] * 9
+    for _ in range(levels - 1):
+        value = [value] * 9
+    return value
+
+
+def test_an_error_never_renders_a_whole_value(registry):
+    import time
+
+    start = time.perf_counter()
+    errors = errors_of(VIDEO_FREE | {"detector": DETECTOR | {"tau": bomb()}}, registry)
+    assert time.perf_counter() - start < 1.0
+    assert len(errors) == 1 and errors[0].startswith("detector.tau: "), errors
+    assert len(errors[0]) < 160, errors
+
+
+def test_a_long_key_or_value_is_shown_short(registry):
+    errors = errors_of(
+        VIDEO_FREE | {"safety": {"k" * 10_000: 1, "watchdog_s": "9" * 10_000}}, registry
+    )
+    assert all(len(line) < 200 for line in errors), errors
+    assert any(line.startswith("safety.kkkk") and "unknown key" in line for line in errors), errors

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import socket
+import subprocess
+import sys
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -11,9 +13,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import shared_path
+from fencekit_plugins.sources import _probe
 from fencekit_plugins.sources.images import ImagesSettings, ImagesSource
 from fencekit_plugins.sources.stream import StreamSettings, StreamSource
+from fencekit_plugins.sources.video import VideoSettings, VideoSource
 
+from fencekit.config import ConfigError, parse_config
 from fencekit.types import FencekitError
 
 FRAMES = 15
@@ -101,3 +107,142 @@ def test_images_replay_in_name_order(tmp_path: Path):
     assert frames[-1] is None
     assert [int(f.pixels.mean() // 40) for f in frames[:3]] == [1, 2, 3]
     assert [f.t_capture for f in frames[:3]] == [0.0, 0.25, 0.5]
+
+
+# --- at validate time, a video source must be a real video ----------------------------
+
+
+def source_errors(registry, source: dict) -> list[str]:
+    with pytest.raises(ConfigError) as info:
+        parse_config({"source": source, "detector": "simulated"}, registry)
+    return info.value.errors
+
+
+def write_video(path: Path, fourcc: str, size: tuple[int, int], frames: int = 5) -> Path:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 10, size)
+    assert writer.isOpened()
+    for i in range(frames):
+        writer.write(np.full((size[1], size[0], 3), 40 * i, np.uint8))
+    writer.release()
+    return path
+
+
+def test_text_that_ffmpeg_renders_as_video_is_refused_at_validate(tmp_path, registry):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("All guards checked and refitted after service.\n" * 20)
+    cap = cv2.VideoCapture(str(notes))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok and frame.shape == (400, 640, 3), "FFmpeg's tty demuxer makes text a video"
+    errors = source_errors(registry, {"plugin": "video", "path": str(notes)})
+    assert len(errors) == 1 and errors[0].startswith(f"source.path: {notes} is not a video:")
+
+
+def test_text_renamed_mp4_and_empty_file_are_refused(tmp_path, registry):
+    fake = tmp_path / "fake.mp4"
+    fake.write_text("not a video\n" * 100)
+    empty = tmp_path / "empty.mp4"
+    empty.touch()
+    assert source_errors(registry, {"plugin": "video", "path": str(fake)})[0].startswith(
+        f"source.path: {fake} is not a video: its first bytes match no known container"
+    )
+    assert source_errors(registry, {"plugin": "video", "path": str(empty)}) == [
+        f"source.path: {empty} is empty, not a video"
+    ]
+
+
+def test_truncated_shared_mp4_is_refused(tmp_path, registry):
+    video = shared_path("video", "one-by-one-person-detection.mp4")
+    truncated = tmp_path / "truncated.mp4"
+    truncated.write_bytes(video.read_bytes()[:4000])
+    assert _probe.container_of(truncated.read_bytes()) == "MP4/MOV"
+    (error,) = source_errors(registry, {"plugin": "video", "path": str(truncated)})
+    assert error.startswith(f"source.path: {truncated} ") and (
+        "no decodable first frame" in error or "cannot be opened" in error
+    ), error
+
+
+@pytest.mark.parametrize(("name", "fourcc"), [("small.avi", "MJPG"), ("small.mp4", "mp4v")])
+def test_a_real_small_video_validates_and_replays(tmp_path, registry, name, fourcc):
+    path = write_video(tmp_path / name, fourcc, (64, 48))
+    config = parse_config(
+        {"source": {"plugin": "video", "path": str(path)}, "detector": "simulated"}, registry
+    )
+    source = config.stages["source"].build()
+    source.open()
+    try:
+        frames = [source.read() for _ in range(6)]
+    finally:
+        source.close()
+    assert source.fps == pytest.approx(10)
+    assert [f.pixels.shape for f in frames[:5]] == [(48, 64, 3)] * 5 and frames[5] is None
+
+
+def test_a_first_frame_of_absurd_shape_is_refused(tmp_path, registry):
+    path = write_video(tmp_path / "tiny.avi", "MJPG", (8, 8))
+    (error,) = source_errors(registry, {"plugin": "video", "path": str(path)})
+    assert error == (
+        f"source.path: {path} has a first frame of shape (8, 8, 3), expected height and width "
+        "in [16, 16384] and 3 colour channels"
+    )
+
+
+def test_no_usable_frame_rate_needs_fps(tmp_path, monkeypatch):
+    path = write_video(tmp_path / "v.avi", "MJPG", (64, 48))
+    monkeypatch.setattr(_probe, "_probe", lambda *key: float("nan"))
+    with pytest.raises(ValueError, match="reports no usable frame rate \\(got nan\\); set fps"):
+        VideoSettings(path=path)
+    assert VideoSettings(path=path, fps=12).fps == 12
+
+
+@pytest.mark.parametrize(
+    "name", ["one-by-one-person-detection.mp4", "people-detection.gif", "worker-zone-detection.gif"]
+)
+def test_the_shared_footage_validates(registry, name):
+    video = shared_path("video", name)
+    config = parse_config(
+        {"source": {"plugin": "video", "path": str(video)}, "detector": "simulated"}, registry
+    )
+    assert isinstance(config.stages["source"].build(), VideoSource)
+
+
+def test_every_known_container_is_recognised_and_text_is_not():
+    heads = {
+        "MP4/MOV": b"\x00\x00\x00\x18ftypmp42",
+        "AVI": b"RIFF\x00\x00\x00\x00AVI LIST",
+        "Matroska/WebM": b"\x1a\x45\xdf\xa3\x01",
+        "MPEG-TS": bytes([0x47] + [0] * 187) * 3,
+        "MPEG-PS": b"\x00\x00\x01\xba\x44",
+        "GIF": b"GIF89a\x10\x00",
+        "FLV": b"FLV\x01\x05",
+        "Ogg": b"OggS\x00\x02",
+        "ASF/WMV": b"\x30\x26\xb2\x75\x8e\x66\xcf\x11\xa6\xd9",
+    }
+    assert {name: _probe.container_of(head) for name, head in heads.items()} == {
+        name: name for name in heads
+    }
+    for text in (b"", b"source: video\n" * 60, b"G" + b"x" * 400, b"RIFF\x00\x00\x00\x00WAVEfmt "):
+        assert _probe.container_of(text) is None, text
+
+
+def test_images_that_match_nothing_fail_at_validate_naming_source_path(tmp_path, registry):
+    (tmp_path / "notes.txt").write_text("not an image")
+    for path in (str(tmp_path / "*.png"), str(tmp_path), str(tmp_path / "absent")):
+        assert source_errors(registry, {"plugin": "images", "path": path}) == [
+            f"source.path: no images match {path!r}"
+        ]
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    config = parse_config(
+        {"source": {"plugin": "images", "path": str(tmp_path)}, "detector": "simulated"}, registry
+    )
+    assert config.stages["source"].settings.path == str(tmp_path)
+
+
+def test_source_plugins_import_no_cv2_until_used():
+    code = (
+        "import sys; import fencekit_plugins.sources.video, fencekit_plugins.sources.images, "
+        "fencekit_plugins.sources.camera, fencekit_plugins.sources.stream, "
+        "fencekit_plugins.sources.scenario; print('cv2' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

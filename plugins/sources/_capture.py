@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import time
-
-import cv2
-import numpy as np
+from typing import TYPE_CHECKING
 
 from fencekit.types import FencekitError, Frame, StageFault
+
+if TYPE_CHECKING:
+    import cv2
+    import numpy as np
 
 
 class CaptureSource:
@@ -25,6 +27,8 @@ class CaptureSource:
         self.index = 0
 
     def open(self) -> None:
+        import cv2
+
         cap = cv2.VideoCapture(self.target)
         if not cap.isOpened():
             raise FencekitError(f"source: cannot open {self.description}")
@@ -56,6 +60,8 @@ class CaptureSource:
             return pixels
         ok, pixels = self.cap.read()
         if not ok and self.loop and self.index > 0:
+            import cv2
+
             self.cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
             ok, pixels = self.cap.read()
         if not ok:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import cv2
 from pydantic import Field
 
 from fencekit import hookimpl
@@ -28,6 +27,8 @@ class CameraSource(CaptureSource):
         self.settings = settings
 
     def open(self) -> None:
+        import cv2
+
         super().open()
         assert self.cap is not None
         if self.settings.width:

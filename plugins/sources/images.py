@@ -5,8 +5,7 @@ from __future__ import annotations
 import glob
 from pathlib import Path
 
-import cv2
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
@@ -18,6 +17,19 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 class ImagesSettings(PluginSettings):
     path: str = Field(description="a folder, or a glob such as 'frames/*.png'")
     fps: float = Field(1.0, gt=0, description="replay rate: image k is at t = k / fps")
+
+    @field_validator("path")
+    @classmethod
+    def _matches(cls, path: str) -> str:
+        if not image_files(path):
+            raise ValueError(f"no images match {path!r}")
+        return path
+
+
+def image_files(path: str) -> list[Path]:
+    """The images a folder or glob names, in name order."""
+    pattern = str(Path(path) / "*") if Path(path).is_dir() else path
+    return sorted(Path(p) for p in glob.glob(pattern) if Path(p).suffix.lower() in IMAGE_SUFFIXES)
 
 
 class ImagesSource:
@@ -32,11 +44,7 @@ class ImagesSource:
         self.index = 0
 
     def open(self) -> None:
-        root = Path(self.settings.path)
-        pattern = str(root / "*") if root.is_dir() else self.settings.path
-        self.files = sorted(
-            Path(p) for p in glob.glob(pattern) if Path(p).suffix.lower() in IMAGE_SUFFIXES
-        )
+        self.files = image_files(self.settings.path)
         if not self.files:
             raise FencekitError(f"source: no images match {self.settings.path!r}")
         self.index = 0
@@ -44,6 +52,8 @@ class ImagesSource:
     def read(self) -> Frame | None:
         if self.index >= len(self.files):
             return None
+        import cv2
+
         path = self.files[self.index]
         pixels = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if pixels is None:

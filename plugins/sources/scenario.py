@@ -14,12 +14,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 from pydantic import Field, ValidationError, field_validator, model_validator
 
 from fencekit import hookimpl
+from fencekit.errors import ConfigError
 from fencekit.registry import PluginSettings
 from fencekit.types import Detection, FencekitError, Frame, StageFault
+from fencekit.yamlfile import read_yaml_file
 
 Waypoint = tuple[float, float, float]
 """(t seconds, box-centre x px, box-centre y px)."""
@@ -110,11 +111,10 @@ class Scenario:
 def load_spec(path: Path, overrides: dict[str, Any] | None = None) -> ScenarioSpec:
     """Read and validate a scenario file; errors name the file and the key."""
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise FencekitError(f"scenario file {path}: cannot read: {exc}") from None
-    except yaml.YAMLError as exc:
-        raise FencekitError(f"scenario file {path}: invalid YAML: {exc}") from None
+        data = read_yaml_file(path)
+    except ConfigError as exc:
+        problems = "; ".join(line.removeprefix(f"{path}: ") for line in exc.errors)
+        raise FencekitError(f"scenario file {path}: {problems}") from None
     if not isinstance(data, dict):
         raise FencekitError(f"scenario file {path}: must be a mapping with a `people` list")
     data.update(overrides or {})

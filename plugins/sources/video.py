@@ -4,24 +4,26 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationInfo, field_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
 
 from ._capture import CaptureSource
+from ._probe import MAX_FPS, check_video
 
 
 class VideoSettings(PluginSettings):
-    path: Path = Field(description="video file (anything OpenCV's FFmpeg reads: mp4, avi, gif)")
-    fps: float | None = Field(None, gt=0, description="override the file's frame rate")
+    fps: float | None = Field(
+        None, gt=0, le=MAX_FPS, allow_inf_nan=False, description="override the file's frame rate"
+    )
+    path: Path = Field(description="video file: MP4/MOV, AVI, Matroska/WebM, MPEG-TS/PS, GIF, ...")
     loop: bool = Field(False, description="start over at the end (soak tests)")
 
     @field_validator("path")
     @classmethod
-    def _exists(cls, path: Path) -> Path:
-        if not path.is_file():
-            raise ValueError(f"video file not found: {path}")
+    def _is_video(cls, path: Path, info: ValidationInfo) -> Path:
+        check_video(path, info.data.get("fps"))
         return path
 
 

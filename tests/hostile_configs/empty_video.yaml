@@ -1,0 +1,2 @@
+source: {plugin: video, path: media/empty.mp4}
+detector: simulated

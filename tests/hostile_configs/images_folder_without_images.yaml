@@ -1,0 +1,2 @@
+source: {plugin: images, path: media}
+detector: simulated

@@ -1,0 +1,2 @@
+source: {plugin: images, path: media/*.png}
+detector: simulated

@@ -1,0 +1,2 @@
+source: {plugin: scenario, path: alias_bomb.yaml}
+detector: simulated

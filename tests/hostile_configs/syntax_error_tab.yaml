@@ -1,0 +1,2 @@
+source:
+	plugin: scenario

@@ -1,0 +1,2 @@
+source: {plugin: video, path: media/not_a_video.mp4}
+detector: simulated

@@ -1,0 +1,3 @@
+source: {plugin: scenario, duration: 1, people: []}
+detector: simulated
+safety: {watchdog_s: *nothing}

@@ -1,0 +1,2 @@
+source: {plugin: video, path: media/tiny.avi, fps: .inf}
+detector: simulated

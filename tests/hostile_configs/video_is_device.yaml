@@ -1,0 +1,2 @@
+source: {plugin: video, path: /dev/zero}
+detector: simulated

@@ -1,0 +1,2 @@
+source: {plugin: video, path: media}
+detector: simulated
