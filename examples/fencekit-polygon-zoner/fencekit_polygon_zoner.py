@@ -48,11 +48,17 @@ class PolygonZoner:
     def layout(self, width: int, height: int) -> dict[str, object]:
         return {z.name: self._polygon(z, width, height).tolist() for z in self.settings.zones}
 
+    def _anchor(self, det: Detection, width: int, height: int) -> tuple[float, float]:
+        """The anchor point, kept inside the frame: a box may reach past an edge (a person
+        close to the camera, feet out of view) and must still land where it is seen."""
+        x = (det.x1 + det.x2) / 2
+        y = det.y2 if self.settings.anchor == "bottom-center" else (det.y1 + det.y2) / 2
+        return min(max(x, 0.0), float(width)), min(max(y, 0.0), float(height))
+
     def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]:
         hits = []
         for det in detections:
-            x = (det.x1 + det.x2) / 2
-            y = det.y2 if self.settings.anchor == "bottom-center" else (det.y1 + det.y2) / 2
+            x, y = self._anchor(det, width, height)
             for zone in self.settings.zones:
                 inside = cv2.pointPolygonTest(self._polygon(zone, width, height), (x, y), False)
                 if inside >= 0:

@@ -247,7 +247,7 @@ def check_zoner(
         for det in dets:
             mine = [hit for hit in hits if hit.detection is det]
             if covers_frame:
-                assert mine, _broke(who, ZonerRules.EVERY_BOX, call, f"{show(det)} is in no zone")
+                assert mine, _broke(who, ZonerRules.EVERY_BOX, call, f"{show(det, 200)} is in no zone")
             alone = zones([det], w, h, ZonerRules.ALONE)
             pairs = sorted((hit.zone, int(hit.level)) for hit in mine)
             alone_pairs = sorted((hit.zone, int(hit.level)) for hit in alone)
