@@ -160,11 +160,20 @@ def stop_on_signals(pipeline: Any) -> Iterator[None]:
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @user_errors
 def audit(log_path: str, as_json: bool) -> None:
-    """Summarise an audit log for an operator: time per mode, faults, stops."""
+    """Summarise an audit log for an operator: time per mode, faults, stops, damage.
+
+    Damaged lines (torn by a power cut, not UTF-8, not JSON, not a record) are listed
+    with their line and byte offset; the records around them are still summarised.
+    """
     from fencekit.audit import read_audit, summarise
 
-    records, torn = read_audit(log_path)
-    summary = summarise(records) | {"records": len(records), "torn_last_line": torn}
+    read = read_audit(log_path)
+    records, damage, torn = read.records, read.damage, read.torn_last_line
+    summary = summarise(records) | {
+        "records": len(records),
+        "torn_last_line": torn,
+        "damage": [d.as_dict() for d in damage],
+    }
     if as_json:
         click.echo(json.dumps(summary, indent=2))
         return
@@ -178,6 +187,11 @@ def audit(log_path: str, as_json: bool) -> None:
     faults = ", ".join(f"{cause} x{n}" for cause, n in summary["faults"].items()) or "none"
     click.echo(f"  faults: {faults}")
     click.echo(f"  ended: {summary['ended']}" + ("  (torn last line dropped)" if torn else ""))
+    click.echo(f"  damage: {len(damage)} line(s)" if damage else "  damage: none")
+    for d in damage[:20]:
+        click.echo(f"    line {d.line} (byte {d.offset}, {d.bytes} bytes): {d.problem}")
+    if len(damage) > 20:
+        click.echo(f"    ... and {len(damage) - 20} more (--json lists all)")
 
 
 def _add_commands() -> None:
