@@ -33,8 +33,8 @@ from fencekit.testing._strategies import (
     finite_or_not,
     frame_sizes,
     frames,
+    pattern_pixels,
     timelines,
-    _pixels,
 )
 from fencekit.types import Command, Detection, Frame, Mode, RobotState, ZoneHit
 
@@ -62,8 +62,12 @@ class PolicyRules:
     OUTPUT = "decide() returns a Decision whose mode is a Mode and reason a str"
     FAULT = "fault => STOP, every time"
     ESCALATION = "escalation is immediate: a hit demanding SLOW or STOP gets at least that at once"
-    HOLD = "de-escalation only after the holds: {mode} is kept {hold:g} s after it was last demanded"
-    RELEASE = "the holds are exactly as declared: once they have passed, the mode is what is demanded"
+    HOLD = (
+        "de-escalation only after the holds: {mode} is kept {hold:g} s after it was last demanded"
+    )
+    RELEASE = (
+        "the holds are exactly as declared: once they have passed, the mode is what is demanded"
+    )
     INSTANT = "never de-escalates within the same instant (two calls with the same now)"
     ODD_NOW = (
         "a NaN or infinite `now` releases nothing: the policy raises (the pipeline then STOPs) "
@@ -81,7 +85,7 @@ class RobotRules:
     HALT_STOPS = "halt() stops a moving arm: not moving within {within:g} s"
     HALT_THREAD = "halt() is safe from another thread while execute() and poll() run"
     CLOSED = "execute() after close() raises (a command is never dropped silently)"
-    CLOSE_TWICE = "close() may be called twice (the pipeline closes after a failure too)"
+    CLOSE = "close() never raises, also a second time (the pipeline closes after failures too)"
 
 
 class DetectorRules:
@@ -119,9 +123,7 @@ def _run(body: Callable[[Any], None], strategy: st.SearchStrategy[Any], examples
         deadline=None,
         suppress_health_check=_QUIET,
         report_multiple_bugs=False,
-    )(
-        given(strategy)(body)
-    )
+    )(given(strategy)(body))
     test()
 
 
@@ -160,11 +162,11 @@ def _factory(obj: Any, method: str, kind: str) -> Callable[[], Any]:
     if hasattr(obj, method) and not isinstance(obj, type):
         raise TypeError(
             f"check_{kind} needs a factory (a {kind} keeps state between calls, so each example "
-            f"starts a fresh one), e.g. plugin_factory({kind!r}, NAME) or lambda: My{kind.capitalize()}(...)"
+            f"starts a fresh one), e.g. plugin_factory({kind!r}, NAME) or a class"
         )
     if not callable(obj):
         raise TypeError(f"expected a factory of {kind}s, got {obj!r}")
-    return obj  # type: ignore[no-any-return]
+    return obj
 
 
 def _who(obj: Any, kind: str, name: str | None, factory: Any = None) -> str:
@@ -247,7 +249,9 @@ def check_zoner(
         for det in dets:
             mine = [hit for hit in hits if hit.detection is det]
             if covers_frame:
-                assert mine, _broke(who, ZonerRules.EVERY_BOX, call, f"{show(det, 200)} is in no zone")
+                assert mine, _broke(
+                    who, ZonerRules.EVERY_BOX, call, f"{show(det, 200)} is in no zone"
+                )
             alone = zones([det], w, h, ZonerRules.ALONE)
             pairs = sorted((hit.zone, int(hit.level)) for hit in mine)
             alone_pairs = sorted((hit.zone, int(hit.level)) for hit in alone)
@@ -371,6 +375,7 @@ def check_policy(
             previous, previous_now = mode, now
 
     gaps = sorted(set(declared.values()))
+
     def policy_timeline(timeline: list[Instant]) -> None:
         run(timeline, {})
 
@@ -419,10 +424,11 @@ def check_robot(
     """Check a robot backend factory (a fresh, unconnected backend per example).
 
     Each example connects, runs a random command script (optionally with a second thread
-    calling halt() all along), then a move, a STOP, a move and a halt, closes, and tries a
-    command after close. Time is simulated (`poll(now)` with now from 0, no sleeping) unless
-    `realtime`, for backends driven by the wall clock (a real arm or an emulator): then the
-    check sleeps, so keep `max_examples` small.
+    calling halt() all along), then a move, a STOP, a move and a halt, and closes; last, a
+    fresh backend is connected, closed, and sent a command, which must raise. Time is
+    simulated (`poll(now)` with now from 0, no sleeping) unless `realtime`, for backends
+    driven by the wall clock (a real arm or an emulator): then the check sleeps, so keep
+    `max_examples` small.
     """
     factory = _factory(robot_factory, "execute", "robot")
     examples = _budget(max_examples, "robot")
@@ -439,8 +445,10 @@ def check_robot(
         def poll(rule: str, call: str) -> RobotState:
             now = clock.now()
             state = _call(me, rule, f"poll({now!r}) {call}", robot.poll, now)
-            _contract(me, RobotRules.STATE, f"poll({now!r}) {call}", contracts.check_robot_state, state)
-            return state  # type: ignore[no-any-return]
+            _contract(
+                me, RobotRules.STATE, f"poll({now!r}) {call}", contracts.check_robot_state, state
+            )
+            return state
 
         def execute(mode: Mode, d: float | None, rule: str, call: str) -> Command:
             nonlocal seq
@@ -466,11 +474,16 @@ def check_robot(
             deadline = clock.now() + stop_within_s
             while not (state := poll(RobotRules.MOVES, call)).moving:
                 assert clock.now() < deadline, _broke(
-                    me, RobotRules.MOVES, call, f"not moving {stop_within_s:g} s later: {show(state, 300)}"
+                    me,
+                    RobotRules.MOVES,
+                    call,
+                    f"not moving {stop_within_s:g} s later: {show(state, 300)}",
                 )
                 clock.advance(poll_period_s)
 
-        story = f"script {show(script, 300)}" + (" with halt() from another thread" if with_halter else "")
+        story = f"script {show(script, 300)}" + (
+            " with halt() from another thread" if with_halter else ""
+        )
         _call(me, RobotRules.CONNECT, "connect()", robot.connect)
         try:
             poll(RobotRules.STATE, "after connect()")
@@ -480,7 +493,9 @@ def check_robot(
                     execute(step.mode, step.duration, RobotRules.EXECUTE, story)
                     poll(RobotRules.STATE, story)
                     if step.mode == Mode.STOP:
-                        settle(RobotRules.STOPS.format(within=stop_within_s), f"after STOP in {story}")
+                        settle(
+                            RobotRules.STOPS.format(within=stop_within_s), f"after STOP in {story}"
+                        )
                         continue
                     waited = 0.0
                     while waited < step.gap:
@@ -499,20 +514,24 @@ def check_robot(
             _call(me, RobotRules.HALT_STOPS, f"halt() {tail}", robot.halt, "conformance check")
             settle(RobotRules.HALT_STOPS.format(within=stop_within_s), tail)
         finally:
-            _call(me, RobotRules.CLOSE_TWICE, f"close() after {story}", robot.close)
-        command = Command(Mode.NORMAL, lo, "conformance check: after close", seq + 1, clock.now())
-        try:
-            robot.execute(command)
-        except Exception:
-            pass
-        else:
-            raise AssertionError(
-                _broke(me, RobotRules.CLOSED, f"close(), then execute({show(command, 200)})", "it returned")
-            )
-        _call(me, RobotRules.CLOSE_TWICE, "close() a second time", robot.close)
+            _call(me, RobotRules.CLOSE, f"close() after {story}", robot.close)
 
     scripts = command_scripts(durations, max_size=3 if realtime else 6, max_gap=max_gap)
     _run(robot_script, st.tuples(scripts, st.booleans()), examples)
+
+    robot = factory()
+    me = _who(robot, "robot", name, factory)
+    _call(me, RobotRules.CONNECT, "connect()", robot.connect)
+    _call(me, RobotRules.CLOSE, "connect(), then close()", robot.close)
+    command = Command(Mode.NORMAL, lo, "conformance check: after close", 1, _Clock(realtime).now())
+    try:
+        robot.execute(command)
+    except Exception:
+        pass
+    else:
+        call = f"connect(), close(), then execute({show(command, 200)})"
+        raise AssertionError(_broke(me, RobotRules.CLOSED, call, "it returned"))
+    _call(me, RobotRules.CLOSE, "close() a second time", robot.close)
 
 
 class _Halter:
@@ -555,27 +574,48 @@ def check_detector(
 ) -> None:
     """Check a detector (or a zero-argument factory of one) on blank, extreme and random frames.
 
-    One instance sees every frame, as in a run. `truth`: frames carry ground-truth people
-    (for detectors that read `Frame.truth`, like `simulated`).
+    A run has one frame size: a factory builds a fresh detector whenever the size changes (so
+    a detector may keep state, e.g. latency, between frames); an instance sees every frame.
+    `truth`: frames carry ground-truth people (for detectors that read `Frame.truth`, like
+    `simulated`).
     """
-    d = _instance(detector, "detect", "detector")
-    who = _who(d, "detector", name, detector)
+    first = _instance(detector, "detect", "detector")
+    who = _who(first, "detector", name, detector)
     examples = _budget(max_examples, "detector")
+    current: dict[tuple[int, int], Any] = {}
+
+    def detector_for(size: tuple[int, int]) -> Any:
+        if first is detector or not current:  # an instance, or the first frame
+            current[size] = first
+        elif size not in current:
+            current.clear()
+            current[size] = _instance(detector, "detect", "detector")
+        return next(iter(current.values()))
 
     def detect(frame: Frame, rule: str) -> None:
         call = f"detect({show(frame, 300)})"
         before = frame.pixels.copy()
-        got = _call(who, rule, call, d.detect, frame)
+        got = _call(who, rule, call, detector_for((frame.width, frame.height)).detect, frame)
         assert got is not None, _broke(who, DetectorRules.NONE, call, "returned None")
-        _contract(who, DetectorRules.OUTPUT, call, contracts.check_detections, got, frame.width, frame.height)
-        assert (frame.pixels == before).all(), _broke(who, DetectorRules.PIXELS, call, "pixels changed")
+        _contract(
+            who,
+            DetectorRules.OUTPUT,
+            call,
+            contracts.check_detections,
+            got,
+            frame.width,
+            frame.height,
+        )
+        assert (frame.pixels == before).all(), _broke(
+            who, DetectorRules.PIXELS, call, "pixels changed"
+        )
 
     people: tuple[Detection, ...] | None = () if truth else None
     for pattern in ("black", "white", "gray"):
-        detect(Frame(_pixels(640, 480, pattern, 0), 0, 0.0, people), DetectorRules.EMPTY)
+        detect(Frame(pattern_pixels(640, 480, pattern, 0), 0, 0.0, people), DetectorRules.EMPTY)
     for index, (w, h) in enumerate(EXTREME_SIZES, start=1):
         for pattern in ("gray", "noise"):
-            frame = Frame(_pixels(w, h, pattern, index), index, index / 30, people)
+            frame = Frame(pattern_pixels(w, h, pattern, index), index, index / 30, people)
             detect(frame, DetectorRules.EXTREME)
 
     def detector_frames(frame: Frame) -> None:

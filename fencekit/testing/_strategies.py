@@ -41,7 +41,7 @@ def frame_sizes(max_side: int = 3840) -> st.SearchStrategy[tuple[int, int]]:
     return st.one_of(st.sampled_from(fixed), st.tuples(side, side))
 
 
-def _pixels(width: int, height: int, pattern: str, seed: int) -> np.ndarray:
+def pattern_pixels(width: int, height: int, pattern: str, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     shape = (height, width, 3)
     if pattern == "black":
@@ -76,7 +76,7 @@ def frames(
     """
     width, height = draw(sizes if sizes is not None else frame_sizes())
     pattern = draw(st.sampled_from(PATTERNS))
-    pixels = _pixels(width, height, pattern, draw(st.integers(0, 2**32 - 1)))
+    pixels = pattern_pixels(width, height, pattern, draw(st.integers(0, 2**32 - 1)))
     people = None
     if truth:
         people = tuple(draw(st.lists(detections(width, height, kinds=("inside",)), max_size=4)))
@@ -241,7 +241,9 @@ def timelines(
         st.floats(0, 5.0),
         st.sampled_from([*gaps, 1 / 30]) if gaps else st.just(1 / 30),
     )
-    fault = st.one_of(st.none(), st.none(), st.sampled_from(FAULTS), st.text(min_size=1, max_size=30))
+    fault = st.one_of(
+        st.none(), st.none(), st.sampled_from(FAULTS), st.text(min_size=1, max_size=30)
+    )
     steps: list[Instant] = []
     for _ in range(draw(st.integers(1, max_size))):
         now += draw(gap)
@@ -275,7 +277,9 @@ def command_scripts(
     for _ in range(draw(st.integers(1, max_size))):
         mode = draw(modes())
         d = None if mode == Mode.STOP else draw(st.sampled_from([lo, hi]) | st.floats(lo, hi))
-        steps.append(RobotStep(mode, d, draw(st.sampled_from([0.0, max_gap]) | st.floats(0, max_gap))))
+        steps.append(
+            RobotStep(mode, d, draw(st.sampled_from([0.0, max_gap]) | st.floats(0, max_gap)))
+        )
     return steps
 
 

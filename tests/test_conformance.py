@@ -1,0 +1,179 @@
+"""Every built-in plugin, and the polygon example, against the conformance kit.
+
+Plugins are built through the registry from their settings, as a config builds them. A
+built-in that breaks a rule is a strict xfail that accepts only that rule's failure: it turns
+red if the plugin is fixed (remove the mark) or if it breaks another rule.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from fencekit.testing import (
+    DetectorRules,
+    PolicyRules,
+    RobotRules,
+    check_detector,
+    check_policy,
+    check_robot,
+    check_zoner,
+    plugin_factory,
+)
+from fencekit.types import Mode
+
+SHARED = Path(os.environ.get("FENCEKIT_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+REAL_MODEL = SHARED / "models" / "yolov8n_int8.onnx"
+
+
+@contextlib.contextmanager
+def only_broken(rule: str) -> Iterator[None]:
+    """Let an AssertionError through only when it is about `rule` (for the strict xfails)."""
+    try:
+        yield
+    except AssertionError as exc:
+        if rule not in str(exc):
+            pytest.fail(f"a different rule broke:\n{exc}")
+        raise
+
+
+# ---------------------------------------------------------------------------------- zoners
+@pytest.mark.parametrize("rule", ["overlap", "center", "bottom-center"])
+def test_vertical_three(rule: str) -> None:
+    check_zoner(
+        plugin_factory("zoner", "vertical-three", {"rule": rule}), monotone_toward=(0.5, None)
+    )
+
+
+def test_vertical_three_off_centre_band() -> None:
+    band = {"critical_left": 0.05, "critical_right": 0.3, "rule": "overlap"}
+    check_zoner(plugin_factory("zoner", "vertical-three", band), monotone_toward=(0.175, None))
+
+
+@pytest.mark.parametrize("level", ["stop", "slow"])
+def test_whole_frame(level: str) -> None:
+    check_zoner(
+        plugin_factory("zoner", "whole-frame", {"level": level}), monotone_toward=(0.5, 0.5)
+    )
+
+
+def test_polygon_example() -> None:
+    pytest.importorskip(
+        "fencekit_polygon_zoner", reason="pip install ./examples/fencekit-polygon-zoner"
+    )
+    zones = [
+        {"name": "cell", "level": "stop", "points": [[0.3, 0.2], [0.7, 0.2], [0.7, 1], [0.3, 1]]},
+        {"name": "aisle", "level": "slow", "points": [[0, 0], [1, 0], [1, 1], [0, 1]]},
+    ]
+    check_zoner(plugin_factory("zoner", "polygon", {"zones": zones}))
+    check_zoner(plugin_factory("zoner", "polygon", {"zones": zones[:1]}), covers_frame=False)
+
+
+# -------------------------------------------------------------------------------- policies
+NAN_NOW = (
+    "finding: a NaN `now` releases every hold (paper.py compares `now - last < hold`, False for "
+    "NaN, and stores last_stop/last_slow = NaN, so later holds are lost too)"
+)
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=NAN_NOW)
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"t_buffer_s": 2.0, "stop_release_s": 0.0}],
+    ids=["defaults", "the-paper's-code"],
+)
+def test_paper_policy(options: dict[str, float]) -> None:
+    settings = {"t_buffer_s": 3.0, "stop_release_s": 1.0, **options}
+    holds = {Mode.STOP: settings["stop_release_s"], Mode.SLOW: settings["t_buffer_s"]}
+    with only_broken(PolicyRules.ODD_NOW):
+        check_policy(plugin_factory("policy", "paper", settings), holds=holds)
+
+
+# ---------------------------------------------------------------------------------- robots
+EXECUTE_AFTER_CLOSE = "finding: execute() after close() returns instead of raising"
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=EXECUTE_AFTER_CLOSE)
+def test_log_robot(tmp_path: Path) -> None:
+    with only_broken(RobotRules.CLOSED):
+        check_robot(plugin_factory("robot", "log", {"output": str(tmp_path / "commands.jsonl")}))
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=EXECUTE_AFTER_CLOSE)
+def test_sim_robot() -> None:
+    with only_broken(RobotRules.CLOSED):
+        check_robot(plugin_factory("robot", "sim", {"stop_decel": 0.5}))
+
+
+def test_ur_rtde_robot_against_the_emulator() -> None:
+    pytest.importorskip("rtde_receive", reason="ur_rtde is not installed")
+    from fencekit_tools.ursim.emulator import emulator
+
+    a = (0.0, -1.57, 1.57, -1.57, -1.57, 0.0)
+    b = (0.6, -1.2, 1.2, -1.4, -1.57, 0.3)
+    fast = {"acceleration": 6.0, "stop_deceleration": 3.0, "watchdog_hz": 4.0}
+    with emulator(q0=a) as emu:
+        options = {"host": emu.host, "waypoint_a": a, "waypoint_b": b, "lost_connection_s": 0.25}
+        check_robot(
+            plugin_factory("robot", "ur-rtde", {**options, **fast}), realtime=True, max_examples=3
+        )
+
+
+# ------------------------------------------------------------------------------- detectors
+def test_simulated_detector() -> None:
+    noisy = {"miss_rate": 0.2, "fp_per_frame": 1.5, "jitter_px": 4.0, "latency_frames": 2}
+    check_detector(plugin_factory("detector", "simulated", noisy), truth=True)
+
+
+WIDE_FRAME = (
+    "finding: a frame over 1280 times wider than high (e.g. 3840x1) letterboxes to height "
+    "round(h * r) = 0 and cv2.resize raises cv2.error (letterbox_geometry needs max(1, ...))"
+)
+
+
+@pytest.fixture(scope="module")
+def fixture_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    pytest.importorskip("onnx", reason="the fixture model is built with onnx (the test extra)")
+    from onnx_fixture import FakeBox, build_model
+
+    people = [
+        FakeBox(320, 320, 100, 200, 0, 0.9),  # in the middle
+        FakeBox(10, 630, 40, 40, 0, 0.8),  # in a corner, partly in the letterbox pad
+        FakeBox(639, 320, 30, 700, 0, 0.95),  # past the right and both vertical edges
+    ]
+    return build_model(tmp_path_factory.mktemp("onnx") / "people.onnx", people)
+
+
+@pytest.mark.parametrize(
+    "resize",
+    [
+        pytest.param(
+            "letterbox",
+            marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=WIDE_FRAME),
+        ),
+        "stretch",
+    ],
+)
+def test_yolov8_onnx_with_the_fixture_model(fixture_model: Path, resize: str) -> None:
+    with only_broken(DetectorRules.EXTREME):
+        check_detector(plugin_factory("detector", "yolov8-onnx", _model(fixture_model, resize)))
+
+
+@pytest.mark.shared
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=WIDE_FRAME)
+def test_yolov8_onnx_with_the_real_model() -> None:
+    if not REAL_MODEL.is_file():
+        pytest.skip(f"needs {REAL_MODEL} (the shared test data; set FENCEKIT_SHARED)")
+    with only_broken(DetectorRules.EXTREME):
+        check_detector(
+            plugin_factory("detector", "yolov8-onnx", _model(REAL_MODEL)), max_examples=4
+        )
+
+
+def _model(path: Path, resize: str = "letterbox") -> dict[str, Any]:
+    return {"model": str(path), "resize": resize, "intra_op_threads": 1}
