@@ -326,8 +326,9 @@ def test_max_depth_boundary():
     from fencekit.yamlfile import loads
 
     assert loads(nested(MAX_DEPTH)) is not None
-    with pytest.raises(ConfigError, match=re.escape(DEPTH_CAP)):
+    with pytest.raises(ConfigError) as info:
         loads(nested(MAX_DEPTH + 1))
+    assert info.value.errors == [f"<config>: {DEPTH_CAP} (line 1, column {MAX_DEPTH + 1})"]
     inside = nested(MAX_DEPTH - 2)
     assert loads(f"a: &a {inside}\nb: [*a]\n")["b"]
     through_alias = f"b.0.0: {DEPTH_CAP} through an alias to line 1"
@@ -339,8 +340,11 @@ def test_max_nodes_boundary():
     from fencekit.yamlfile import loads
 
     assert len(loads("[" + "0, " * (MAX_NODES - 1) + "]")) == MAX_NODES - 1
-    with pytest.raises(ConfigError, match=f"more than {MAX_NODES} keys and values"):
+    with pytest.raises(ConfigError) as info:
         loads("[" + "0, " * MAX_NODES + "]")
+    assert info.value.errors == [
+        f"<config>: more than {MAX_NODES} keys and values (MAX_NODES) at line 1"
+    ]
     # 1 outer list + 2857 uses of a 7-value list = MAX_NODES after expansion
     assert MAX_NODES == 1 + 7 * 2857
     uses = "&a [0, 0, 0, 0, 0, 0], " + "*a, " * 2856
