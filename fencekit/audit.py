@@ -44,6 +44,7 @@ class AuditLog:
                 self._out = open(path, "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
                 self._fence_torn_tail(path)
             except OSError as exc:
+                self.close()
                 raise FencekitError(f"telemetry.audit: cannot open {path}: {exc}") from exc
 
     def _fence_torn_tail(self, path: str) -> None:
@@ -59,8 +60,9 @@ class AuditLog:
             self._append(_line(kind, fields), self.fsync)
 
     def _append(self, text: str, fsync: bool) -> None:
-        assert self._out is not None
         with self._lock:
+            if self._out is None:  # closed by another thread meanwhile
+                return
             self._out.write(text)
             self._out.flush()
             if fsync:
