@@ -20,19 +20,21 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
-import cv2
 import numpy as np
 
 from fencekit import hookimpl
-from fencekit.config import Config, parse_config
-from fencekit.pipeline import Pipeline, build_stages
+from fencekit.config import parse_config
 from fencekit.registry import load_registry
 from fencekit.types import FencekitError, Frame
 
 from .common import cpu_name
+
+if TYPE_CHECKING:  # the CLI imports this module at every start: cv2 and the pipeline wait
+    from fencekit.config import Config
+    from fencekit.pipeline import Pipeline
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 HD = (720, 1280)
@@ -49,6 +51,7 @@ def _ms(values: list[float] | np.ndarray) -> dict[str, float]:
 
 
 def machine() -> dict[str, str]:
+    import cv2
     import onnxruntime as ort
 
     mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
@@ -65,6 +68,8 @@ def machine() -> dict[str, str]:
 
 
 def read_frames(video: Path, count: int, size: tuple[int, int] | None = None) -> list[np.ndarray]:
+    import cv2
+
     cap = cv2.VideoCapture(str(video))
     frames: list[np.ndarray] = []
     while len(frames) < count:
@@ -100,6 +105,8 @@ class Bench:
 
     def ceiling(self, frames: int) -> dict[str, Any]:
         """The raw onnxruntime loop on pre-made tensors of the same frames."""
+        from fencekit.pipeline import build_stages
+
         det: Any = build_stages(self.config()).detector
         tensors = [det.preprocess(px).copy() for px in read_frames(self.video, frames)]
         det.run(tensors[0])
@@ -114,6 +121,8 @@ class Bench:
 
     def end_to_end(self, frames: int) -> dict[str, Any]:
         """`fencekit run` on the same frames, as fast as it goes (decode in its own thread)."""
+        from fencekit.pipeline import Pipeline
+
         pipeline = Pipeline(self.config(), max_frames=frames)
         runs = _time_session(pipeline)
         pipeline.stages.detector.detect(Frame(read_frames(self.video, 1)[0], 0, 0.0))
@@ -160,6 +169,8 @@ class Bench:
 
     def overhead(self) -> dict[str, Any]:
         """Per 1280x720 frame: everything but decode and session.run."""
+        from fencekit.pipeline import Pipeline
+
         pipeline = Pipeline(self.config(), max_frames=self.frames)
         runs = _time_session(pipeline)
         frames = read_frames(self.video, self.frames, HD)
@@ -218,6 +229,8 @@ class Bench:
         return {"first_pass": first, "confirmed": sorted(confirmed, key=lambda r: r["p50_median"])}
 
     def _time_settings(self, options: dict[str, Any], frames: list[np.ndarray]) -> dict[str, Any]:
+        from fencekit.pipeline import build_stages
+
         det: Any = build_stages(self.config(detector=options)).detector
         det.detect(Frame(frames[0], 0, 0.0))
         runs = _time_detector(det)
@@ -232,6 +245,10 @@ class Bench:
 
     def memory(self, minutes: float, progress: Callable[[int], None]) -> dict[str, Any]:
         """Peak RSS and RSS slope over a long looped replay."""
+        import cv2
+
+        from fencekit.pipeline import Pipeline
+
         cfg = self.config(telemetry={"events": None, "summary": False})
         fps = cv2.VideoCapture(str(self.video)).get(cv2.CAP_PROP_FPS) or 10.0
         total = int(minutes * 60 * fps)
@@ -314,7 +331,15 @@ def _ur_bench() -> dict[str, Any]:
     return ur.run()
 
 
-def _sections(b: Bench, quick: bool, memory_minutes: float) -> Iterator[tuple[str, Any]]:
+def _day_bench(progress: Callable[[int], None]) -> dict[str, Any]:
+    from . import day
+
+    return day.run(progress=progress)
+
+
+def _sections(
+    b: Bench, quick: bool, memory_minutes: float, simulated_day: bool
+) -> Iterator[tuple[str, Any]]:
     yield "throughput", b.throughput(rounds=2 if quick else 5)
     yield "overhead", b.overhead()
     yield "solver", _optional("solver", lambda: _solver_bench(1000 if quick else 10_000))
@@ -326,6 +351,9 @@ def _sections(b: Bench, quick: bool, memory_minutes: float) -> Iterator[tuple[st
             length=int(memory_minutes * 60 * 10), label="memory soak", file=sys.stderr
         ) as bar:
             yield "memory", b.memory(memory_minutes, bar.update)
+    if simulated_day:
+        with click.progressbar(length=864_000, label="simulated day", file=sys.stderr) as bar:
+            yield "day", _day_bench(lambda index: bar.update(index - bar.pos))
 
 
 @click.command("bench")
@@ -349,6 +377,12 @@ def _sections(b: Bench, quick: bool, memory_minutes: float) -> Iterator[tuple[st
     show_default=True,
     help="Loop the video for this many minutes of frames to measure RSS (10 = issue).",
 )
+@click.option(
+    "--day",
+    "simulated_day",
+    is_flag=True,
+    help="Also run 864,000 frames (24 h at 10 fps) of a simulated scene for flat RSS.",
+)
 @click.option("--quick", is_flag=True, help="Skip the settings sweep and the UR emulator.")
 @click.option(
     "--out",
@@ -366,6 +400,7 @@ def bench_command(
     video: Path,
     frames: int,
     memory_minutes: float,
+    simulated_day: bool,
     quick: bool,
     out: Path,
     json_out: Path | None,
@@ -375,7 +410,8 @@ def bench_command(
     Measures: the session.run ceiling, end-to-end replay throughput (goal >= 0.95x
     the ceiling), framework overhead per 1280x720 frame (goal median <= 2 ms, p99
     <= 4 ms), capture -> command latency, the duration solvers, onnxruntime
-    settings, the UR emulator round trip, and memory over a long replay.
+    settings, the UR emulator round trip, memory over a long replay, and with --day
+    RSS over a simulated day through the whole pipeline.
     """
     for path, what in ((model, "model"), (video, "video")):
         if not path.is_file():
@@ -389,20 +425,23 @@ def bench_command(
             "command": command,
             "date": dt.datetime.now().strftime("%Y-%m-%d %H:%M"),
         }
-        for name, value in _sections(b, quick, memory_minutes):
+        for name, value in _sections(b, quick, memory_minutes, simulated_day):
             click.echo(f"{name}: {json.dumps(value)[:300]}", err=True)
             results[name] = value
     if json_out:
         json_out.write_text(json.dumps(results, indent=2))
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(render(results, model, video))
+    out.write_text(render(results, model, video, out.read_text() if out.exists() else ""))
     click.echo(f"wrote {out}")
 
 
-def render(r: dict[str, Any], model: Path, video: Path) -> str:
-    from .report import render_report
+def render(r: dict[str, Any], model: Path, video: Path, previous: str = "") -> str:
+    """The report; a simulated-day section of the previous report is kept unless re-run."""
+    from .report import day_section_of, render_report, with_day_section
 
-    return render_report(r, model, video)
+    text = render_report(r, model, video)
+    kept = None if "day" in r else day_section_of(previous)
+    return with_day_section(text, kept) if kept else text
 
 
 @hookimpl

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
+SECTION_DAY = "## 8. Memory over a simulated day"
+_DAY = re.compile(rf"^{re.escape(SECTION_DAY)}\n.*?(?=^## |\Z)", re.M | re.S)
 PAPER_SL_MS = {"immediate stop": 31.4, "zone-based": 32.7, "zone-based + SQP": 33.2}
 
 
@@ -271,5 +274,79 @@ def render_report(r: dict[str, Any], model: Path, video: Path) -> str:
         *_sweep(r),
         *_ur(r),
         *_memory(r),
+        *(day_section(r["day"]) if "day" in r else []),
     ]
     return "\n".join(parts).rstrip() + "\n"
+
+
+def day_section(r: dict[str, Any], provenance: str = "") -> list[str]:
+    """Section 8: RSS over a simulated day, and what RunStats keeps per 100,000 frames.
+
+    `provenance` says when and how it was measured, when the file's header does not.
+    """
+    s, rs = r["soak"], r["runstats"]
+    old, new = rs["every_sample_bytes"], rs["histogram_bytes"]
+    return [
+        SECTION_DAY,
+        "",
+        *([provenance, ""] if provenance else []),
+        f"{s['frames']:,} frames ({s['frames'] / 36_000:.1f} h at 10 fps) through the real",
+        "`Pipeline`: a scripted person crossing the frame and back once a minute (`scenario`),",
+        "the `simulated` detector, the real zoner, policy and `cvxpy-osqp` QP, the `log` robot",
+        "and an fsynced audit log in a temporary folder, no event file. RSS sampled every",
+        f"{s['sample_every']:,} frames; the slope is a least-squares fit after the first tenth.",
+        f"The run took {s['wall_s']:,} s ({s['fps']} frames/s), issued {s['commands']:,} commands",
+        f"({s['mode_changes']:,} mode changes) and wrote {s['audit_kb']:,} KB of audit log.",
+        "",
+        _row("RSS first sample", "after warm-up", "at the end", "peak", "slope"),
+        _row(*["---"] * 5),
+        _row(
+            f"{s['rss_first_mb']} MB",
+            f"{s['rss_after_warmup_mb']} MB",
+            f"{s['rss_end_mb']} MB",
+            f"{s['rss_peak_mb']} MB",
+            f"{s['slope_mb_per_100k_frames']} MB / 100k frames",
+        ),
+        "",
+        f"What `RunStats` keeps for {rs['frames']:,} frames of {rs['stages']} stage timings",
+        "(tracemalloc, bytes still allocated afterwards):",
+        "",
+        _row("RunStats timings", f"bytes kept after {rs['frames']:,} frames"),
+        _row("---", "---"),
+        _row("every sample in a list (before)", f"{old:,}"),
+        _row("log-spaced histograms (now)", f"{new:,}"),
+        "",
+        f"The lists grew by {old / rs['frames']:.0f} bytes a frame "
+        f"({old / rs['frames'] * 864_000 / 2**20:.0f} MiB a day at 10 fps); the histograms are a",
+        "fixed 11 KB per stage whatever the length of the run (1,384 bins of 1 % relative width",
+        "from 1 us to 10^9 ms; quantiles within 1 % + 0.5 us of numpy.percentile, see",
+        "`fencekit/telemetry.py` and `tests/test_telemetry.py`).",
+        "",
+        *_day_control(r.get("control")),
+    ]
+
+
+def _day_control(c: dict[str, Any] | None) -> list[str]:
+    """The soak with every timing kept, as RunStats did: proof that it sees such a leak."""
+    if not c:
+        return []
+    return [
+        f"Control: the same soak for {c['frames']:,} frames with RunStats keeping every sample as",
+        f"it used to grew from {c['rss_after_warmup_mb']} MB to {c['rss_end_mb']} MB, a slope of",
+        f"**{c['slope_mb_per_100k_frames']} MB / 100k frames**.",
+        "",
+    ]
+
+
+def day_section_of(text: str) -> str | None:
+    """The simulated-day section of a report, which `fencekit bench` without --day keeps."""
+    found = _DAY.search(text)
+    return found.group(0) if found else None
+
+
+def with_day_section(text: str, section: str) -> str:
+    """The report with its simulated-day section replaced (or appended), the others kept."""
+    section = section.rstrip() + "\n"
+    if _DAY.search(text):
+        return _DAY.sub(lambda _: section + "\n", text).rstrip() + "\n"
+    return text.rstrip() + "\n\n" + section
