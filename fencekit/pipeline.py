@@ -1,15 +1,20 @@
 """The frame loop: source -> detector -> zoner -> policy -> controller -> robot.
 
-Every stage runs inside a guard: an exception, a malformed result or a robot
-fault becomes a fault cause, the policy turns it into STOP, and the cause is
-logged and put in the frame's event. Replays run on the file's own timeline (a
-simulated clock), so they are deterministic and can run faster than real time.
+Every stage runs inside a guard: an exception, a value outside its contract
+(fencekit.contracts), a stage that does not answer in time or a robot fault
+becomes a fault cause, the policy turns it into STOP, and the cause is logged and
+put in the frame's event. One rule is enforced in one place, `_execute`, the only
+door to the robot: no move leaves while any fault is active, or on a decision
+older than the bound. Replays run on the file's own timeline (a simulated clock),
+so they are deterministic and can run faster than real time.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -21,7 +26,16 @@ from fencekit import faults
 from fencekit.audit import AuditLog
 from fencekit.capture import CaptureThread
 from fencekit.config import Config
+from fencekit.contracts import (
+    ContractViolation,
+    check_decision,
+    check_detections,
+    check_robot_state,
+    check_zone_hits,
+    show,
+)
 from fencekit.controller import MotionController
+from fencekit.fault_records import FaultRecords, cause_key
 from fencekit.telemetry import EventSink, RunStats
 from fencekit.types import (
     Command,
@@ -35,14 +49,19 @@ from fencekit.types import (
     RobotBackend,
     RobotState,
     Source,
-    StageFault,
     ZoneHit,
     Zoner,
 )
 from fencekit.watchdog import Watchdog
+from fencekit.worker import StageHung, StageWorker
 
 log = logging.getLogger("fencekit")
 T = TypeVar("T")
+SEND_WAIT_S = 0.05
+"""A halt from another thread waits at most this long for a command being sent."""
+FUTURE_TOLERANCE_S = 0.01
+"""A live frame stamped later than now by more than this has an untrustworthy age."""
+_NO_PIXELS = np.zeros((0, 0, 3), np.uint8)
 
 
 @dataclass
@@ -107,28 +126,46 @@ class Pipeline:
         realtime: bool = False,
         max_frames: int | None = None,
         on_frame: Callable[[FrameResult], None] | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ):
         self.config = config
         self.stages = stages or build_stages(config)
         self.realtime = realtime
         self.max_frames = max_frames
         self.on_frame = on_frame
+        self.clock = clock
         self.stats = RunStats()
         events = EventSink(config.telemetry.events, config.telemetry.events_every)
         counter = self.stages.frame_counter
         self.events = faults.wrap({"events": events}, config.faults, counter)["events"]
         self.audit = AuditLog(config.telemetry.audit, config.telemetry.audit_fsync)
+        self.fault_records = FaultRecords(self._audit)
         self.mode: Mode | None = None
         self.robot_state = RobotState(t=0.0)
         self.stop_requested: str | None = None
         self.watchdog: Watchdog | None = None
         self._replay_now = -math.inf
+        self._last_live_capture = -math.inf
         self.capture: CaptureThread | None = None
         self.dropped_frames = 0
+        self.workers = {name: StageWorker(name, clock) for name in ("detector", "zoner", "policy")}
+        self._labels = {name: f"{name} {c.plugin.name!r}" for name, c in config.stages.items()}
+        self._send_lock = threading.Lock()
+        self._latch: str | None = None
+        """A watchdog trip: STOP until a fresh frame has passed the whole pipeline."""
+        self._trips = 0
+        self._unheard: dict[str, str] = {}
+        """Faults the policy has not been told of yet (it must, for its holds to start)."""
+        self._stop_event = threading.Event()
+        self._ended = False
 
     def request_stop(self, reason: str) -> None:
-        """Ask the loop to end after the current frame (signal handlers call this)."""
-        self.stop_requested = reason
+        """End the run: the robot is halted at once, from a thread of its own, and the loop
+        ends without waiting for a hung stage. Safe to call from a signal handler: it only
+        sets flags and an Event, and takes no lock the interrupted thread may hold."""
+        if self.stop_requested is None:
+            self.stop_requested = reason
+        self._stop_event.set()
 
     def run(self) -> dict[str, Any]:
         s = self.stages
@@ -140,11 +177,13 @@ class Pipeline:
             config=self.config.path,
             plugins=self.config.plugin_versions(),
         )
+        halter = threading.Thread(target=self._halt_on_stop, name="fencekit-stop", daemon=True)
         try:
             s.source.open()
             self._start_capture()
             try:
                 s.robot.connect()
+                halter.start()
                 self.watchdog = self._start_watchdog()
                 try:
                     end_reason = self._loop()
@@ -157,13 +196,26 @@ class Pipeline:
                 self._stop_capture()
                 s.source.close()
         finally:
+            self._ended = True
+            self._stop_event.set()
             self.events.close()
-            self._audit("end", reason=end_reason, t=self.robot_state.t, frames=self.stats.frames)
+            self._end_records(end_reason)
             self.audit.close()
         summary = self.stats.summary(time.perf_counter() - wall0)
         summary["end"] = end_reason
         summary["dropped_frames"] = self.dropped_frames
         return summary
+
+    def _halt_on_stop(self) -> None:
+        self._stop_event.wait()
+        if self.stop_requested is not None and not self._ended:
+            self._trip(f"stop requested: {self.stop_requested}")
+
+    def _end_records(self, end_reason: str) -> None:
+        with contextlib.suppress(RunEnded):  # the audit failure is already recorded
+            self.fault_records.end_run(self.robot_state.t, -1)
+        t, frames = self.robot_state.t, self.stats.frames
+        self._audit_or_log("end", reason=end_reason, t=t, frames=frames)
 
     def _start_capture(self) -> None:
         wanted = self.config.runtime.capture_thread
@@ -185,8 +237,12 @@ class Pipeline:
             try:
                 return self.capture.read(timeout=0.1)
             except TimeoutError:
-                if self.stop_requested:
-                    raise RunEnded(self.stop_requested) from None
+                self._keep_waiting()
+
+    def _keep_waiting(self) -> None:
+        """Called while the loop waits on a stage: a stop request ends the wait."""
+        if self.stop_requested:
+            raise RunEnded(self.stop_requested)
 
     def watchdog_timeout(self) -> float | None:
         """The configured limit, else 3 frame periods (at most 0.2 s) when time is real."""
@@ -198,11 +254,15 @@ class Pipeline:
         period = 1.0 / source.fps if source.fps and source.fps > 0 else 0.1
         return min(3 * period, 0.2) if source.live else 3 * period
 
+    def decision_bound(self) -> float | None:
+        """How old (wall clock, from capture) a frame may be when its command is sent."""
+        return self.config.safety.max_frame_age_s or self.watchdog_timeout()
+
     def _start_watchdog(self) -> Watchdog | None:
         timeout = self.watchdog_timeout()
         if timeout is None:
             return None
-        dog = Watchdog(timeout, self._halt)  # the loop records the fault when it gets the trip
+        dog = Watchdog(timeout, self._trip, self.clock)
         dog.start()
         return dog
 
@@ -226,14 +286,14 @@ class Pipeline:
             except RunEnded:
                 raise
             except Exception as exc:
-                cause = f"source failed: {type(exc).__name__}: {exc}"
+                cause = f"source failed: {_what(exc)}"
                 if not s.source.live:
                     return cause
                 self._source_fault(cause)
                 continue
             if frame is None:
                 return "source ended"
-            if self.realtime and not s.source.live:
+            if self.realtime and not s.source.live and isinstance(frame, Frame):
                 wall_start, t_first = _pace(frame, wall_start, t_first)
             result = self.step(frame, read_ms=(time.perf_counter() - t0) * 1e3)
             if self.on_frame is not None:
@@ -242,13 +302,14 @@ class Pipeline:
 
     def _source_fault(self, cause: str) -> None:
         """A live source failed: STOP now, then reopen it with back-off."""
-        now = time.monotonic()
-        decision = _safe_decide(self.stages.policy, now, cause)
-        self._audit("fault", cause=cause, t=now)
-        log.warning("fault -> STOP: %s", cause)
+        now = self.clock()
+        self.fault_records.note([cause], now, -1)
+        self.fault_records.end_frame(now, -1)
+        self._hear_later([cause])
         self.stats.faults["source"] += 1
         if self.stages.controller.last is None or self.stages.controller.last.mode != Mode.STOP:
-            self._send(self.stages.controller.force_stop(decision.reason, -1, now), {})
+            stop = self.stages.controller.force_stop(f"fault: {cause}", -1, now)
+            self._execute(stop, [cause], None, {})
         delay = 0.05
         self._stop_capture()
         while not self.stop_requested:
@@ -260,45 +321,49 @@ class Pipeline:
                 return
             except Exception as exc:
                 log.warning("source still unavailable (%s); retrying in %.2f s", exc, delay)
-                time.sleep(delay)
+                self._stop_event.wait(delay)
                 delay = min(delay * 2, 2.0)
 
     def step(self, frame: Frame, read_ms: float = 0.0) -> FrameResult:
         """Run one frame through every stage after the source."""
         s = self.stages
+        bound = self.decision_bound()
+        live = bool(s.source.live)
+        born = _capture_time(frame) if live else self.clock()
+        deadline = None if bound is None or born is None else born + bound
         faults: list[str] = []
         timings: dict[str, float] = {"source": read_ms}
         now = self._clock(frame)
-        s.frame_counter.frame = frame.index
-        if self.watchdog is not None and (tripped := self.watchdog.take_trip()):
-            faults.append(tripped)
-        state = _timed(timings, "robot_poll", lambda: s.robot.poll(now), faults, "robot poll")
-        state = state or RobotState(t=now, fault="robot state unavailable")
-        if state.fault:
-            faults.append(f"robot: {state.fault}")
-        self.robot_state = state
+        problem = self._check_frame(frame, now)
+        if not isinstance(frame, Frame) or not isinstance(frame.index, int):
+            frame = Frame(_NO_PIXELS, -1, now)
+        index = frame.index
+        s.frame_counter.frame = index
+        trips, latched = self._trips, self._latch
+        if latched:
+            faults.append(latched)
+        faults.extend(self._unheard.values())
+        state = self._poll(now, faults, timings)
         detections: list[Detection] = []
-        if (problem := _check_frame(frame, now, self._max_age())) is not None:
+        hits: list[ZoneHit] = []
+        if problem is not None:
             faults.append(problem)
-        elif not faults:  # with a fault already known the answer is STOP: don't wait for it
-            got = _timed(timings, "detect", lambda: s.detector.detect(frame), faults, "detector")
-            detections = _check_detections(got, faults)
-        hits = (
-            _timed(
-                timings,
-                "zone",
-                lambda: s.zoner.zones(detections, frame.width, frame.height),
-                faults,
-                "zoner",
-            )
-            or []
-        )
-        decision, command = self._decide(frame, now, hits, faults, timings)
-        if command is not None and (failure := self._send(command, timings)) is not None:
-            faults.append(failure)
-            decision = _safe_decide(s.policy, now, failure)
-            s.controller.force_stop(decision.reason, frame.index, now)
-        self._note_mode(decision, now, frame.index)
+        elif faults == ([latched] if latched else []):  # any other fault means STOP anyway
+            detections, hits = self._perceive(frame, deadline, faults, timings)
+        decision, command = self._decide(index, now, hits, faults, timings, deadline, bound)
+        self.fault_records.note(faults, now, index)
+        if command is not None:
+            decided = len(faults)
+            command = self._execute(command, faults, born, timings)
+            if decision.mode != Mode.STOP and len(faults) > decided:
+                decision = Decision(Mode.STOP, f"fault: {'; '.join(faults[decided:])}")
+            elif decision.mode != Mode.STOP and command.mode == Mode.STOP:
+                decision = Decision(Mode.STOP, command.reason)
+        self.fault_records.note(faults, now, index)
+        self.fault_records.end_frame(now, index)
+        if latched and faults == [latched] and self._too_old(born) is None:
+            self._clear_latch(trips)
+        self._note_mode(decision, now, index)
         result = FrameResult(
             frame, now, detections, hits, decision, command, state, faults, timings
         )
@@ -307,65 +372,213 @@ class Pipeline:
             self.watchdog.beat()
         return result
 
-    def _decide(
+    def _poll(self, now: float, faults: list[str], timings: dict[str, float]) -> RobotState:
+        t0 = time.perf_counter()
+        label = self._labels["robot"]
+        try:
+            state = check_robot_state(self.stages.robot.poll(now))
+            if state.fault:
+                faults.append(f"robot: {state.fault}")
+        except ContractViolation as exc:
+            faults.append(f"{label} poll returned {exc}")
+            state = RobotState(t=now, fault="robot state unavailable")
+        except Exception as exc:
+            faults.append(f"{label} poll raised {_what(exc)}")
+            state = RobotState(t=now, fault="robot state unavailable")
+        timings["robot_poll"] = (time.perf_counter() - t0) * 1e3
+        self.robot_state = state
+        return state
+
+    def _perceive(
         self,
         frame: Frame,
+        deadline: float | None,
+        faults: list[str],
+        timings: dict[str, float],
+    ) -> tuple[list[Detection], list[ZoneHit]]:
+        s = self.stages
+        before = len(faults)
+        w, h = frame.width, frame.height
+        detections = self._call(
+            "detector",
+            lambda: check_detections(s.detector.detect(frame), w, h),
+            deadline,
+            faults,
+            timings,
+        )
+        if detections is None or len(faults) > before:
+            return [], []
+        found = detections
+        hits = self._call(
+            "zoner",
+            lambda: check_zone_hits(s.zoner.zones(found, w, h), found),
+            deadline,
+            faults,
+            timings,
+        )
+        if hits is None:
+            return found, []
+        return found, hits
+
+    def _call(
+        self,
+        stage: str,
+        fn: Callable[[], T],
+        deadline: float | None,
+        faults: list[str],
+        timings: dict[str, float],
+    ) -> T | None:
+        """fn() on the stage's worker, guarded: any failure is a fault naming the plugin."""
+        label = self._labels[stage]
+        t0 = time.perf_counter()
+        try:
+            return self.workers[stage].call(fn, deadline, self._keep_waiting)
+        except RunEnded:
+            raise
+        except StageHung as exc:
+            faults.append(f"{label} {exc}")
+        except ContractViolation as exc:
+            faults.append(f"{label} returned {exc}")
+        except Exception as exc:
+            faults.append(f"{label} raised {_what(exc)}")
+        finally:
+            timings[stage] = (time.perf_counter() - t0) * 1e3
+        return None
+
+    def _decide(
+        self,
+        index: int,
         now: float,
         hits: list[ZoneHit],
         faults: list[str],
         timings: dict[str, float],
+        deadline: float | None,
+        bound: float | None,
     ) -> tuple[Decision, Command | None]:
         s = self.stages
-        t0 = time.perf_counter()
         cause = "; ".join(faults) if faults else None
-        try:
-            decision = s.policy.decide(hits, now, cause)
-            if cause is not None and decision.mode != Mode.STOP:
-                raise StageFault(f"policy returned {decision.mode} during a fault")
-        except Exception as exc:
-            cause = f"policy raised {type(exc).__name__}: {exc}"
-            faults.append(cause)
-            decision = Decision(Mode.STOP, f"fault: {cause}")
-        timings["policy"] = (time.perf_counter() - t0) * 1e3
+        if cause is not None and bound is not None:
+            deadline = self.clock() + bound  # the policy must hear of the fault: its holds
+        decision = self._call(
+            "policy",
+            lambda: _policy_decision(s.policy, hits, now, cause),
+            deadline,
+            faults,
+            timings,
+        )
+        if decision is None:
+            self._hear_later(faults)
+            decision = Decision(Mode.STOP, f"fault: {'; '.join(faults)}")
+        else:
+            self._unheard.clear()
+        if decision.mode != Mode.STOP and faults:  # a fault the policy was not told of
+            decision = Decision(Mode.STOP, f"fault: {'; '.join(faults)}")
         t1 = time.perf_counter()
         try:
-            command = s.controller.step(decision, self.robot_state, frame.index, now)
+            command = s.controller.step(decision, self.robot_state, index, now)
         except Exception as exc:
-            cause = str(exc) if isinstance(exc, StageFault) else f"controller raised {exc!r}"
-            faults.append(cause)
-            decision = _safe_decide(s.policy, now, cause)
-            command = s.controller.force_stop(decision.reason, frame.index, now)
+            failure = str(exc) if isinstance(exc, FencekitError) else f"controller raised {exc!r}"
+            faults.append(show(failure, 300))
+            self._hear_later(faults[-1:])
+            decision = Decision(Mode.STOP, f"fault: {faults[-1]}")
+            command = s.controller.force_stop(decision.reason, index, now)
         timings["control"] = (time.perf_counter() - t1) * 1e3
-        for fault in faults:
-            self._audit("fault", cause=fault, t=now, frame=frame.index)
         return decision, command
+
+    def _execute(
+        self,
+        command: Command,
+        faults: list[str],
+        born: float | None,
+        timings: dict[str, float],
+    ) -> Command:
+        """The only door to the robot; what was sent.
+
+        A move leaves only while no fault is active (this frame's, a watchdog latch,
+        one the policy has not heard of, a stop request) and while the frame it was
+        decided on is within the bound; otherwise a STOP leaves instead. The command is
+        in the audit log before the backend sees it.
+        """
+        t0 = time.perf_counter()
+        with self._send_lock:
+            if command.mode != Mode.STOP and (refusal := self._refusal(faults, born)):
+                command = self._refuse(command, refusal, faults)
+            self._audit("command", command=command.as_dict())
+            try:
+                self.stages.robot.execute(command)
+                failure = None
+            except Exception as exc:
+                failure = f"{self._labels['robot']} execute raised {_what(exc)}"
+        if failure is not None:
+            log.error("%s; halting", failure)
+            self._add_faults([failure], faults, command)
+            self._halt(failure)
+            self.stages.controller.force_stop(f"fault: {failure}", command.frame_index, -1.0)
+        self.stats.commands += 1
+        timings["robot_send"] = (time.perf_counter() - t0) * 1e3
+        return command
+
+    def _refusal(self, faults: list[str], born: float | None) -> list[str]:
+        """Why a move may not leave now (the one rule): the active faults, or []."""
+        active = [*faults, *([self._latch] if self._latch else []), *self._unheard.values()]
+        if self.stop_requested:
+            active.append(f"run ending: {self.stop_requested}")
+        if (old := self._too_old(born)) is not None:
+            active.append(old)
+        return list(dict.fromkeys(active))
+
+    def _too_old(self, born: float | None) -> str | None:
+        bound = self.decision_bound()
+        if bound is not None and born is not None and (age := self.clock() - born) > bound:
+            return f"decision is {age:.3f} s old when sent (bound {bound:g} s)"
+        return None
+
+    def _refuse(self, move: Command, refusal: list[str], faults: list[str]) -> Command:
+        """The STOP sent instead of a move the rule forbids; the new causes become faults."""
+        ending = [c for c in refusal if c.startswith("run ending: ")]
+        self._add_faults([c for c in refusal if c not in faults and c not in ending], faults, move)
+        reason = ending[0] if ending else f"fault: {'; '.join(refusal)}"
+        return self.stages.controller.force_stop(reason, move.frame_index, move.t_decided)
+
+    def _add_faults(self, new: list[str], faults: list[str], command: Command) -> None:
+        """Faults found while sending: in the frame's list, the audit, and for the policy."""
+        faults.extend(new)
+        self._hear_later(new)
+        self.fault_records.note(new, command.t_decided, command.frame_index)
+
+    def _hear_later(self, causes: list[str]) -> None:
+        for cause in causes:
+            self._unheard.setdefault(cause_key(cause), cause)
+
+    def _trip(self, cause: str) -> None:
+        """Halt from another thread (watchdog, stop request) and latch STOP in the loop."""
+        locked = self._send_lock.acquire(timeout=SEND_WAIT_S)
+        try:
+            self._latch = cause
+            self._trips += 1
+        finally:
+            if locked:
+                self._send_lock.release()
+        self._halt(cause)
+
+    def _clear_latch(self, trips: int) -> None:
+        """A fresh frame passed the whole pipeline with no other fault since the trip."""
+        with self._send_lock:
+            if self._trips == trips:
+                self._latch = None
 
     def _clock(self, frame: Frame) -> float:
         """Wall-monotonic for live sources; for replays the file's timeline, never going back."""
         if self.stages.source.live:
-            return time.monotonic()
-        self._replay_now = max(self._replay_now, frame.t_capture)
-        return self._replay_now
+            return self.clock()
+        t = _capture_time(frame)
+        if t is not None:
+            self._replay_now = max(self._replay_now, t)
+        return self._replay_now if math.isfinite(self._replay_now) else 0.0
 
     def _note_mode(self, decision: Decision, now: float, index: int) -> None:
         if decision.mode != self.mode:
             self._audit("mode", mode=str(decision.mode), reason=decision.reason, t=now, frame=index)
-
-    def _send(self, command: Command, timings: dict[str, float]) -> str | None:
-        """Write the command to the audit log first, then send it; the failure, if any."""
-        t0 = time.perf_counter()
-        self._audit("command", command=command.as_dict())
-        failure = None
-        try:
-            self.stages.robot.execute(command)
-        except Exception as exc:
-            failure = f"robot execute raised {type(exc).__name__}: {exc}"
-            log.error("%s; halting", failure)
-            self._audit("fault", cause=failure, t=command.t_decided)
-            self._halt(failure)
-        self.stats.commands += 1
-        timings["robot_send"] = (time.perf_counter() - t0) * 1e3
-        return failure
 
     def _audit(self, kind: str, **fields: Any) -> None:
         try:
@@ -401,6 +614,26 @@ class Pipeline:
             log.error("final STOP failed (%s); halting", exc)
             self._halt(cmd.reason)
 
+    def _check_frame(self, frame: object, now: float) -> str | None:
+        """Why this frame cannot be used, or None."""
+        if not isinstance(frame, Frame):
+            return f"source returned {type(frame).__name__}, not a Frame: {show(frame)}"
+        t = _capture_time(frame)
+        if not isinstance(frame.index, int) or t is None:
+            return f"source: frame with a bad index or capture time: {show(frame)}"
+        if (problem := _check_pixels(frame)) is not None:
+            return problem
+        if self.stages.source.live:
+            if t > now + FUTURE_TOLERANCE_S:
+                return f"source: frame {frame.index} stamped {t - now:.3f} s in the future"
+            if t < self._last_live_capture:
+                return f"source: frame {frame.index} out of order (captured before the last one)"
+            self._last_live_capture = t
+        max_age = self._max_age()
+        if max_age is not None and now - t > max_age:
+            return f"source: stale frame {frame.index}: {now - t:.3f} s old"
+        return None
+
     def _max_age(self) -> float | None:
         if not self.stages.source.live:
             return self.config.safety.max_frame_age_s
@@ -412,7 +645,6 @@ class Pipeline:
             log.info("frame %d: %s (%s)", r.frame.index, r.decision.mode, r.decision.reason)
         for cause in r.faults:
             self.stats.faults[cause.split(":")[0]] += 1
-            log.warning("frame %d: fault -> STOP: %s", r.frame.index, cause)
         self.mode = r.decision.mode
         self.stats.record_frame(r.now, r.decision.mode, r.timings_ms)
         t0 = time.perf_counter()
@@ -446,57 +678,40 @@ def frame_event(r: FrameResult) -> dict[str, Any]:
     }
 
 
-def _timed(
-    timings: dict[str, float],
-    stage: str,
-    call: Callable[[], T],
-    faults: list[str],
-    label: str,
-) -> T | None:
-    t0 = time.perf_counter()
-    try:
-        return call()
-    except Exception as exc:
-        faults.append(f"{label} raised {type(exc).__name__}: {exc}")
-        return None
-    finally:
-        timings[stage] = (time.perf_counter() - t0) * 1e3
-
-
-def _safe_decide(policy: Policy, now: float, cause: str) -> Decision:
-    try:
-        decision = policy.decide([], now, cause)
-    except Exception:
-        return Decision(Mode.STOP, f"fault: {cause}")
-    if decision.mode != Mode.STOP:
-        return Decision(Mode.STOP, f"fault: {cause}")
+def _policy_decision(
+    policy: Policy, hits: list[ZoneHit], now: float, cause: str | None
+) -> Decision:
+    decision = check_decision(policy.decide(hits, now, cause))
+    if cause is not None and decision.mode != Mode.STOP:
+        raise ContractViolation(f"{decision.mode} during a fault")
     return decision
 
 
-def _check_frame(frame: Frame, now: float, max_age: float | None) -> str | None:
+def _what(exc: BaseException) -> str:
+    """`Type: message` of an exception, the message cut to a few hundred characters."""
+    try:
+        text = str(exc)
+    except Exception:
+        text = show(exc.args)
+    return f"{type(exc).__name__}: {text if len(text) <= 200 else text[:197] + '...'}"
+
+
+def _capture_time(frame: object) -> float | None:
+    """The frame's capture time if it is a finite number, else None."""
+    t = getattr(frame, "t_capture", None)
+    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+        return None
+    return float(t)
+
+
+def _check_pixels(frame: Frame) -> str | None:
     px = frame.pixels
     if not isinstance(px, np.ndarray) or px.dtype != np.uint8 or px.ndim != 3 or px.shape[2] != 3:
-        shape = getattr(px, "shape", None)
-        return f"source: bad frame {frame.index}: expected HxWx3 uint8, got {shape} {px.dtype}"
+        shape, dtype = getattr(px, "shape", None), getattr(px, "dtype", type(px).__name__)
+        return f"source: bad frame {frame.index}: expected HxWx3 uint8, got {shape} {dtype}"
     if px.shape[0] == 0 or px.shape[1] == 0:
         return f"source: empty frame {frame.index}"
-    if max_age is not None and now - frame.t_capture > max_age:
-        return f"source: stale frame {frame.index}: {now - frame.t_capture:.3f} s old"
     return None
-
-
-def _check_detections(got: object, faults: list[str]) -> list[Detection]:
-    if got is None:
-        return []
-    if not isinstance(got, list) or not all(isinstance(d, Detection) for d in got):
-        faults.append(f"detector returned {type(got).__name__}, not a list of Detection")
-        return []
-    for d in got:
-        values = (d.x1, d.y1, d.x2, d.y2, d.score)
-        if not all(math.isfinite(v) for v in values):
-            faults.append(f"detector returned a non-finite detection {values}")
-            return []
-    return got
 
 
 def _pace(frame: Frame, wall_start: float | None, t_first: float | None) -> tuple[float, float]:

@@ -1,8 +1,9 @@
 """A watchdog independent of the frame loop: no completed frame in time => halt the robot.
 
-It runs in its own thread on the wall clock, so a stage that hangs (a frozen
-camera, a stuck detector) cannot keep the arm moving. It halts the robot itself,
-then tells the loop, whose policy holds STOP until the fault clears.
+It runs in its own thread, so a stage that hangs (a frozen camera, a stuck
+detector, a robot call that never returns) cannot keep the arm moving. On a trip
+it calls `on_trip`, which halts the robot and latches STOP in the loop until a
+fresh frame has passed the whole pipeline.
 """
 
 from __future__ import annotations
@@ -16,11 +17,16 @@ log = logging.getLogger("fencekit.watchdog")
 
 
 class Watchdog:
-    def __init__(self, timeout_s: float, on_trip: Callable[[str], None]):
+    def __init__(
+        self,
+        timeout_s: float,
+        on_trip: Callable[[str], None],
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.timeout_s = timeout_s
         self.on_trip = on_trip
+        self.clock = clock
         self._last_beat: float | None = None
-        self._tripped: str | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, name="fencekit-watchdog", daemon=True)
@@ -31,13 +37,7 @@ class Watchdog:
     def beat(self) -> None:
         """A frame went through the whole pipeline."""
         with self._lock:
-            self._last_beat = time.monotonic()
-
-    def take_trip(self) -> str | None:
-        """The cause of a trip since the last call, if any (the loop turns it into a fault)."""
-        with self._lock:
-            cause, self._tripped = self._tripped, None
-            return cause
+            self._last_beat = self.clock()
 
     def stop(self) -> None:
         self._stop.set()
@@ -52,12 +52,10 @@ class Watchdog:
                 last = self._last_beat
             if last is None:
                 continue
-            late = time.monotonic() - last
+            late = self.clock() - last
             if late > self.timeout_s and armed:
                 cause = f"watchdog: no frame completed for {late:.3f} s (limit {self.timeout_s} s)"
                 log.error("%s; halting the robot", cause)
-                with self._lock:
-                    self._tripped = cause
                 self.on_trip(cause)
                 armed = False
             elif late <= self.timeout_s:

@@ -77,15 +77,15 @@ FRAME_FAULTS = [
     ("source", "bad_shape", "source: bad frame"),
     ("source", "bad_dtype", "source: bad frame"),
     ("source", "empty", "source: empty frame"),
-    ("detector", "raise", "detector raised RuntimeError: injected"),
-    ("detector", "nan", "detector returned a non-finite detection"),
-    ("detector", "inf", "detector returned a non-finite detection"),
-    ("detector", "wrong_type", "detector returned ndarray, not a list of Detection"),
+    ("detector", "raise", "detector 'yolov8-onnx' raised RuntimeError: injected"),
+    ("detector", "nan", "detector 'yolov8-onnx' returned detection 0 x1 is not finite: nan"),
+    ("detector", "inf", "detector 'yolov8-onnx' returned detection 0 x1 is not finite: inf"),
+    ("detector", "wrong_type", "detector 'yolov8-onnx' returned detections is ndarray, not a list"),
     ("optimizer", "raise", "optimizer raised ArithmeticError: injected"),
     ("optimizer", "nan", "optimizer status 'optimal'"),
     ("optimizer", "status", "optimizer status 'max_iter_reached (injected)'"),
     ("robot", "disconnect", "robot: injected: connection lost"),
-    ("robot", "raise", "robot execute raised ConnectionResetError"),
+    ("robot", "raise", "robot 'log' execute raised ConnectionResetError"),
 ]
 
 
@@ -196,22 +196,26 @@ def live_pipeline(tmp_path, model, scene, registry, results, **sections):
 @pytest.mark.parametrize(
     ("stage", "kind"), [("source", "stall"), ("detector", "slow"), ("robot", "timeout")]
 )
-def test_watchdog_halts_a_stalled_loop(tmp_path, model, empty_scene, registry, stage, kind):
+def test_a_stalled_loop_is_halted_within_the_bound(
+    tmp_path, model, empty_scene, registry, stage, kind
+):
+    """A stall past the watchdog: the watchdog halts the arm, or the loop abandons the stage."""
     results: list[FrameResult] = []
     at = 50 if stage == "robot" else 5
     faults = {"inject": [{"stage": stage, "kind": kind, "at_frame": at, "seconds": 0.6}]}
     config = make_config(
         tmp_path, model, empty_scene, registry, faults=faults, safety={"watchdog_s": 0.25}
     )
-    pipeline = Pipeline(config, on_frame=results.append)
-    t0 = time.monotonic()
-    pipeline.run()
-    assert time.monotonic() - t0 > 0.6
-    halts = [r for r in robot_log(tmp_path) if "halt" in r]
-    assert halts and halts[0]["halt"].startswith("watchdog: no frame completed for")
-    assert results[at + 1].decision.mode == Mode.STOP
-    assert any(f.startswith("watchdog:") for r in results[at : at + 2] for f in r.faults)
-    assert any(c.startswith("watchdog:") for c in audit_causes(tmp_path))
+    Pipeline(config, on_frame=results.append).run()
+    causes = audit_causes(tmp_path)
+    assert any(c.startswith("watchdog:") or "gave no answer within" in c for c in causes), causes
+    assert Mode.STOP in (results[at].decision.mode, results[at + 1].decision.mode)
+    sent = [r["command"] for r in robot_log(tmp_path) if "command" in r]
+    after = (at + 1,) if stage == "robot" else (at, at + 1)  # the hung move itself left before
+    assert not [c for c in sent if c["frame"] in after and c["mode"] != "stop"]
+    if stage != "detector":  # the loop itself was stuck: only the watchdog could halt
+        halts = [r for r in robot_log(tmp_path) if "halt" in r]
+        assert halts and halts[0]["halt"].startswith("watchdog: no frame completed for")
 
 
 def test_live_source_disconnect_and_reconnect(tmp_path, model, empty_scene, registry):
@@ -223,7 +227,10 @@ def test_live_source_disconnect_and_reconnect(tmp_path, model, empty_scene, regi
     log = robot_log(tmp_path)
     stop = next(r for r in log if r["command"]["mode"] == "stop")
     assert "source failed: ConnectionError: injected" in stop["command"]["reason"]
-    assert sum("source failed" in c for c in audit_causes(tmp_path)) == 3
+    records, _ = read_audit(tmp_path / "audit.jsonl")
+    ends = [r for r in records if r["kind"] == "fault_end" and "source failed" in r["cause"]]
+    assert sum("source failed" in c for c in audit_causes(tmp_path)) == 1, "one record, not 3"
+    assert len(ends) == 1 and ends[0]["count"] >= 3, "... with the count of failed reads"
     assert results[5].decision.mode == Mode.STOP, "the STOP is held after the source comes back"
     assert results[-1].decision.mode == Mode.NORMAL, "and released once the holds elapse"
 
@@ -265,5 +272,5 @@ def test_exception_in_a_third_party_plugin_stops(tmp_path, model, empty_scene, m
     registry = load_registry(extra_modules=[importlib.import_module("fk_exploding")])
     results, summary = run(make_config(tmp_path, model, empty_scene, registry, zoner="exploding"))
     assert results[3].decision.mode == Mode.STOP
-    assert results[3].faults == ["zoner raised KeyError: 'third-party bug'"]
+    assert results[3].faults == ["zoner 'exploding' raised KeyError: 'third-party bug'"]
     assert results[2].decision.mode == Mode.NORMAL and summary["end"] == "source ended"

@@ -1,0 +1,314 @@
+"""The fail-safe bugs of issue 9, each reproduced as it was found (each failed before its fix).
+
+Stages are small doubles around the real zoner, policy, controller and pipeline, so
+each test shows one mechanism: a stalled frame coming back after the watchdog halt,
+malformed plugin output, None from a detector, a signal while a stage hangs, and a
+sustained fault writing one record, not one per frame.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+from fencekit_plugins.optimizers.closed_form import ClosedFormSolver, QPWeights
+from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
+from fencekit_plugins.zoners.vertical_three import VerticalThreeSettings, VerticalThreeZoner
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
+from scene_model import build_scene_model, write_scene
+
+from fencekit.audit import read_audit
+from fencekit.config import parse_config
+from fencekit.controller import MotionController
+from fencekit.pipeline import FrameResult, Pipeline, Stages
+from fencekit.types import Command, Detection, Frame, Mode, RobotState
+
+W, H = 640, 360
+PIXELS = np.zeros((H, W, 3), np.uint8)
+ONE_IMAGE: list[Path] = []
+ATTENTION = Detection(10.0, 50.0, 60.0, 300.0, 0.9)
+"""A person at the left edge: the attention zone of the vertical-three zoner (SLOW)."""
+
+
+class Replay:
+    """A replay of `n` frames at 10 fps on the file's timeline; notes when each was read."""
+
+    live = False
+    fps = 10.0
+
+    def __init__(self, n: int = 30):
+        self.n = n
+        self.i = 0
+        self.read_at: dict[int, float] = {}
+
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+
+    def read(self) -> Frame | None:
+        if self.i >= self.n:
+            return None
+        self.read_at[self.i] = time.monotonic()
+        self.i += 1
+        return Frame(PIXELS, self.i - 1, (self.i - 1) / self.fps)
+
+
+class Detector:
+    """Scripted answers by frame index; a stall sleeps, then answers."""
+
+    def __init__(
+        self, answers: dict[int, Any] | None = None, stall: dict[int, float] | None = None
+    ):
+        self.answers = answers or {}
+        self.stall = stall or {}
+
+    def detect(self, frame: Frame) -> Any:
+        if frame.index in self.stall:
+            time.sleep(self.stall[frame.index])
+        return self.answers.get(frame.index, [])
+
+
+class Robot:
+    """Records every command with the time it arrived, and checks the write-ahead rule."""
+
+    def __init__(self, audit: Path):
+        self.audit = audit
+        self.received: list[tuple[float, Command]] = []
+        self.halts: list[tuple[float, str]] = []
+        self.unlogged: list[int] = []
+
+    def connect(self) -> None: ...
+    def close(self) -> None: ...
+
+    def halt(self, reason: str) -> None:
+        self.halts.append((time.monotonic(), reason))
+
+    def execute(self, command: Command) -> None:
+        logged = {r["command"]["seq"] for r in records(self.audit) if r["kind"] == "command"}
+        if command.seq not in logged:
+            self.unlogged.append(command.seq)
+        self.received.append((time.monotonic(), command))
+
+    def poll(self, now: float) -> RobotState:
+        return RobotState(t=now)
+
+
+def records(audit: Path) -> list[dict[str, Any]]:
+    return read_audit(audit)[0] if audit.exists() else []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_image(tmp_path_factory) -> None:
+    """The config needs a real images folder; the stages below replace the source."""
+    ONE_IMAGE[:] = [write_scene(tmp_path_factory.mktemp("one"), [False], size=(H, W))]
+
+
+def pipeline(tmp_path: Path, registry, detector: Detector, source: Replay, **safety: Any):
+    config = parse_config(
+        {
+            "source": {"plugin": "images", "path": str(ONE_IMAGE[0])},
+            "detector": {"plugin": "yolov8-onnx", "model": __file__},
+            "telemetry": {"audit": str(tmp_path / "audit.jsonl")},
+            "safety": safety,
+        },
+        registry,
+    )
+    robot = Robot(tmp_path / "audit.jsonl")
+    stages = Stages(
+        source,
+        detector,
+        VerticalThreeZoner(VerticalThreeSettings()),
+        PaperPolicy(PaperPolicySettings()),
+        MotionController(ClosedFormSolver(QPWeights()), config.motion),
+        robot,
+    )
+    results: list[FrameResult] = []
+    return Pipeline(config, stages=stages, on_frame=results.append), robot, results
+
+
+def test_a_stalled_frame_coming_back_never_moves_the_arm(tmp_path, registry):
+    """Bug 1: the detector stalls on frame 5 past the watchdog, then answers 'a person in an
+    attention zone'. The loop used to send SLOW on that 1.5 s old image after the halt."""
+    source = Replay(30)
+    detector = Detector({5: [ATTENTION]}, stall={5: 1.5})
+    run, robot, _ = pipeline(tmp_path, registry, detector, source, watchdog_s=0.3)
+    run.run()
+    stops = [t for t, _ in robot.halts] + [t for t, c in robot.received if c.mode == Mode.STOP]
+    stopped = min(t for t in stops if t > source.read_at[5]) - source.read_at[5]
+    assert stopped < 0.3 + 0.2, "the watchdog or the loop's deadline stopped the arm in time"
+    moves = [(t, c) for t, c in robot.received if c.mode != Mode.STOP]
+    stale = [(c.frame_index, t - source.read_at[c.frame_index]) for t, c in moves]
+    assert all(age < 0.3 + 0.2 for _, age in stale), f"moves on stale frames: {stale}"
+    assert not any(c.frame_index == 5 for _, c in moves), "no move decided on the stalled frame"
+    assert all(t < source.read_at[5] or c.frame_index > 5 for t, c in moves)
+    assert not robot.unlogged, "every command was in the audit log before the robot saw it"
+
+
+BAD_VALUES = [
+    ("x1", "12.5"),
+    ("x1", None),
+    ("x1", 10**400),
+    ("x1", True),
+    ("x1", float("nan")),
+    ("y2", float("-inf")),
+    ("score", 1.5),
+    ("score", -0.1),
+    ("x2", 5.0),  # x2 < x1 = 10
+    ("x1", 5000.0),  # box entirely right of the frame (x1 > width)
+    ("label", b"person"),
+    ("class_id", 0.5),
+]
+
+
+def bad_detection(field: str, value: object) -> Detection:
+    box: dict[str, Any] = {"x1": 10.0, "y1": 50.0, "x2": 60.0, "y2": 300.0, "score": 0.9}
+    if field == "x1" and value == 5000.0:
+        box["x2"] = 6000.0
+    box[field] = value
+    return Detection(**box)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), BAD_VALUES, ids=[f"{f}-{i}" for i, (f, _) in enumerate(BAD_VALUES)]
+)
+def test_a_malformed_detection_is_a_fault_naming_the_plugin(tmp_path, registry, field, value):
+    """Bug 2: Detection(x1='12.5') raised TypeError outside every guard: traceback, no record."""
+    detector = Detector({3: [bad_detection(field, value)]})
+    run, robot, results = pipeline(tmp_path, registry, detector, Replay(10))
+    summary = run.run()
+    assert summary["end"] == "source ended"
+    hit = results[3]
+    assert hit.decision.mode == Mode.STOP
+    assert len(hit.faults) == 1 and hit.faults[0].startswith("detector 'yolov8-onnx' returned ")
+    assert len(hit.faults[0]) < 300, "the value is shown truncated"
+    causes = [r["cause"] for r in records(tmp_path / "audit.jsonl") if r["kind"] == "fault"]
+    assert causes == hit.faults
+    assert all(c.mode == Mode.STOP for _, c in robot.received if c.frame_index == 3)
+
+
+@pytest.mark.parametrize(
+    "answer", [None, (ATTENTION,), {"boxes": []}, "nobody", np.zeros((0, 6)), [None], [[1, 2]]]
+)
+def test_a_detector_answer_that_is_not_a_list_of_detections_is_a_fault(tmp_path, registry, answer):
+    """Bug 3: None from a detector meant 'nobody there' (NORMAL); any wrong type is a fault."""
+    run, _, results = pipeline(tmp_path, registry, Detector({4: answer}), Replay(8))
+    run.run()
+    assert results[4].decision.mode == Mode.STOP
+    assert results[4].faults and results[4].faults[0].startswith("detector 'yolov8-onnx'")
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=5)))
+@example(10**5000)
+@example(-(2**64))
+@example(float("inf"))
+def test_any_non_number_or_out_of_range_coordinate_is_a_fault(tmp_path_factory, registry, value):
+    tmp = tmp_path_factory.mktemp("fuzz")
+    run, _, results = pipeline(
+        tmp, registry, Detector({1: [bad_detection("x1", value)]}), Replay(3)
+    )
+    run.run()
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    finite = number and abs(value) < 1e300 and math.isfinite(value)
+    if finite and value <= 60:  # x2 = 60: any x1 up to it makes a box reaching into the frame
+        assert results[1].faults == []
+    else:
+        assert results[1].decision.mode == Mode.STOP and results[1].faults
+
+
+def test_a_sustained_fault_is_one_record_with_a_count(tmp_path, registry):
+    """Bug 10 (second half): a fault lasting 20 frames wrote 20 fsynced records."""
+    answers: dict[int, Any] = {i: None for i in range(5, 25)}
+    run, _, results = pipeline(tmp_path, registry, Detector(answers), Replay(40))
+    run.run()
+    assert all(r.faults for r in results[5:25]), "every frame's event still lists the fault"
+    audit = records(tmp_path / "audit.jsonl")
+    starts = [r for r in audit if r["kind"] == "fault"]
+    ends = [r for r in audit if r["kind"] == "fault_end"]
+    assert len(starts) == 1 and starts[0]["frame"] == 5
+    assert len(ends) == 1 and ends[0]["count"] == 20 and ends[0]["frame"] == 25
+    assert ends[0]["why"] == "cleared" and ends[0]["cause"] == starts[0]["cause"]
+
+
+def test_a_changing_cause_is_recorded_when_it_changes(tmp_path, registry):
+    answers: dict[int, Any] = {i: None for i in range(5, 10)} | {i: "x" for i in range(10, 15)}
+    run, _, _ = pipeline(tmp_path, registry, Detector(answers), Replay(20))
+    run.run()
+    audit = records(tmp_path / "audit.jsonl")
+    starts = [(r["frame"], r["cause"]) for r in audit if r["kind"] == "fault"]
+    ends = [(r["frame"], r["count"]) for r in audit if r["kind"] == "fault_end"]
+    assert [f for f, _ in starts] == [5, 10] and "NoneType" in starts[0][1]
+    assert ends == [(10, 5), (15, 5)]
+
+
+# --- a signal while a stage hangs -------------------------------------------------------
+
+
+def test_sigterm_while_the_detector_hangs_halts_at_once_and_exits(tmp_path):
+    """Bug 9: with an 8 s detector stall, SIGTERM was acted on only when the detector returned."""
+    model = build_scene_model(tmp_path / "scene.onnx")
+    scene = write_scene(tmp_path / "scene", [False] * 200, size=(90, 160))
+    audit, robot_log = tmp_path / "audit.jsonl", tmp_path / "robot.jsonl"
+    config = tmp_path / "config.yaml"
+    stall = {"stage": "detector", "kind": "slow", "at_frame": 5, "seconds": 8}
+    config.write_text(
+        yaml.safe_dump(
+            {
+                "source": {"plugin": "images", "path": str(scene), "fps": 10},
+                "detector": {"plugin": "yolov8-onnx", "model": str(model)},
+                "robot": {"plugin": "log", "output": str(robot_log)},
+                "telemetry": {"audit": str(audit), "summary": False},
+                "safety": {"watchdog_s": 0.3},
+                "faults": {"inject": [stall]},
+            }
+        )
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fencekit", "-q", "run", str(config), "--realtime"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        wait_until(lambda: any(r["kind"] == "halt" for r in records(audit)), 60)
+        time.sleep(0.3)  # well inside the 8 s stall
+        halts_before = len(robot_halts(robot_log))
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        wait_until(lambda: len(robot_halts(robot_log)) > halts_before, 5)
+        halted = time.monotonic() - sent
+        proc.wait(timeout=10)
+        exited = time.monotonic() - sent
+    finally:
+        proc.kill()
+    _, stderr = proc.communicate()
+    assert proc.returncode == 0 and "Traceback" not in stderr, stderr
+    assert halted < 1.0, f"halt {halted:.3f} s after SIGTERM"
+    assert exited < 4.0, f"exit {exited:.3f} s after SIGTERM (the stall had {8 - 0.3:.1f} s left)"
+    end = records(audit)[-1]
+    assert end["kind"] == "end" and end["reason"] == "signal SIGTERM"
+    print(f"SIGTERM during an 8 s stall: halt after {halted:.3f} s, exit after {exited:.3f} s")
+
+
+def wait_until(condition, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError("timed out")
+        time.sleep(0.02)
+
+
+def robot_halts(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in lines if "halt" in r]
