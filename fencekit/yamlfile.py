@@ -230,7 +230,7 @@ class _Checker:
         self.loader = loader
         self.measured: dict[int, tuple[int, int]] = {}
         """id(node) -> (keys and values below it, aliases expanded; nesting height)."""
-        self.open: set[int] = set()
+        self.on_path: set[int] = set()
 
     def check(self, root: Node) -> None:
         nodes, _ = self.measure(root, (), 0)
@@ -244,12 +244,12 @@ class _Checker:
             )
 
     def measure(self, node: Node, where: tuple[object, ...], depth: int) -> tuple[int, int]:
-        if id(node) in self.open:
+        if id(node) in self.on_path:
             raise ConfigError([f"{path_text(where)}: recursive alias (line {_line(node)})"])
         if id(node) not in self.measured:
-            self.open.add(id(node))
+            self.on_path.add(id(node))
             self.measured[id(node)] = self.first_visit(node, where, depth)
-            self.open.discard(id(node))
+            self.on_path.discard(id(node))
         nodes, height = self.measured[id(node)]
         if depth + height > MAX_DEPTH:
             raise ConfigError(

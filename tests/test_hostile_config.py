@@ -376,3 +376,37 @@ def test_max_bytes_boundary(tmp_path, registry, monkeypatch):
     monkeypatch.setattr(yamlfile, "MAX_BYTES", size - 1)
     with pytest.raises(ConfigError, match=re.escape(f"larger than {size - 1} bytes (MAX_BYTES)")):
         yamlfile.read_yaml_file(cmdline)
+
+
+def test_without_libyaml_the_pure_python_parser_gives_the_same_lines():
+    names = [
+        "alias_bomb_tau.yaml",
+        "deep_flow_nesting_100.yaml",
+        "duplicate_key.yaml",
+        "python_object_tag.yaml",
+        "recursive_alias.yaml",
+        "multiple_documents.yaml",
+    ]
+    code = (
+        "import sys; sys.modules['yaml._yaml'] = None\n"
+        "from fencekit.yamlfile import _PARSERS, read_yaml_file\n"
+        "from fencekit.errors import ConfigError\n"
+        "assert 'CParser' not in repr(_PARSERS), _PARSERS\n"
+        "for name in sys.argv[1:]:\n"
+        "    try:\n"
+        "        read_yaml_file(name)\n"
+        "    except ConfigError as exc:\n"
+        "        print(*exc.errors, sep='\\n')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, *names],
+        capture_output=True,
+        text=True,
+        cwd=CORPUS,
+        timeout=60,
+        check=True,
+    )
+    lines = out.stdout.splitlines()
+    assert len(lines) == len(names), out.stdout
+    for name, line in zip(names, lines, strict=True):
+        assert matches(EXPECTED[name], line, name), (name, line)
