@@ -14,6 +14,8 @@ from ._probe import MAX_FPS, check_video
 
 
 class VideoSettings(PluginSettings):
+    """`fps` comes before `path`: the path's probe accepts a file without a rate if fps is set."""
+
     fps: float | None = Field(
         None, gt=0, le=MAX_FPS, allow_inf_nan=False, description="override the file's frame rate"
     )
