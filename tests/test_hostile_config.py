@@ -75,10 +75,10 @@ EXPECTED = {
     "only_comment.yaml": "(top level): the config must be a mapping of sections, got empty",
     "top_level_list.yaml": "(top level): the config must be a mapping of sections, got a list",
     "top_level_scalar.yaml": "(top level): the config must be a mapping of sections, got a str",
-    "text_as_video.yaml": "source.path: media/notes.txt is not a video: its first bytes match no "
-    f"known container {CONTAINERS}",
-    "text_renamed_mp4.yaml": "source.path: media/not_a_video.mp4 is not a video: its first bytes "
+    "text_as_video.yaml": "source.path: media/notes.txt is not a video file: its first bytes "
     f"match no known container {CONTAINERS}",
+    "text_renamed_mp4.yaml": "source.path: media/not_a_video.mp4 is not a video file: its first "
+    f"bytes match no known container {CONTAINERS}",
     "empty_video.yaml": "source.path: media/empty.mp4 is empty, not a video",
     "video_is_directory.yaml": "source.path: media is not a regular file (a directory, FIFO or "
     "device)",

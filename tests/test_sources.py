@@ -135,7 +135,7 @@ def test_text_that_ffmpeg_renders_as_video_is_refused_at_validate(tmp_path, regi
     cap.release()
     assert ok and frame.shape == (400, 640, 3), "FFmpeg's tty demuxer makes text a video"
     errors = source_errors(registry, {"plugin": "video", "path": str(notes)})
-    assert len(errors) == 1 and errors[0].startswith(f"source.path: {notes} is not a video:")
+    assert len(errors) == 1 and errors[0].startswith(f"source.path: {notes} is not a video file:")
 
 
 def test_text_renamed_mp4_and_empty_file_are_refused(tmp_path, registry):
@@ -144,7 +144,7 @@ def test_text_renamed_mp4_and_empty_file_are_refused(tmp_path, registry):
     empty = tmp_path / "empty.mp4"
     empty.touch()
     assert source_errors(registry, {"plugin": "video", "path": str(fake)})[0].startswith(
-        f"source.path: {fake} is not a video: its first bytes match no known container"
+        f"source.path: {fake} is not a video file: its first bytes match no known container"
     )
     assert source_errors(registry, {"plugin": "video", "path": str(empty)}) == [
         f"source.path: {empty} is empty, not a video"

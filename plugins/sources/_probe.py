@@ -73,7 +73,8 @@ def _probe(path: str, size: int, mtime_ns: int) -> float:
     container = container_of(head)
     if container is None:
         raise ValueError(
-            f"is not a video: its first bytes match no known container ({', '.join(CONTAINERS)})"
+            "is not a video file: its first bytes match no known container "
+            f"({', '.join(CONTAINERS)})"
         )
     import cv2
 
