@@ -260,12 +260,12 @@ def parse_config(data: Any, registry: Registry) -> Config:
     if not isinstance(data, dict):
         kind = "empty" if data is None else f"a {type(data).__name__}"
         raise ConfigError([f"(top level): the config must be a mapping of sections, got {kind}"])
-    data = {str(k): v for k, v in data.items()}
     errors = [
         f"{_key(k)}: unknown section; expected one of {', '.join(SECTIONS)}"
         for k in data
         if k not in SECTIONS
     ]
+    data = {k: v for k, v in data.items() if isinstance(k, str)}
     if "source" not in data:
         errors.append("source: required (fencekit never guesses a camera)")
     stages: dict[str, StageChoice] = {}
@@ -302,13 +302,19 @@ def _resolve(
     if not isinstance(value, dict) or not isinstance(value.get("plugin"), str):
         errors.append(f"{section}.plugin: required, the name of a {section} plugin")
         return None
-    options = {str(k): v for k, v in value.items() if k != "plugin"}
+    odd = [k for k in value if not isinstance(k, str)]
+    errors.extend(f"{section}.{_key(k)}: option names are strings" for k in odd)
+    options = {k: v for k, v in value.items() if k != "plugin" and k not in odd}
     name = value["plugin"]
     info = registry.get(kind, name)
     if info is None:
         choices = ", ".join(registry.names(kind)) or "none installed"
         why = registry.why_missing(name)
-        errors.append(f"{section}.plugin: unknown {section} {name!r}{why}; installed: {choices}")
+        errors.append(
+            _one_line(
+                f"{section}.plugin: unknown {section} {show(name)}{why}; installed: {choices}"
+            )
+        )
         return None
     try:
         settings = info.settings_model.model_validate(options)

@@ -224,3 +224,23 @@ def test_a_long_key_or_value_is_shown_short(registry):
     )
     assert all(len(line) < 200 for line in errors), errors
     assert any(line.startswith("safety.kkkk") and "unknown key" in line for line in errors), errors
+
+
+@pytest.mark.parametrize(
+    ("tree", "expected"),
+    [
+        ({1: {}}, "1: unknown section;"),
+        (
+            {"source": {"plugin": "scenario", "people": [], "duration": 1, 1: 2}},
+            "source.1: option names are strings",
+        ),
+        ({"source": {"plugin": "x" * 5000}}, "source.plugin: unknown source 'xxx"),
+    ],
+)
+def test_non_string_keys_and_huge_names_are_one_bounded_line(registry, tree, expected):
+    with pytest.raises(ConfigError) as info:
+        parse_config(
+            {"source": {"plugin": "scenario", "people": [], "duration": 1}, **tree}, registry
+        )
+    (line,) = [e for e in info.value.errors if e.startswith(expected[:8])]
+    assert line.startswith(expected) and len(line) <= 400

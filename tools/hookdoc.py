@@ -108,7 +108,7 @@ def _default(f: dataclasses.Field[typing.Any]) -> str:
     if f.default is not dataclasses.MISSING:
         return f"`{f.default!r}`"
     if f.default_factory is not dataclasses.MISSING:
-        return f"`{f.default_factory.__name__}()`"
+        return f"`{getattr(f.default_factory, '__name__', 'factory')}()`"
     return "required"
 
 
