@@ -9,7 +9,7 @@ from pydantic import Field, field_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import FencekitError, Frame, StageFault
+from fencekit.types import FencekitError, Frame, Register, Source, StageFault
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 
@@ -67,5 +67,5 @@ class ImagesSource:
 
 
 @hookimpl
-def register_sources(register):
+def register_sources(register: Register[Source]) -> None:
     register("images", ImagesSource, ImagesSettings)

@@ -19,7 +19,7 @@ from pydantic import Field, ValidationError, field_validator, model_validator
 from fencekit import hookimpl
 from fencekit.errors import ConfigError
 from fencekit.registry import PluginSettings
-from fencekit.types import Detection, FencekitError, Frame, StageFault
+from fencekit.types import Detection, FencekitError, Frame, Register, Source, StageFault
 from fencekit.yamlfile import read_yaml_file
 
 Waypoint = tuple[float, float, float]
@@ -251,5 +251,5 @@ def random_people(
 
 
 @hookimpl
-def register_sources(register):
+def register_sources(register: Register[Source]) -> None:
     register("scenario", ScenarioSource, ScenarioSettings)

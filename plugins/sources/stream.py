@@ -6,6 +6,7 @@ from pydantic import Field
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
+from fencekit.types import Register, Source
 
 from ._capture import CaptureSource
 
@@ -25,5 +26,5 @@ class StreamSource(CaptureSource):
 
 
 @hookimpl
-def register_sources(register):
+def register_sources(register: Register[Source]) -> None:
     register("stream", StreamSource, StreamSettings)

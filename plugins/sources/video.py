@@ -8,6 +8,7 @@ from pydantic import Field, ValidationInfo, field_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
+from fencekit.types import Register, Source
 
 from ._capture import CaptureSource
 from ._probe import MAX_FPS, check_video
@@ -39,5 +40,5 @@ class VideoSource(CaptureSource):
 
 
 @hookimpl
-def register_sources(register):
+def register_sources(register: Register[Source]) -> None:
     register("video", VideoSource, VideoSettings)
