@@ -8,13 +8,24 @@ plugin's own settings model, so every error names its YAML path, e.g.
 from __future__ import annotations
 
 import hashlib
+import ipaddress
 import json
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, cast
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SecretStr,
+    ValidationError,
+    ValidationInfo,
+    create_model,
+    field_validator,
+    model_validator,
+)
 
 from fencekit.contracts import show
 from fencekit.errors import ConfigError
@@ -57,6 +68,59 @@ class MotionConfig(Section):
         return self
 
 
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov")
+"""Containers `telemetry.video` can write (cv2.VideoWriter with its bundled FFmpeg)."""
+
+
+class WebConfig(Section):
+    """The live web view: read-only, loopback unless serving other machines is asked for."""
+
+    allow_remote: bool = Field(
+        False, description="serve other machines (a non-loopback host); needs a token"
+    )
+    host: str = Field("127.0.0.1", min_length=1, description="address to listen on")
+    port: int = Field(8080, ge=0, le=65535, description="TCP port; 0 = any free port")
+    token: SecretStr | None = Field(
+        None,
+        validate_default=True,
+        description="bearer token every request must carry (Authorization: Bearer, or "
+        "?token= for a browser); required for a non-loopback host",
+    )
+    fps: float = Field(10.0, gt=0, le=60, description="most frames per second sent to a browser")
+    jpeg_quality: int = Field(80, ge=10, le=100)
+    max_clients: int = Field(32, ge=1, le=256, description="open streams at once; more get 503")
+
+    @field_validator("host")
+    @classmethod
+    def _loopback_unless_allowed(cls, host: str, info: ValidationInfo) -> str:
+        if not WebConfig.is_loopback(host) and not info.data.get("allow_remote"):
+            raise ValueError(
+                f"{host!r} is not a loopback address; to serve other machines set "
+                "telemetry.web.allow_remote: true and a telemetry.web.token"
+            )
+        return host
+
+    @field_validator("token")
+    @classmethod
+    def _token_for_remote(cls, token: SecretStr | None, info: ValidationInfo) -> SecretStr | None:
+        host = info.data.get("host")
+        if token is None and host is not None and not WebConfig.is_loopback(host):
+            raise ValueError(f"required to serve a non-loopback host ({host!r})")
+        if token is not None and len(token.get_secret_value()) < 16:
+            raise ValueError("must be at least 16 characters (the token itself is not shown)")
+        return token
+
+    @staticmethod
+    def is_loopback(host: str) -> bool:
+        """localhost, or an IPv4/IPv6 loopback address (no other name is trusted to be one)."""
+        if host == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(host.strip("[]")).is_loopback
+        except ValueError:
+            return False
+
+
 class TelemetryConfig(Section):
     events: str | None = Field(
         None, description="JSON-lines event file; '-' for stdout; null for none"
@@ -65,6 +129,28 @@ class TelemetryConfig(Section):
     summary: bool = True
     audit: str | None = Field(None, description="append-only write-ahead audit log (JSON lines)")
     audit_fsync: bool = Field(True, description="fsync every audit record before acting on it")
+    video: str | None = Field(
+        None,
+        description="write the annotated view to this video file (.mp4, .avi, .mkv, .mov) at "
+        "the source's frame rate; frames the view had no time for repeat the last one",
+    )
+    web: WebConfig | None = Field(
+        None,
+        description="serve the live view, /status and /metrics over HTTP (true = the "
+        "defaults); null = off",
+    )
+
+    @field_validator("video")
+    @classmethod
+    def _video_suffix(cls, video: str | None) -> str | None:
+        if video is not None and Path(video).suffix.lower() not in VIDEO_SUFFIXES:
+            raise ValueError(f"must end in one of {', '.join(VIDEO_SUFFIXES)}, got {video!r}")
+        return video
+
+    @field_validator("web", mode="before")
+    @classmethod
+    def _web_switch(cls, web: object) -> object:
+        return {} if web is True else None if web is False else web
 
 
 FAULT_KINDS: dict[str, tuple[str, ...]] = {

@@ -256,14 +256,17 @@ class Zoner(Protocol):
       several zones; the policy applies the most restrictive.
     - a detection in no zone demands NORMAL; a zoner that wants "anywhere in view is
       critical" says so with a zone (see `whole-frame`).
-    - `layout()` gives the zone geometry in pixels (JSON-serialisable), for events and views.
+    - `layout()` gives the zone geometry in frame pixels, in one format, so views draw any
+      zoner's zones: `{zone name: {"level": "normal" | "slow" | "stop", "polygon": [[x, y],
+      ...]}}`, one entry for every zone `zones()` can name, each polygon at least 3 points
+      (it may reach past the frame). JSON-serialisable and the same on every call.
     - pure: the same input gives the same hits.
     """
 
     def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]: ...
 
     def layout(self, width: int, height: int) -> dict[str, object]:
-        """The zone geometry in pixels, for events and drawings."""
+        """The zones in pixels, `{name: {"level": ..., "polygon": [[x, y], ...]}}`."""
         ...
 
 

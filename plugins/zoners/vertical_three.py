@@ -44,11 +44,15 @@ class VerticalThreeZoner:
 
     def layout(self, width: int, height: int) -> dict[str, object]:
         left, right = self.band(width)
+        h = float(height)
+        bands = (
+            ("attention-left", "slow", 0.0, left),
+            ("critical", "stop", left, right),
+            ("attention-right", "slow", right, float(width)),
+        )
         return {
-            "attention-left": [0.0, left],
-            "critical": [left, right],
-            "attention-right": [right, float(width)],
-            "rule": self.settings.rule,
+            name: {"level": level, "polygon": [[x0, 0.0], [x1, 0.0], [x1, h], [x0, h]]}
+            for name, level, x0, x1 in bands
         }
 
     def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]:

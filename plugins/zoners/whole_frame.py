@@ -22,7 +22,9 @@ class WholeFrameZoner:
         self.level = Mode[settings.level.upper()]
 
     def layout(self, width: int, height: int) -> dict[str, object]:
-        return {"frame": [0.0, float(width)]}
+        w, h = float(width), float(height)
+        polygon = [[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]]
+        return {"frame": {"level": str(self.level), "polygon": polygon}}
 
     def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]:
         return [ZoneHit(det, "frame", self.level) for det in detections]
