@@ -120,7 +120,7 @@ def test_simulated_day_writes_its_section_and_keeps_the_others(tmp_path):
     soak = result["soak"]
     assert soak["frames"] == 3000 and len(soak["samples"]) == 6 and soak["commands"] > 0
     assert result["runstats"]["every_sample_bytes"] > result["runstats"]["histogram_bytes"]
-    assert result["control"]["frames"] == 3000 and "Control: the same soak" in report
+    assert result["control"]["frames"] == 3000 and "Control, to show the soak sees" in report
 
 
 def test_bench_offers_the_simulated_day():

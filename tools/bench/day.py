@@ -131,7 +131,7 @@ def soak(
         "rss_after_warmup_mb": round(warm[0][1], 1),
         "rss_end_mb": round(samples[-1][1], 1),
         "rss_peak_mb": round(_status_mb("VmHWM"), 1),
-        "slope_mb_per_100k_frames": round(_slope_per_100k(warm), 3),
+        "slope_mb_per_100k_frames": round(_slope_per_100k(warm), 3) + 0.0,  # never "-0.0"
         "samples": samples,
     }
 
@@ -185,14 +185,12 @@ def run(
     runstats_frames: int = 100_000,
     control_frames: int = 300_000,
 ) -> dict[str, Any]:
-    """The soak, the old/new RunStats bytes, and the control: the soak with the old growth."""
-    quiet = progress or (lambda _: None)
-    result = {
-        "soak": soak(frames, sample_every, quiet),
-        "runstats": runstats_bytes(runstats_frames),
-    }
+    """The soak (reporting progress); the control, the soak with RunStats growing as it used
+    to; then the old/new RunStats bytes, last because their freed lists raise the RSS."""
+    result = {"soak": soak(frames, sample_every, progress or (lambda _: None))}
     if control_frames:
-        result["control"] = soak(control_frames, sample_every, quiet, keep_every_sample=True)
+        result["control"] = soak(control_frames, sample_every, lambda _: None, True)
+    result["runstats"] = runstats_bytes(runstats_frames)
     return result
 
 

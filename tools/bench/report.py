@@ -295,8 +295,9 @@ def day_section(r: dict[str, Any], provenance: str = "") -> list[str]:
         "the `simulated` detector, the real zoner, policy and `cvxpy-osqp` QP, the `log` robot",
         "and an fsynced audit log in a temporary folder, no event file. RSS sampled every",
         f"{s['sample_every']:,} frames; the slope is a least-squares fit after the first tenth.",
-        f"The run took {s['wall_s']:,} s ({s['fps']} frames/s), issued {s['commands']:,} commands",
-        f"({s['mode_changes']:,} mode changes) and wrote {s['audit_kb']:,} KB of audit log.",
+        f"The run took {s['wall_s']:,} s ({s['fps']} frames/s on a machine shared with other work:",
+        f"not a speed figure), issued {s['commands']:,} commands ({s['mode_changes']:,} mode",
+        f"changes) and wrote {s['audit_kb']:,} KB of audit log.",
         "",
         _row("RSS first sample", "after warm-up", "at the end", "peak", "slope"),
         _row(*["---"] * 5),
@@ -331,8 +332,9 @@ def _day_control(c: dict[str, Any] | None) -> list[str]:
     if not c:
         return []
     return [
-        f"Control: the same soak for {c['frames']:,} frames with RunStats keeping every sample as",
-        f"it used to grew from {c['rss_after_warmup_mb']} MB to {c['rss_end_mb']} MB, a slope of",
+        f"Control, to show the soak sees such a leak: the same soak for {c['frames']:,} frames",
+        "with RunStats keeping every sample as it used to grew from",
+        f"{c['rss_after_warmup_mb']} MB to {c['rss_end_mb']} MB, a slope of",
         f"**{c['slope_mb_per_100k_frames']} MB / 100k frames**.",
         "",
     ]
