@@ -142,7 +142,12 @@ def schema() -> None:
 
 @contextmanager
 def stop_on_signals(pipeline: Any) -> Iterator[None]:
-    """SIGINT / SIGTERM end the run: the robot is stopped, the logs flushed, exit 0."""
+    """SIGINT / SIGTERM end the run: the robot is halted at once, the logs flushed, exit 0.
+
+    The handler only sets a flag (it takes no lock, so it cannot deadlock on one the
+    interrupted thread holds); the pipeline's stop thread halts the robot, and the loop
+    stops waiting for any stage that hangs, so the process ends even if it never returns.
+    """
 
     def handler(signum: int, _frame: object) -> None:
         pipeline.request_stop(f"signal {signal.Signals(signum).name}")

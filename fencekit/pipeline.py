@@ -59,9 +59,12 @@ log = logging.getLogger("fencekit")
 T = TypeVar("T")
 SEND_WAIT_S = 0.05
 """A halt from another thread waits at most this long for a command being sent."""
+STOP_POLL_S = 0.01
+"""How often the stop thread looks for a stop request (a signal)."""
 FUTURE_TOLERANCE_S = 0.01
 """A live frame stamped later than now by more than this has an untrustworthy age."""
 _NO_PIXELS = np.zeros((0, 0, 3), np.uint8)
+_TIMING_KEYS = {"detector": "detect", "zoner": "zone", "policy": "policy"}
 
 
 @dataclass
@@ -156,16 +159,13 @@ class Pipeline:
         self._trips = 0
         self._unheard: dict[str, str] = {}
         """Faults the policy has not been told of yet (it must, for its holds to start)."""
-        self._stop_event = threading.Event()
         self._ended = False
 
     def request_stop(self, reason: str) -> None:
-        """End the run: the robot is halted at once, from a thread of its own, and the loop
-        ends without waiting for a hung stage. Safe to call from a signal handler: it only
-        sets flags and an Event, and takes no lock the interrupted thread may hold."""
+        """End the run: the robot is halted at once (by the stop thread) and the loop ends
+        without waiting for a hung stage. Safe in a signal handler: it takes no lock."""
         if self.stop_requested is None:
             self.stop_requested = reason
-        self._stop_event.set()
 
     def run(self) -> dict[str, Any]:
         s = self.stages
@@ -197,7 +197,6 @@ class Pipeline:
                 s.source.close()
         finally:
             self._ended = True
-            self._stop_event.set()
             self.events.close()
             self._end_records(end_reason)
             self.audit.close()
@@ -207,9 +206,12 @@ class Pipeline:
         return summary
 
     def _halt_on_stop(self) -> None:
-        self._stop_event.wait()
-        if self.stop_requested is not None and not self._ended:
-            self._trip(f"stop requested: {self.stop_requested}")
+        """The stop thread: polls, so that a signal handler needs no lock to wake it."""
+        while not self._ended:
+            if self.stop_requested is not None:
+                self._trip(f"stop requested: {self.stop_requested}")
+                return
+            time.sleep(STOP_POLL_S)
 
     def _end_records(self, end_reason: str) -> None:
         with contextlib.suppress(RunEnded):  # the audit failure is already recorded
@@ -321,8 +323,13 @@ class Pipeline:
                 return
             except Exception as exc:
                 log.warning("source still unavailable (%s); retrying in %.2f s", exc, delay)
-                self._stop_event.wait(delay)
+                self._sleep_unless_stopped(delay)
                 delay = min(delay * 2, 2.0)
+
+    def _sleep_unless_stopped(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while self.stop_requested is None and (left := end - time.monotonic()) > 0:
+            time.sleep(min(left, STOP_POLL_S))
 
     def step(self, frame: Frame, read_ms: float = 0.0) -> FrameResult:
         """Run one frame through every stage after the source."""
@@ -442,7 +449,7 @@ class Pipeline:
         except Exception as exc:
             faults.append(f"{label} raised {_what(exc)}")
         finally:
-            timings[stage] = (time.perf_counter() - t0) * 1e3
+            timings[_TIMING_KEYS[stage]] = (time.perf_counter() - t0) * 1e3
         return None
 
     def _decide(

@@ -16,7 +16,7 @@ from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
 from fencekit_plugins.zoners.vertical_three import VerticalThreeSettings, VerticalThreeZoner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from scene_model import build_scene_model
+from scene_model import build_scene_model, write_scene
 
 from fencekit.config import SECTIONS, ConfigError, parse_config
 from fencekit.controller import MotionController
@@ -163,6 +163,12 @@ scripts = st.builds(
 )
 
 
+@pytest.fixture(scope="module")
+def one_image(tmp_path_factory) -> str:
+    """The config needs a real images folder; the stages below replace the source."""
+    return str(write_scene(tmp_path_factory.mktemp("one"), [False], size=(H, W)))
+
+
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     st.lists(scripts, min_size=1, max_size=60),
@@ -170,10 +176,12 @@ scripts = st.builds(
     st.floats(0, 2),
     st.sampled_from(["per_move", "per_frame"]),
 )
-def test_fuzzed_frames_keep_every_safety_rule(registry, steps, t_buffer, stop_release, update):
+def test_fuzzed_frames_keep_every_safety_rule(
+    registry, one_image, steps, t_buffer, stop_release, update
+):
     config = parse_config(
         {
-            "source": {"plugin": "images", "path": "x"},
+            "source": {"plugin": "images", "path": one_image},
             "detector": {"plugin": "yolov8-onnx", "model": __file__},
             "motion": {"d_prev_update": update},
         },
@@ -223,11 +231,14 @@ def test_fuzzed_frames_keep_every_safety_rule(registry, steps, t_buffer, stop_re
 
 
 def open_error(tmp_path, registry, source: dict) -> str:
-    """Build and open the source alone, as `fencekit run` does before connecting the robot."""
-    config = parse_config(
-        {"source": source, "detector": {"plugin": "yolov8-onnx", "model": __file__}}, registry
-    )
+    """Validate, build and open the source alone, as `fencekit run` does before the robot.
+
+    Where the config check already catches the problem the error is a ConfigError.
+    """
     with pytest.raises(FencekitError) as info:
+        config = parse_config(
+            {"source": source, "detector": {"plugin": "yolov8-onnx", "model": __file__}}, registry
+        )
         config.stages["source"].build().open()
     return str(info.value)
 
@@ -237,9 +248,7 @@ def test_truncated_video_is_a_clear_error(tmp_path, registry):
     broken = tmp_path / "truncated.mp4"
     broken.write_bytes(video.read_bytes()[:2000])
     message = open_error(tmp_path, registry, {"plugin": "video", "path": str(broken)})
-    assert message.startswith(f"source: cannot open video file {broken}") or (
-        "gave no frame" in message
-    )
+    assert message.startswith("source") and str(broken) in message, message
 
 
 def test_not_a_video_is_a_clear_error(tmp_path, registry):
@@ -268,7 +277,7 @@ def test_camera_that_does_not_exist(tmp_path, registry):
 
 def test_empty_image_folder(tmp_path, registry):
     message = open_error(tmp_path, registry, {"plugin": "images", "path": str(tmp_path)})
-    assert message == f"source: no images match {str(tmp_path)!r}"
+    assert message.startswith("source") and f"no images match {str(tmp_path)!r}" in message
 
 
 def test_cli_run_on_a_broken_video_exits_2_without_moving(tmp_path):
