@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from fencekit import contracts
@@ -116,6 +116,10 @@ _QUIET = [
 ]
 
 
+_PHASES = [Phase.explicit, Phase.reuse, Phase.generate, Phase.target, Phase.shrink]
+"""Hypothesis's phases but `explain`, which can take longer than all the others together."""
+
+
 def _run(body: Callable[[Any], None], strategy: st.SearchStrategy[Any], examples: int) -> None:
     """Run `body` on `examples` values of `strategy`; hypothesis shrinks the first failure."""
     test = settings(
@@ -123,15 +127,29 @@ def _run(body: Callable[[Any], None], strategy: st.SearchStrategy[Any], examples
         deadline=None,
         suppress_health_check=_QUIET,
         report_multiple_bugs=False,
+        phases=_PHASES,
     )(given(strategy)(body))
     test()
 
 
-def _broke(who: str, rule: str, call: str, detail: str) -> str:
+class _Text:
+    """A message part built only when a rule breaks (building every one is slow)."""
+
+    def __init__(self, build: Callable[[], str]):
+        self.build = build
+
+    def __str__(self) -> str:
+        return self.build()
+
+
+Call = str | _Text
+
+
+def _broke(who: str, rule: str, call: Call, detail: str) -> str:
     return f"{who} breaks the rule: {rule}\n  input: {call}\n  {detail}"
 
 
-def _call(who: str, rule: str, call: str, fn: Callable[..., Any], *args: Any) -> Any:
+def _call(who: str, rule: str, call: Call, fn: Callable[..., Any], *args: Any) -> Any:
     try:
         return fn(*args)
     except Exception as exc:
@@ -139,7 +157,7 @@ def _call(who: str, rule: str, call: str, fn: Callable[..., Any], *args: Any) ->
         raise AssertionError(_broke(who, rule, call, detail)) from exc
 
 
-def _contract(who: str, rule: str, call: str, check: Callable[..., Any], *args: Any) -> None:
+def _contract(who: str, rule: str, call: Call, check: Callable[..., Any], *args: Any) -> None:
     try:
         check(*args)
     except ContractViolation as exc:
@@ -208,7 +226,7 @@ def check_zoner(
     sizes = sizes if sizes is not None else frame_sizes()
 
     def zones(dets: list[Detection], w: int, h: int, rule: str) -> list[ZoneHit]:
-        call = f"zones({show(dets, 400)}, width={w}, height={h})"
+        call = _Text(lambda: f"zones({show(dets, 400)}, width={w}, height={h})")
         given_list = list(dets)
         hits = _call(who, rule, call, z.zones, given_list, w, h)
         _contract(who, ZonerRules.OUTPUT, call, contracts.check_zone_hits, hits, dets)
@@ -244,7 +262,7 @@ def check_zoner(
 
     def zoner_boxes(case: tuple[int, int, list[Detection]]) -> None:
         w, h, dets = case
-        call = f"zones({show(dets, 400)}, width={w}, height={h})"
+        call = _Text(lambda: f"zones({show(dets, 400)}, width={w}, height={h})")
         hits = zones(dets, w, h, ZonerRules.OUTPUT)
         for det in dets:
             mine = [hit for hit in hits if hit.detection is det]
@@ -328,8 +346,13 @@ def check_policy(
         previous_now = math.nan
         for i, step in enumerate(timeline):
             now = odd.get(i, step.now)
-            call = f"call {i + 1} of {len(timeline)}: decide({show(step.hits, 300)}, now={now!r}, "
-            call += f"fault={step.fault!r}), after {show(timeline[:i], 300)}"
+            call = _Text(
+                lambda i=i, step=step, now=now: (
+                    f"call {i + 1} of {len(timeline)}: "
+                    f"decide({show(step.hits, 300)}, now={now!r}, fault={step.fault!r}), "
+                    f"after {show(timeline[:i], 300)}"
+                )
+            )
             is_odd = not math.isfinite(now)
             try:
                 got = p.decide(list(step.hits), now, step.fault)
@@ -374,7 +397,8 @@ def check_policy(
                 )
             previous, previous_now = mode, now
 
-    gaps = sorted(set(declared.values()))
+    edges = [(h, h / 2, math.nextafter(h, 0.0)) for h in declared.values() if h > 0]
+    gaps = sorted({g for edge in edges for g in edge})  # just at, half way to, just before
 
     def policy_timeline(timeline: list[Instant]) -> None:
         run(timeline, {})
@@ -432,7 +456,7 @@ def check_robot(
     """
     factory = _factory(robot_factory, "execute", "robot")
     examples = _budget(max_examples, "robot")
-    lo, _ = durations
+    lo, hi = durations
     max_gap = 0.3 if realtime else 1.0
 
     def robot_script(case: tuple[list[RobotStep], bool]) -> None:
@@ -444,17 +468,17 @@ def check_robot(
 
         def poll(rule: str, call: str) -> RobotState:
             now = clock.now()
-            state = _call(me, rule, f"poll({now!r}) {call}", robot.poll, now)
-            _contract(
-                me, RobotRules.STATE, f"poll({now!r}) {call}", contracts.check_robot_state, state
-            )
+            where = _Text(lambda: f"poll({now!r}) {call}")
+            state = _call(me, rule, where, robot.poll, now)
+            _contract(me, RobotRules.STATE, where, contracts.check_robot_state, state)
             return state
 
         def execute(mode: Mode, d: float | None, rule: str, call: str) -> Command:
             nonlocal seq
             seq += 1
             command = Command(mode, d, "conformance check", seq, clock.now(), seq)
-            _call(me, rule, f"execute({show(command, 200)}) {call}", robot.execute, command)
+            where = _Text(lambda: f"execute({show(command, 200)}) {call}")
+            _call(me, rule, where, robot.execute, command)
             return command
 
         def settle(rule: str, call: str) -> None:
@@ -518,6 +542,13 @@ def check_robot(
 
     scripts = command_scripts(durations, max_size=3 if realtime else 6, max_gap=max_gap)
     _run(robot_script, st.tuples(scripts, st.booleans()), examples)
+    watched = [
+        RobotStep(Mode.NORMAL, lo, max_gap),
+        RobotStep(Mode.SLOW, hi, max_gap),
+        RobotStep(Mode.STOP, None, 0.0),
+        RobotStep(Mode.NORMAL, lo, max_gap),
+    ]
+    robot_script((watched, True))  # halt() from another thread, whatever hypothesis drew
 
     robot = factory()
     me = _who(robot, "robot", name, factory)

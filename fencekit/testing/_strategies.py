@@ -33,6 +33,10 @@ BOX_KINDS = ("inside", "edge", "crossing", "degenerate")
 
 PATTERNS = ("black", "white", "gray", "noise", "gradient", "blobs")
 
+ODD_TEXT = "az AZ09-_.:é\u00a0\n\t\x00\u202e\U0001f6a8"
+"""Letters, spaces, a NUL, a right-to-left override, an emoji: what odd names are made of
+(an explicit alphabet also spares hypothesis building its Unicode tables, seconds per run)."""
+
 
 def frame_sizes(max_side: int = 3840) -> st.SearchStrategy[tuple[int, int]]:
     """(width, height): the extremes, common camera sizes, and anything up to `max_side`."""
@@ -145,7 +149,7 @@ def modes() -> st.SearchStrategy[Mode]:
 def zone_names() -> st.SearchStrategy[str]:
     """Usual names, and now and then any text (empty included)."""
     usual = st.sampled_from(["critical", "attention-left", "attention-right", "aisle", ""])
-    return st.one_of(usual, usual, usual, st.text(max_size=12))
+    return st.one_of(usual, usual, usual, st.text(ODD_TEXT, max_size=12))
 
 
 PEOPLE = (
@@ -219,37 +223,47 @@ class Instant:
 FAULTS = ("camera lost", "detector raised StageFault: boom", "watchdog: no frame for 0.2 s")
 
 
-@st.composite
 def timelines(
-    draw: st.DrawFn,
     max_size: int = 30,
     faults: bool = True,
     gaps: Sequence[float] = (),
     start: float | None = None,
-) -> list[Instant]:
+) -> st.SearchStrategy[list[Instant]]:
     """Zone-hit sequences over time: what a policy sees frame after frame.
 
     Time never goes backwards; gaps of 0 (the same instant twice), tiny, frame-sized and long
     gaps are drawn, plus each of `gaps` exactly (a check passes its holds here to hit their
     edges). `start` defaults to 0, a typical monotonic clock, or a large one.
     """
-    now = start if start is not None else draw(st.sampled_from([0.0, 12345.678, 1e9]))
     gap = st.one_of(
         st.just(0.0),
         st.floats(0, 1e-3),
         st.floats(0, 0.5),
         st.floats(0, 5.0),
-        st.sampled_from([*gaps, 1 / 30]) if gaps else st.just(1 / 30),
+        st.sampled_from([*gaps, 1 / 30]),
     )
-    fault = st.one_of(
-        st.none(), st.none(), st.sampled_from(FAULTS), st.text(min_size=1, max_size=30)
+    fault = (
+        st.one_of(
+            st.none(),
+            st.none(),
+            st.sampled_from(FAULTS),
+            st.text(ODD_TEXT, min_size=1, max_size=30),
+        )
+        if faults
+        else st.none()
     )
-    steps: list[Instant] = []
-    for _ in range(draw(st.integers(1, max_size))):
-        now += draw(gap)
-        hits = draw(st.lists(zone_hits(), max_size=3))
-        steps.append(Instant(now, hits, draw(fault) if faults else None))
-    return steps
+    step = st.tuples(gap, st.lists(zone_hits(), max_size=3), fault)
+    origin = st.just(start) if start is not None else st.sampled_from([0.0, 12345.678, 1e9])
+
+    def build(drawn: tuple[float, list[tuple[float, list[ZoneHit], str | None]]]) -> list[Instant]:
+        now, steps = drawn
+        out = []
+        for dt, hits, cause in steps:
+            now += dt
+            out.append(Instant(now, hits, cause))
+        return out
+
+    return st.tuples(origin, st.lists(step, min_size=1, max_size=max_size)).map(build)
 
 
 @dataclass(frozen=True)
@@ -264,23 +278,18 @@ class RobotStep:
         return Command(self.mode, self.duration, "conformance check", seq, now, seq)
 
 
-@st.composite
 def command_scripts(
-    draw: st.DrawFn,
     durations: tuple[float, float] = (4.0, 11.0),
     max_size: int = 6,
     max_gap: float = 1.0,
-) -> list[RobotStep]:
+) -> st.SearchStrategy[list[RobotStep]]:
     """Move (NORMAL/SLOW with d in `durations`) and STOP commands with gaps between them."""
     lo, hi = durations
-    steps = []
-    for _ in range(draw(st.integers(1, max_size))):
-        mode = draw(modes())
-        d = None if mode == Mode.STOP else draw(st.sampled_from([lo, hi]) | st.floats(lo, hi))
-        steps.append(
-            RobotStep(mode, d, draw(st.sampled_from([0.0, max_gap]) | st.floats(0, max_gap)))
-        )
-    return steps
+    d = st.sampled_from([lo, hi]) | st.floats(lo, hi)
+    gap = st.sampled_from([0.0, max_gap]) | st.floats(0, max_gap)
+    move = st.builds(RobotStep, st.sampled_from([Mode.NORMAL, Mode.SLOW]), d, gap)
+    stop = st.builds(RobotStep, st.just(Mode.STOP), st.none(), gap)
+    return st.lists(move | stop, min_size=1, max_size=max_size)
 
 
 def finite_or_not() -> st.SearchStrategy[float]:
