@@ -44,6 +44,7 @@ from fencekit.testing._strategies import (
     zone_hits,
     zone_layouts,
 )
+from fencekit.testing.duration import check_duration_solver, duration_problems, qp_weights
 
 __all__ = [
     "BOX_KINDS",
@@ -58,18 +59,21 @@ __all__ = [
     "ZonerRules",
     "build_plugin",
     "check_detector",
+    "check_duration_solver",
     "check_policy",
     "check_robot",
     "check_zoner",
     "command_scripts",
     "detection_lists",
     "detections",
+    "duration_problems",
     "frame_sizes",
     "frames",
     "installed_registry",
     "mode_sequences",
     "modes",
     "plugin_factory",
+    "qp_weights",
     "timelines",
     "zone_hits",
     "zone_layouts",
