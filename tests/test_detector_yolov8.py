@@ -70,7 +70,8 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
 
 
 def detector(path: Path, **kw: Any) -> YoloV8Detector:
-    return YoloV8Detector(YoloV8Settings(model=path, **kw))
+    """On onnxruntime, the reference path (tests/test_detector_runtimes.py covers OpenVINO)."""
+    return YoloV8Detector(YoloV8Settings(model=path, **{"runtime": "onnxruntime", **kw}))
 
 
 def boxes(dets: list[Detection]) -> list[tuple[float, ...]]:

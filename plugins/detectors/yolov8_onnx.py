@@ -1,13 +1,14 @@
-"""YOLOv8 ONNX person detector: the paper's pre/post-processing on onnxruntime.
+"""YOLOv8 ONNX person detector: the paper's pre/post-processing on onnxruntime or OpenVINO.
 
 Frame -> letterbox (default) or stretch to the model's input size, BGR->RGB, /255, NCHW
-float32 -> session.run -> (1, 4+nc, N): cx, cy, w, h in input pixels, then nc class scores.
-A candidate is kept when its best class is in `classes` and its best score > tau; boxes go
-back to frame pixels, are clipped to the frame, and then pass a per-class NMS.
+float32 -> the runtime (_runtimes.py) -> (1, 4+nc, N): cx, cy, w, h in input pixels, then nc
+class scores. A candidate is kept when its best class is in `classes` and its best score >
+tau; boxes go back to frame pixels, are clipped to the frame, and then pass a per-class NMS.
 
 Whether the scores are probabilities or logits is read from the graph (the output's score
 path ends in Sigmoid or not) with a small protobuf reader, so `onnx` is not a run-time
-dependency; a probe run on a gray frame cross-checks the answer at start-up.
+dependency; a probe run on a gray frame cross-checks the answer at start-up. The same
+reader tells a float graph from an int8 one for `runtime: auto`.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -29,26 +30,16 @@ from fencekit import hookimpl
 from fencekit.registry import PluginSettings
 from fencekit.types import Detection, Detector, FencekitError, Frame, Register, StageFault
 
-if TYPE_CHECKING:  # onnxruntime and OpenCV load when a detector is built, not at start-up
-    import onnxruntime as ort
+from ._runtimes import EXPORT_HINT, OnnxRuntime, Runtime, choose_runtime, open_runtime
 
 log = logging.getLogger("fencekit.detector")
 
 MODEL_ENV = "FENCEKIT_MODEL"
 PAD_VALUE = 114
 DEFAULT_IMGSZ = (640, 640)
-EXPORT_HINT = "export one with `yolo export model=yolov8n.pt format=onnx` (pip install ultralytics)"
 
 ScoreMode = Literal["auto", "probabilities", "logits"]
 F32 = npt.NDArray[np.float32]
-
-_OPT_LEVELS = {
-    "disable": "ORT_DISABLE_ALL",
-    "basic": "ORT_ENABLE_BASIC",
-    "extended": "ORT_ENABLE_EXTENDED",
-    "all": "ORT_ENABLE_ALL",
-}
-_EXEC_MODES = {"sequential": "ORT_SEQUENTIAL", "parallel": "ORT_PARALLEL"}
 
 
 def _model_from_env() -> Path | None:
@@ -79,15 +70,34 @@ class YoloV8Settings(PluginSettings):
         description="letterbox: keep aspect, pad 114, centred; stretch: the paper's plain resize",
     )
     nms_iou: float = Field(default=0.45, gt=0, le=1, description="NMS IoU threshold, after tau")
+    runtime: Literal["auto", "onnxruntime", "openvino"] = Field(
+        default="auto",
+        description="auto: openvino when it is installed and the model is a float graph "
+        "(an int8 ConvInteger graph runs slower on it), else onnxruntime (the reference)",
+    )
+    precision: Literal["auto", "f32", "bf16", "f16"] = Field(
+        default="auto",
+        description="openvino inference precision; auto: bf16 where the CPU has it natively, "
+        "else f32 (docs/DETECTOR.md); onnxruntime runs the graph as it is (auto or f32)",
+    )
     providers: list[str] = Field(
         default_factory=lambda: ["CPUExecutionProvider"],
         min_length=1,
         description="onnxruntime execution providers, in order of preference",
     )
-    intra_op_threads: int = Field(default=2, ge=0, description="0 = onnxruntime default")
-    inter_op_threads: int = Field(default=0, ge=0, description="0 = onnxruntime default")
-    graph_optimization: Literal["disable", "basic", "extended", "all"] = "all"
-    execution_mode: Literal["sequential", "parallel"] = "sequential"
+    intra_op_threads: int = Field(
+        default=2,
+        ge=0,
+        description="threads for one inference (openvino: INFERENCE_NUM_THREADS); "
+        "0 = the runtime's default",
+    )
+    inter_op_threads: int = Field(default=0, ge=0, description="onnxruntime; 0 = its default")
+    graph_optimization: Literal["disable", "basic", "extended", "all"] = Field(
+        default="all", description="onnxruntime graph optimisation level"
+    )
+    execution_mode: Literal["sequential", "parallel"] = Field(
+        default="sequential", description="onnxruntime execution mode"
+    )
     allow_spinning: bool = Field(
         default=True,
         description="onnxruntime worker threads busy-wait after a run (faster run, but they "
@@ -333,25 +343,27 @@ def _frame_error(pixels: object) -> str | None:
 
 
 class YoloV8Detector:
-    """YOLOv8 ONNX on onnxruntime, letterboxed; the paper's default detector."""
+    """YOLOv8 ONNX on onnxruntime or OpenVINO, letterboxed; the paper's default detector."""
 
     def __init__(self, settings: YoloV8Settings):
         self.settings = settings
         self.model_path = self._model_path(settings)
-        self.session = self._open_session(self.model_path, settings)
+        self._graph = self._read_graph(self.model_path)
+        ops = None if isinstance(self._graph, str) else {n.op_type for n in self._graph.values()}
+        runtime, self.runtime_reason = choose_runtime(settings.runtime, settings.precision, ops)
+        self.runtime: Runtime = open_runtime(runtime, self.model_path, settings)
         where = f"detector.model: {self.model_path}"
-        inp = self.session.get_inputs()
-        if len(inp) != 1 or inp[0].type != "tensor(float)":
-            found = [(i.name, i.shape, i.type) for i in inp]
+        inp = self.runtime.inputs
+        if len(inp) != 1 or not inp[0].float32:
+            found = [(i.name, i.shape, i.type_name) for i in inp]
             raise FencekitError(
                 f"{where}: expected one float32 image input [1, 3, H, W], got {found}"
             )
-        outs = self.session.get_outputs()
-        if not outs:
+        if not self.runtime.output_names:
             raise FencekitError(f"{where}: the model has no outputs")
-        meta = dict(self.session.get_modelmeta().custom_metadata_map)
+        meta = self.runtime.metadata
         self.input_name: str = inp[0].name
-        self.output_name: str = outs[0].name
+        self.output_name: str = self.runtime.output_names[0]
         self.input_size = _input_size(list(inp[0].shape), meta, where)
         self.names = _class_names(meta)
         self._geometry_fn = (
@@ -392,41 +404,27 @@ class YoloV8Detector:
         return path
 
     @staticmethod
-    def _open_session(path: Path, s: YoloV8Settings) -> ort.InferenceSession:
-        import onnxruntime as ort
-
-        available = ort.get_available_providers()
-        missing = [p for p in s.providers if p not in available]
-        if missing:
-            raise FencekitError(
-                f"detector.providers: {missing} not available in this onnxruntime; "
-                f"available: {available}"
-            )
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = s.intra_op_threads
-        opts.inter_op_num_threads = s.inter_op_threads
-        opts.graph_optimization_level = getattr(
-            ort.GraphOptimizationLevel, _OPT_LEVELS[s.graph_optimization]
-        )
-        opts.execution_mode = getattr(ort.ExecutionMode, _EXEC_MODES[s.execution_mode])
-        opts.add_session_config_entry("session.intra_op.allow_spinning", str(int(s.allow_spinning)))
+    def _read_graph(path: Path) -> dict[str, _Node] | str:
+        """The producer of every tensor, or why the file has no readable ONNX graph."""
         try:
-            return ort.InferenceSession(str(path), sess_options=opts, providers=s.providers)
-        except Exception as exc:  # onnxruntime raises its own RuntimeError subclasses
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise FencekitError(
-                f"detector.model: {path} is not a loadable ONNX model ({first[:200]}); "
-                f"expected a YOLOv8 ONNX export ({EXPORT_HINT})"
-            ) from None
+            return read_graph(path.read_bytes())[0]
+        except (ValueError, UnicodeDecodeError, OSError) as exc:
+            return str(exc)
+
+    @property
+    def session(self) -> Any:
+        """The onnxruntime session, for tools that time `session.run` on its own."""
+        if not isinstance(self.runtime, OnnxRuntime):
+            raise AttributeError(f"yolov8-onnx runs on {self.runtime.name}, not onnxruntime")
+        return self.runtime.session
 
     def _probe(self, where: str) -> F32:
         """One run on a gray frame: checks the real output shape and warms the session up."""
         self._tensor.fill(PAD_VALUE / 255.0)
         try:
-            (out,) = self.session.run([self.output_name], {self.input_name: self._tensor})
-        except Exception as exc:
+            out = self.runtime.run(self._tensor)
+        except StageFault as exc:
             raise FencekitError(f"{where}: a probe run failed: {exc}") from None
-        out = np.asarray(out)
         ok = (
             out.ndim == 3
             and out.shape[0] == 1
@@ -447,7 +445,7 @@ class YoloV8Detector:
             )
         if not np.isfinite(out).all():
             raise FencekitError(f"{where}: NaN/Inf in the output of a probe run on a gray frame")
-        return out.astype(np.float32, copy=False)
+        return out.astype(np.float32)  # a copy: the runtime may reuse its output buffer
 
     def _check_classes(self, where: str) -> None:
         bad = [c for c in self.settings.classes if c >= self.num_classes]
@@ -480,20 +478,18 @@ class YoloV8Detector:
         return mode, reason
 
     def _graph_score_mode(self, in_unit: bool) -> tuple[str, str]:
-        try:
-            producers, _ = read_graph(self.model_path.read_bytes())
-        except (ValueError, UnicodeDecodeError, OSError) as exc:
+        if isinstance(self._graph, str):
             mode = "probabilities" if in_unit else "logits"
             where = "within" if in_unit else "outside"
-            return mode, f"graph not readable ({exc}); probe scores {where} [0, 1]"
-        return trace_score_mode(producers, self.output_name)
+            return mode, f"graph not readable ({self._graph}); probe scores {where} [0, 1]"
+        return trace_score_mode(self._graph, self.output_name)
 
     def _log_start(self) -> None:
         s = self.settings
         resize = "letterbox (pad 114, centred)" if s.resize == "letterbox" else "stretch"
         log.info(
             "yolov8-onnx: model %s, input %dx%d (HxW), output %s, score mode %s (%s), "
-            "resize %s, tau %g, classes %s, nms_iou %g, providers %s, threads intra %d inter %d",
+            "resize %s, tau %g, classes %s, nms_iou %g, %s (%s)",
             self.model_path,
             *self.input_size,
             list(self._output_shape),
@@ -503,9 +499,8 @@ class YoloV8Detector:
             s.tau,
             s.classes,
             s.nms_iou,
-            self.session.get_providers(),
-            s.intra_op_threads,
-            s.inter_op_threads,
+            self.runtime.describe(),
+            self.runtime_reason,
         )
 
     # --- per frame ---
@@ -538,12 +533,9 @@ class YoloV8Detector:
             np.multiply(plane, np.float32(1 / 255), out=channel)
         return self._tensor
 
-    def run(self, tensor: F32) -> F32:
-        try:
-            (out,) = self.session.run([self.output_name], {self.input_name: tensor})
-        except Exception as exc:
-            raise StageFault(f"yolov8-onnx: onnxruntime failed: {exc}") from None
-        return np.asarray(out)
+    def run(self, tensor: F32) -> npt.NDArray[Any]:
+        """The raw output; on OpenVINO it is valid until the next run."""
+        return self.runtime.run(tensor)
 
     def _checked(self, raw: object) -> F32:
         out = np.asarray(raw)

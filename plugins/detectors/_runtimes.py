@@ -1,0 +1,291 @@
+"""The inference runtimes behind `yolov8-onnx`: onnxruntime (the reference) and OpenVINO.
+
+A runtime only loads the .onnx file, says what its input, output and metadata are, and runs
+one tensor; every step of the paper's pre/post-processing stays in the detector, so both
+runtimes see the same tensor and are decoded by the same code. Neither library is imported
+before a detector is built (fencekit's start-up must stay light).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal, Protocol
+
+import numpy as np
+import numpy.typing as npt
+
+from fencekit.types import FencekitError, StageFault
+
+if TYPE_CHECKING:
+    import onnxruntime as ort
+    import openvino as ov
+
+    from .yolov8_onnx import YoloV8Settings
+
+RuntimeName = Literal["onnxruntime", "openvino"]
+Precision = Literal["f32", "bf16", "f16"]
+F32 = npt.NDArray[np.float32]
+
+EXPORT_HINT = "export one with `yolo export model=yolov8n.pt format=onnx` (pip install ultralytics)"
+OPENVINO_HINT = "runtime openvino needs pip install 'fencekit[openvino]'"
+
+QUANTIZED_OPS = frozenset(
+    {
+        "ConvInteger",
+        "MatMulInteger",
+        "DynamicQuantizeLinear",
+        "QLinearConv",
+        "QLinearMatMul",
+        "QuantizeLinear",
+        "DequantizeLinear",
+    }
+)
+"""Ops of an int8 graph. On this CPU OpenVINO runs the ConvInteger graph slower than
+onnxruntime does (82-101 ms against 70 ms, issue 11), so `auto` keeps such graphs on
+onnxruntime; QDQ graphs were not measured and stay there too."""
+
+AUTO_BF16_NEEDS = "BF16"
+"""`precision: auto` uses bf16 only where OpenVINO reports native BF16 for the CPU; it found
+the same people as onnxruntime f32 on every shared frame (docs/DETECTOR.md). f16 is never
+chosen automatically: on this CPU it is slower than f32."""
+
+_CAPABILITY = {"f32": "FP32", "bf16": "BF16", "f16": "FP16"}
+_OV_TYPES = {"f32": "f32", "bf16": "bf16", "f16": "f16"}
+
+
+@dataclass(frozen=True)
+class TensorInfo:
+    name: str
+    shape: list[Any]
+    """Static dims as ints, dynamic ones as their name (or '?')."""
+    float32: bool
+    type_name: str
+
+
+class Runtime(Protocol):
+    """One loaded model on one runtime; `run` is called from one thread at a time."""
+
+    name: RuntimeName
+    inputs: list[TensorInfo]
+    output_names: list[str]
+    metadata: dict[str, str]
+
+    def run(self, tensor: F32) -> npt.NDArray[Any]:
+        """The first output for `tensor`; valid until the next call. Raises StageFault."""
+        ...
+
+    def describe(self) -> str:
+        """What the log line says about the runtime: providers or device, precision, threads."""
+        ...
+
+
+def quantized_ops(op_types: Collection[str]) -> list[str]:
+    return sorted(QUANTIZED_OPS.intersection(op_types))
+
+
+def choose_runtime(
+    setting: str, precision: str, op_types: Collection[str] | None
+) -> tuple[RuntimeName, str]:
+    """The runtime for `detector.runtime` and why; `op_types` is None when the graph is
+    unreadable (e.g. an onnxruntime .ort file, which only onnxruntime loads)."""
+    if setting == "onnxruntime":
+        return "onnxruntime", "set in the config"
+    if setting == "openvino":
+        import_openvino()
+        return "openvino", "set in the config"
+    if op_types is None:
+        return "onnxruntime", "auto: the file is not an ONNX protobuf graph"
+    quantized = quantized_ops(op_types)
+    if quantized:
+        return "onnxruntime", (
+            f"auto: quantized graph ({', '.join(quantized)}), which OpenVINO runs slower"
+        )
+    try:
+        import_openvino()
+    except FencekitError:
+        if precision in ("bf16", "f16"):
+            raise
+        return "onnxruntime", "auto: float graph, but openvino is not installed"
+    return "openvino", "auto: float graph and openvino is installed"
+
+
+def import_openvino() -> Any:
+    """The openvino module, or the one line that says how to install it."""
+    try:
+        import openvino
+    except (ImportError, OSError) as exc:
+        raise FencekitError(f"detector.runtime: {OPENVINO_HINT} ({exc})") from None
+    return openvino
+
+
+def open_runtime(name: RuntimeName, path: Path, settings: YoloV8Settings) -> Runtime:
+    if name == "openvino":
+        return OpenVinoRuntime(path, settings)
+    if settings.precision not in ("auto", "f32"):
+        raise FencekitError(
+            f"detector.precision: {settings.precision} needs runtime openvino; onnxruntime "
+            "runs the graph in its own precision (set detector.runtime: openvino)"
+        )
+    return OnnxRuntime(path, settings)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return (text.splitlines()[0] if text else type(exc).__name__)[:200]
+
+
+def not_loadable(path: Path, exc: BaseException) -> FencekitError:
+    return FencekitError(
+        f"detector.model: {path} is not a loadable ONNX model ({_first_line(exc)}); "
+        f"expected a YOLOv8 ONNX export ({EXPORT_HINT})"
+    )
+
+
+# --- onnxruntime: the reference ---
+
+_OPT_LEVELS = {
+    "disable": "ORT_DISABLE_ALL",
+    "basic": "ORT_ENABLE_BASIC",
+    "extended": "ORT_ENABLE_EXTENDED",
+    "all": "ORT_ENABLE_ALL",
+}
+_EXEC_MODES = {"sequential": "ORT_SEQUENTIAL", "parallel": "ORT_PARALLEL"}
+
+
+class OnnxRuntime:
+    """The model on onnxruntime, configured exactly as the paper's detector always was."""
+
+    name: RuntimeName = "onnxruntime"
+
+    def __init__(self, path: Path, s: YoloV8Settings):
+        import onnxruntime as ort
+
+        self.settings = s
+        available = ort.get_available_providers()
+        missing = [p for p in s.providers if p not in available]
+        if missing:
+            raise FencekitError(
+                f"detector.providers: {missing} not available in this onnxruntime; "
+                f"available: {available}"
+            )
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = s.intra_op_threads
+        opts.inter_op_num_threads = s.inter_op_threads
+        opts.graph_optimization_level = getattr(
+            ort.GraphOptimizationLevel, _OPT_LEVELS[s.graph_optimization]
+        )
+        opts.execution_mode = getattr(ort.ExecutionMode, _EXEC_MODES[s.execution_mode])
+        opts.add_session_config_entry("session.intra_op.allow_spinning", str(int(s.allow_spinning)))
+        try:
+            self.session: ort.InferenceSession = ort.InferenceSession(
+                str(path), sess_options=opts, providers=s.providers
+            )
+        except Exception as exc:  # onnxruntime raises its own RuntimeError subclasses
+            raise not_loadable(path, exc) from None
+        self.inputs = [
+            TensorInfo(i.name, list(i.shape), i.type == "tensor(float)", i.type)
+            for i in self.session.get_inputs()
+        ]
+        self.output_names = [o.name for o in self.session.get_outputs()]
+        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+        self._feed_name = self.inputs[0].name if self.inputs else ""
+        self._fetch = self.output_names[:1]
+
+    def run(self, tensor: F32) -> npt.NDArray[Any]:
+        try:
+            (out,) = self.session.run(self._fetch, {self._feed_name: tensor})
+        except Exception as exc:
+            raise StageFault(f"yolov8-onnx: onnxruntime failed: {exc}") from None
+        return np.asarray(out)
+
+    def describe(self) -> str:
+        s = self.settings
+        return (
+            f"runtime onnxruntime, providers {self.session.get_providers()}, "
+            f"threads intra {s.intra_op_threads} inter {s.inter_op_threads}"
+        )
+
+
+# --- OpenVINO ---
+
+
+class OpenVinoRuntime:
+    """The same .onnx file compiled by OpenVINO for the CPU, for latency (one stream)."""
+
+    name: RuntimeName = "openvino"
+
+    def __init__(self, path: Path, s: YoloV8Settings):
+        self.core: ov.Core = import_openvino().Core()
+        capabilities = self.core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+        self.capabilities = [str(c) for c in capabilities]
+        self.precision, self.precision_reason = self._precision(s.precision)
+        try:
+            model = self.core.read_model(str(path))
+        except Exception as exc:  # OpenVINO raises RuntimeError / its own GeneralFailure
+            raise not_loadable(path, exc) from None
+        self.inputs = [_ov_tensor_info(port) for port in model.inputs]
+        self.output_names = [port.get_any_name() for port in model.outputs]
+        self.metadata = _ov_metadata(model)
+        self.threads = s.intra_op_threads
+        config: dict[str, Any] = {
+            "INFERENCE_PRECISION_HINT": _OV_TYPES[self.precision],
+            "PERFORMANCE_HINT": "LATENCY",
+            "NUM_STREAMS": 1,
+        }
+        if s.intra_op_threads:
+            config["INFERENCE_NUM_THREADS"] = s.intra_op_threads
+        if not self.inputs or not self.output_names:
+            return  # the detector reports what is missing
+        try:
+            self.compiled = self.core.compile_model(model, "CPU", config)
+        except Exception as exc:
+            raise FencekitError(
+                f"detector.runtime: OpenVINO cannot compile {path} ({_first_line(exc)}); "
+                "set detector.runtime: onnxruntime"
+            ) from None
+        self.request = self.compiled.create_infer_request()
+        self.threads = int(self.compiled.get_property("INFERENCE_NUM_THREADS"))
+
+    def _precision(self, wanted: str) -> tuple[Precision, str]:
+        if wanted == "auto":
+            if AUTO_BF16_NEEDS in self.capabilities:
+                return "bf16", "auto: the CPU has native BF16 and bf16 found the same people"
+            return "f32", f"auto: the CPU has no native BF16 (capabilities {self.capabilities})"
+        precision: Precision = wanted  # type: ignore[assignment]
+        if _CAPABILITY[precision] not in self.capabilities:
+            raise FencekitError(
+                f"detector.precision: {precision} is not supported by this CPU (OpenVINO "
+                f"capabilities: {', '.join(self.capabilities)}); use f32 or auto"
+            )
+        return precision, "set in the config"
+
+    def run(self, tensor: F32) -> npt.NDArray[Any]:
+        """The output array is the request's own buffer (no copy): it is read before the next
+        run, because the detector decodes it at once and runs one frame at a time."""
+        try:
+            result = self.request.infer({0: tensor}, share_inputs=True, share_outputs=True)
+        except Exception as exc:
+            raise StageFault(f"yolov8-onnx: openvino failed: {_first_line(exc)}") from None
+        return np.asarray(result[0])
+
+    def describe(self) -> str:
+        return (
+            f"runtime openvino, device CPU, precision {self.precision} "
+            f"({self.precision_reason}), threads {self.threads}"
+        )
+
+
+def _ov_tensor_info(port: Any) -> TensorInfo:
+    shape = [d.get_length() if d.is_static else "?" for d in port.get_partial_shape()]
+    element = str(port.get_element_type().get_type_name())
+    return TensorInfo(port.get_any_name(), shape, element == "f32", element)
+
+
+def _ov_metadata(model: Any) -> dict[str, str]:
+    """ONNX metadata_props, which OpenVINO keeps under rt_info['framework']."""
+    info = model.get_rt_info()
+    if "framework" not in info:
+        return {}
+    return {str(k): str(v.value) for k, v in info["framework"].items()}
