@@ -14,6 +14,8 @@ from collections import deque
 from fencekit.types import Frame, Source
 
 _END = object()
+JOIN_S = 0.3
+"""How long closing waits for a read in flight: a hung camera must not delay a stop."""
 
 
 class CaptureThread:
@@ -51,11 +53,12 @@ class CaptureThread:
         return item
 
     def close(self) -> None:
+        """Stop the thread; one stuck in a read is left behind (a daemon) after JOIN_S."""
         with self._cond:
             self._closed = True
             self._cond.notify_all()
         if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
+            self._thread.join(timeout=JOIN_S)
 
     def _run(self) -> None:
         while True:

@@ -35,7 +35,7 @@ class Watchdog:
         self._thread.start()
 
     def beat(self) -> None:
-        """A frame went through the whole pipeline."""
+        """A frame went through the whole pipeline (the watchdog arms at the first one)."""
         with self._lock:
             self._last_beat = self.clock()
 
@@ -45,18 +45,17 @@ class Watchdog:
             self._thread.join(timeout=1.0)
 
     def _watch(self) -> None:
+        """Trip once per stall: a stall is identified by the beat it follows."""
         period = min(self.timeout_s / 4, 0.02)
-        armed = True
+        tripped_after: float | None = None
         while not self._stop.wait(period):
             with self._lock:
                 last = self._last_beat
-            if last is None:
+            if last is None or last == tripped_after:
                 continue
             late = self.clock() - last
-            if late > self.timeout_s and armed:
+            if late > self.timeout_s:
                 cause = f"watchdog: no frame completed for {late:.3f} s (limit {self.timeout_s} s)"
                 log.error("%s; halting the robot", cause)
                 self.on_trip(cause)
-                armed = False
-            elif late <= self.timeout_s:
-                armed = True
+                tripped_after = last

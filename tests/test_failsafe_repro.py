@@ -98,8 +98,11 @@ class Robot:
             self.unlogged.append(command.seq)
         self.received.append((time.monotonic(), command))
 
+    awaiting = False
+    """True: the arm always waits for its next leg, so a move is solved every frame."""
+
     def poll(self, now: float) -> RobotState:
-        return RobotState(t=now)
+        return RobotState(t=now, awaiting_move=self.awaiting)
 
 
 def records(audit: Path) -> list[dict[str, Any]]:
@@ -151,6 +154,54 @@ def test_a_stalled_frame_coming_back_never_moves_the_arm(tmp_path, registry):
     assert not any(c.frame_index == 5 for _, c in moves), "no move decided on the stalled frame"
     assert all(t < source.read_at[5] or c.frame_index > 5 for t, c in moves)
     assert not robot.unlogged, "every command was in the audit log before the robot saw it"
+
+
+class SlowSolver(ClosedFormSolver):
+    """Solves correctly, but takes `seconds` over it on the frames listed."""
+
+    def __init__(self, seconds: float, frames: set[int], source: Replay):
+        super().__init__(QPWeights())
+        self.seconds, self.frames, self.source = seconds, frames, source
+
+    def solve(self, problem):
+        if self.source.i - 1 in self.frames:
+            time.sleep(self.seconds)
+        return super().solve(problem)
+
+
+SLOW_FRAME = 3
+
+
+def slow_solver_run(tmp_path, registry, seconds: float, **safety: Any):
+    source = Replay(30)
+    run, robot, results = pipeline(tmp_path, registry, Detector(), source, **safety)
+    solver = SlowSolver(seconds, {SLOW_FRAME}, source)
+    run.stages.controller = MotionController(solver, run.config.motion)
+    robot.awaiting = True
+    run.run()
+    return source, robot, results
+
+
+def test_a_move_older_than_the_bound_when_sent_is_refused(tmp_path, registry):
+    """The age is checked again right before sending: here only that check can catch it
+    (a replay with no watchdog; the optimizer takes 0.4 s over a 0.2 s bound)."""
+    source, robot, results = slow_solver_run(tmp_path, registry, 0.4, max_frame_age_s=0.2)
+    slow = [c for _, c in robot.received if c.frame_index == SLOW_FRAME]
+    assert [c.mode for c in slow] == [Mode.STOP], slow
+    assert "s old when sent (bound 0.2 s)" in results[SLOW_FRAME].faults[0]
+    for t, c in robot.received:
+        assert c.mode == Mode.STOP or t - source.read_at[c.frame_index] < 0.2 + 0.2
+
+
+def test_a_watchdog_trip_during_the_decision_refuses_its_move(tmp_path, registry):
+    """The watchdog trips while the optimizer is busy: its move may not follow the halt
+    (only the fault check at the door can catch it: the age bound is a generous 5 s)."""
+    _, robot, _ = slow_solver_run(tmp_path, registry, 0.4, watchdog_s=0.2, max_frame_age_s=5.0)
+    halted = [t for t, reason in robot.halts if reason.startswith("watchdog")]
+    assert halted, "the watchdog halted the arm while the optimizer ran"
+    after = [c for t, c in robot.received if t > halted[0]]
+    assert after and after[0].mode == Mode.STOP, after[:2]
+    assert after[0].frame_index == SLOW_FRAME, "the move decided before the trip never left"
 
 
 BAD_VALUES = [
