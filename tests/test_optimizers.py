@@ -1,20 +1,37 @@
-"""Duration solvers: KKT, agreement and monotonicity as properties; the paper's numbers as examples.
+"""Duration solvers: the conformance kit on every built-in, KKT, agreement and monotonicity as
+properties on the whole domain, the paper's numbers and the issue's failures as examples.
 
 Solvers under test: closed-form, cvxpy-osqp (fast path), cvxpy-osqp-plain
 (use_fast_path: false), slsqp and direct. `direct` solves the alpha = 1, beta = 0
 problem (the paper's no-SQP baseline), so its KKT conditions are checked for those weights.
+
+Budget: FENCEKIT_HYPOTHESIS_EXAMPLES examples per property (default 40, the file runs in
+well under a minute); e.g. FENCEKIT_HYPOTHESIS_EXAMPLES=5000 for a thorough run.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+from dataclasses import replace
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 import pytest
-from fencekit_plugins.optimizers.closed_form import ClosedFormSolver, QPWeights, solve_closed_form
+from fencekit_plugins.optimizers.closed_form import (
+    MAX_SECONDS,
+    WEIGHT_MAX,
+    WEIGHT_MIN,
+    ClosedFormSolver,
+    QPWeights,
+    ScaledProblem,
+    solve_closed_form,
+)
 from fencekit_plugins.optimizers.cvxpy_osqp import (
+    PLAIN_MIN_WIDTH,
     CvxpyOsqpSettings,
     CvxpyOsqpSolver,
     build_qp,
@@ -23,41 +40,47 @@ from fencekit_plugins.optimizers.cvxpy_osqp import (
 )
 from fencekit_plugins.optimizers.direct import DirectSettings, DirectSolver
 from fencekit_plugins.optimizers.slsqp import SlsqpSettings, SlsqpSolver
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel, ValidationError
 
 from fencekit.registry import load_registry
+from fencekit.testing.duration import (
+    EDGE_WEIGHTS,
+    assert_agrees,
+    assert_contract,
+    assert_kkt,
+    check_duration_solver,
+    check_refusals,
+    closed_form,
+    duration_problems,
+    qp_weights,
+)
 from fencekit.types import DurationProblem, DurationSolver, FencekitError, Solution
+
+EXAMPLES = int(os.environ.get("FENCEKIT_HYPOTHESIS_EXAMPLES", "40"))
+PROPERTY = settings(max_examples=EXAMPLES, deadline=None)
 
 QP_SOLVERS = ("closed-form", "cvxpy-osqp", "cvxpy-osqp-plain", "slsqp")
 ALL_SOLVERS = (*QP_SOLVERS, "direct")
-KKT_TOL = 1e-6
-PLAIN_MIN_WIDTH = 0.1
-"""The plain CVXPY path keeps CVXPY's two one-sided bound rows, on which OSQP crawls for
-boxes narrower than this (see CvxpyOsqpSolver.solve_plain); the fast path has no such limit."""
+AGREEMENT = {
+    "closed-form": 0.0,
+    "direct": 0.0,
+    "cvxpy-osqp": 1e-9,
+    "cvxpy-osqp-plain": 1e-9,
+    "slsqp": 1e-12,
+}
+"""|d - d*| / (width of answer_span + 1e-6 s), beyond 4 ulps of the inputs
+(fencekit.testing.duration.agreement_tolerance); the measured worst cases are 40x smaller."""
+KKT_TOL = 1e-7
+"""The KKT tolerance of the kit's assert_kkt; the iterative solvers certify to it."""
 MONOTONE_TOL = {"closed-form": 0.0, "direct": 0.0}
-"""Exact solvers must be exactly monotone; iterative ones up to their 1e-6 accuracy."""
+"""Exact solvers must be exactly monotone; iterative ones up to their agreement."""
 
 PAPER_BOX = (4.0, 11.0)
 PAPER_SLOW = (7.7027027, 8.9444850, 9.5150337)
 PAPER_BACK_TO_NORMAL = (7.0744749, 5.9531371, 5.4379279)
 """d* per move from d_prev = 5: three moves with d_des = 10, then three with d_des = 5."""
-
-PROPERTY = settings(
-    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.filter_too_much]
-)
-
-durations = st.floats(0.1, 100.0)
-alphas = st.floats(0.01, 100.0)
-betas = st.one_of(st.just(0.0), st.floats(0.001, 100.0))
-
-
-@st.composite
-def problems(draw: st.DrawFn) -> DurationProblem:
-    lo, hi = sorted((draw(durations), draw(durations)))
-    assume(lo < hi)
-    return DurationProblem(draw(durations), draw(durations), lo, hi)
 
 
 @lru_cache(maxsize=256)
@@ -79,80 +102,187 @@ def weights_of(kind: str, alpha: float, beta: float) -> tuple[float, float]:
     return (1.0, 0.0) if kind == "direct" else (alpha, beta)
 
 
-def covered(kind: str, p: DurationProblem) -> bool:
-    return kind != "cvxpy-osqp-plain" or p.d_max - p.d_min >= PLAIN_MIN_WIDTH
+def accepts(kind: str, p: DurationProblem, alpha: float, beta: float) -> bool:
+    """The plain path refuses a box narrower than PLAIN_MIN_WIDTH in the scaled x."""
+    if kind != "cvxpy-osqp-plain" or p.d_min == p.d_max:
+        return True
+    s = ScaledProblem.of(p, alpha, beta)
+    return s.x_max - s.x_min >= PLAIN_MIN_WIDTH
 
 
 def solved(kind: str, alpha: float, beta: float, p: DurationProblem) -> Solution:
-    sol = make(kind, *weights_of(kind, alpha, beta)).solve(p)
-    assert sol.ok, f"{kind} failed on {p}: {sol.status}"
-    assert sol.d is not None
+    a, b = weights_of(kind, alpha, beta)
+    sol = make(kind, a, b).solve(p)
+    assert sol.ok and sol.d is not None, f"{kind} failed on {p} (alpha={a}, beta={b}): {sol}"
     return sol
 
 
-def assert_kkt(sol: Solution, p: DurationProblem, alpha: float, beta: float) -> None:
-    assert sol.d is not None
-    d, mu_l, mu_u = sol.d, sol.mult_lower, sol.mult_upper
-    assert p.d_min <= d <= p.d_max, "primal feasibility"
-    assert mu_l >= 0 and mu_u >= 0, "dual feasibility"
-    g_des, g_prev = 2 * alpha * (d - p.d_des), 2 * beta * (d - p.d_prev)
-    residual = g_des + g_prev - mu_l + mu_u
-    scale = 1 + abs(g_des) + abs(g_prev) + mu_l + mu_u
-    assert abs(residual) <= KKT_TOL * scale, f"stationarity residual {residual}"
-    gap_l, gap_u = d - p.d_min, p.d_max - d
-    assert mu_l * gap_l <= KKT_TOL * (1 + mu_l + gap_l), "complementary slackness (lower)"
-    assert mu_u * gap_u <= KKT_TOL * (1 + mu_u + gap_u), "complementary slackness (upper)"
+# --- the kit on every built-in --------------------------------------------------------------
 
 
 @pytest.mark.parametrize("kind", ALL_SOLVERS)
-@PROPERTY
-@given(alpha=alphas, beta=betas, p=problems())
-def test_answer_satisfies_kkt(kind: str, alpha: float, beta: float, p: DurationProblem) -> None:
-    assume(covered(kind, p))
-    a, b = weights_of(kind, alpha, beta)
-    assert_kkt(solved(kind, alpha, beta, p), p, a, b)
+def test_builtin_solvers_pass_the_conformance_kit(kind: str) -> None:
+    fixed = kind == "direct"
+    check_duration_solver(
+        lambda alpha, beta: make(kind, *weights_of(kind, alpha, beta)),
+        rtol=AGREEMENT[kind],
+        kkt_tol=KKT_TOL,
+        weights=st.just((1.0, 0.0)) if fixed else None,
+        edge_weights=[(1.0, 0.0)] if fixed else EDGE_WEIGHTS,
+        accepts=lambda p, a, b: accepts(kind, p, a, b),
+        max_examples=EXAMPLES,
+        label=kind,
+    )
+
+
+class RateLimited:
+    """A solver of another objective: d_des, moved at most `step` from d_prev, in the box."""
+
+    def __init__(self, step: float):
+        self.step = step
+
+    def solve(self, p: DurationProblem) -> Solution:
+        values = {"d_des": p.d_des, "d_prev": p.d_prev, "d_min": p.d_min, "d_max": p.d_max}
+        for name, value in values.items():
+            if not math.isfinite(value):
+                return Solution(None, f"non-finite {name}")
+        if p.d_min > p.d_max:
+            return Solution(None, f"d_min {p.d_min} > d_max {p.d_max}")
+        d = min(max(p.d_des, p.d_prev - self.step), p.d_prev + self.step)
+        return Solution(min(max(d, p.d_min), p.d_max), "optimal")
+
+
+def test_the_kit_serves_a_solver_of_another_objective() -> None:
+    check_duration_solver(
+        lambda alpha, beta: RateLimited(0.5), qp=False, domain_edges=False, max_examples=EXAMPLES
+    )
+
+
+class StopsEarly:
+    """The old slsqp on far targets: an "optimal" answer that is not the optimum."""
+
+    def solve(self, p: DurationProblem) -> Solution:
+        sol = solve_closed_form(p, 1.0, 0.85)
+        if sol.d is not None and abs(p.d_des) > 1e5:
+            return Solution(min(max(p.d_prev, p.d_min), p.d_max), "optimal")
+        return sol
+
+
+class LeavesTheBox:
+    def solve(self, p: DurationProblem) -> Solution:
+        return Solution(p.d_max + 1e-6, "optimal")
+
+
+class OptimalWithoutField:
+    def solve(self, p: DurationProblem) -> Solution:
+        return Solution(None, "cannot")
+
+
+@pytest.mark.parametrize(
+    ("solver", "qp", "message"),
+    [
+        (StopsEarly(), True, "stationarity.*at d = 5.0"),
+        (LeavesTheBox(), False, "outside [4.0, 11.0]"),
+        (OptimalWithoutField(), False, "does not name d_des"),
+    ],
+)
+def test_the_kit_catches_broken_solvers(solver: Any, qp: bool, message: str) -> None:
+    with pytest.raises(AssertionError, match=message.replace("[", r"\[")) as info:
+        check_duration_solver(
+            lambda alpha, beta: solver,
+            qp=qp,
+            weights=st.just((1.0, 0.85)),
+            edge_weights=[(1.0, 0.85)],
+            domain_edges=False,
+            max_examples=5,
+        )
+    assert "DurationProblem(" in str(info.value) or "on DurationProblem" in str(info.value)
+
+
+# --- the issue's failures, as they were found ------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("d_des", "d_prev", "want"),
+    [(1e6, 5.0, 11.0), (-1e7, 11.0, 4.0), (3000.0, 5.0, 11.0), (4000.0, 4.0, 11.0)],
+)
+@pytest.mark.parametrize("kind", QP_SOLVERS)
+def test_far_targets_reach_the_bound(kind: str, d_des: float, d_prev: float, want: float) -> None:
+    """slsqp returned 5.0 "optimal" for d_des = 1e6 and 11.0 for -1e7, and was ~3e-6 off a few
+    thousand seconds outside: SLSQP's ftol is absolute in the cost, now scaled to O(1)."""
+    p = DurationProblem(d_des, d_prev, *PAPER_BOX)
+    if not accepts(kind, p, 1.0, 0.85):
+        assert make(kind).solve(p).d is None
+        return
+    sol = solved(kind, 1.0, 0.85, p)
+    assert sol.d == want
+    assert_kkt(sol, p, 1.0, 0.85, KKT_TOL, kind)
+
+
+@pytest.mark.parametrize("kind", ["cvxpy-osqp", "cvxpy-osqp-plain"])
+def test_osqp_solves_beta_zero_with_a_far_d_prev(kind: str) -> None:
+    """With beta = 0 the old CVXPY form kept a variable without curvature and hit max_iter."""
+    p = DurationProblem(7.5, -1000.0, *PAPER_BOX)
+    sol = solved(kind, 1.0, 0.0, p)
+    assert_agrees(sol, p, 1.0, 0.0, AGREEMENT[kind], kind)
+    assert_kkt(sol, p, 1.0, 0.0, KKT_TOL, kind)
+
+
+# --- properties ------------------------------------------------------------------------------
 
 
 @PROPERTY
-@given(alpha=alphas, beta=betas, p=problems())
-def test_qp_solvers_agree(alpha: float, beta: float, p: DurationProblem) -> None:
+@given(pair=qp_weights(), p=duration_problems())
+@example(pair=(1.0, 0.85), p=DurationProblem(1e6, 5.0, *PAPER_BOX))
+@example(pair=(1.0, 0.0), p=DurationProblem(7.5, -1000.0, *PAPER_BOX))
+@example(pair=(1.0, 0.85), p=DurationProblem(10.0, 5.0, 6.0, 6.0))
+@example(pair=(WEIGHT_MIN, WEIGHT_MAX), p=DurationProblem(MAX_SECONDS, 5.0, *PAPER_BOX))
+@example(pair=(WEIGHT_MAX, WEIGHT_MIN), p=DurationProblem(-MAX_SECONDS, 5.0, *PAPER_BOX))
+def test_qp_solvers_agree(pair: tuple[float, float], p: DurationProblem) -> None:
+    """Every QP solver is a KKT point within its AGREEMENT of the kit's closed form, and
+    its multipliers agree with the exact ones: they are unique unless d_min = d_max."""
+    alpha, beta = pair
     reference = solved("closed-form", alpha, beta, p)
-    assert reference.d is not None
-    for kind in (k for k in QP_SOLVERS[1:] if covered(k, p)):
+    assert reference.d == closed_form(p, alpha, beta)
+    for kind in QP_SOLVERS[1:]:
+        if not accepts(kind, p, alpha, beta):
+            continue
         sol = solved(kind, alpha, beta, p)
-        assert sol.d == pytest.approx(reference.d, abs=1e-5), kind
-        for got, want in (
-            (sol.mult_lower, reference.mult_lower),
-            (sol.mult_upper, reference.mult_upper),
-        ):
-            # a multiplier is a gradient, 2 (alpha + beta) seconds per second of d
-            slack = 1e-5 * (1 + abs(want) + 2 * (alpha + beta))
-            assert abs(got - want) <= slack, f"{kind} multipliers {sol}"
+        assert_agrees(sol, p, alpha, beta, AGREEMENT[kind], kind)
+        assert_kkt(sol, p, alpha, beta, KKT_TOL, kind)
+        if p.d_min < p.d_max:
+            scale = 2 * (alpha + beta) * (1 + abs(sol.d) + abs(p.d_des) + abs(p.d_prev))
+            for got, want in zip(
+                (sol.mult_lower, sol.mult_upper),
+                (reference.mult_lower, reference.mult_upper),
+                strict=True,
+            ):
+                assert abs(got - want) <= 1e-6 * scale, f"{kind} multipliers {sol} on {p}"
 
 
 @pytest.mark.parametrize("kind", ALL_SOLVERS)
 @pytest.mark.parametrize("field", ["d_des", "d_prev"])
 @PROPERTY
-@given(alpha=alphas, beta=betas, p=problems(), step=st.floats(0.0, 50.0))
+@given(pair=qp_weights(), p=duration_problems(), step=st.floats(0.0, 50.0))
 def test_answer_is_monotone(
-    kind: str, field: str, alpha: float, beta: float, p: DurationProblem, step: float
+    kind: str, field: str, pair: tuple[float, float], p: DurationProblem, step: float
 ) -> None:
-    assume(covered(kind, p))
-    raised = DurationProblem(**{**vars_of(p), field: getattr(p, field) + step})
-    low, high = solved(kind, alpha, beta, p).d, solved(kind, alpha, beta, raised).d
+    raised = replace(p, **{field: min(getattr(p, field) + step, MAX_SECONDS)})
+    if not (accepts(kind, p, *pair) and accepts(kind, raised, *pair)):
+        return
+    low, high = solved(kind, *pair, p).d, solved(kind, *pair, raised).d
     assert low is not None and high is not None
-    assert low <= high + MONOTONE_TOL.get(kind, KKT_TOL) * (1 + abs(high)), (low, high)
-
-
-def vars_of(p: DurationProblem) -> dict[str, float]:
-    return {"d_des": p.d_des, "d_prev": p.d_prev, "d_min": p.d_min, "d_max": p.d_max}
+    tol = MONOTONE_TOL.get(kind, AGREEMENT[kind]) * (p.d_max - p.d_min + 1e-6)
+    assert low <= high + tol, f"{kind} on {p} -> {low}, raised {field} by {step} -> {high}"
 
 
 def per_move(solver: DurationSolver, d_prev: float, wanted: list[float]) -> list[float]:
     """The pipeline's use: each move's answer is the next move's d_prev."""
     out = []
     for d_des in wanted:
-        sol = solver.solve(DurationProblem(d_des, d_prev, *PAPER_BOX))
+        p = DurationProblem(d_des, d_prev, *PAPER_BOX)
+        sol = solver.solve(p)
+        assert_contract(sol, p)
         assert sol.ok and sol.d is not None, sol.status
         out.append(sol.d)
         d_prev = sol.d
@@ -176,17 +306,16 @@ def test_degenerate_problems_solve(kind: str, alpha: float, beta: float) -> None
     for p in [
         DurationProblem(6.0, 1.0, 6.0, 48.73995733913815),
         DurationProblem(4.0, 4.0, 4.0, 11.0),
-        DurationProblem(4.0, 4.0, 4.0, 11.0),
         DurationProblem(11.0, 11.0, 4.0, 11.0),
         DurationProblem(100.0, 100.0, 0.1, 100.0),
         DurationProblem(28.810297493830447, 53.66948551484572, 61.808770750288055, 61.8103),
     ]:
-        if not covered(kind, p):
-            continue
         a, b = weights_of(kind, alpha, beta)
+        if not accepts(kind, p, a, b):
+            continue
         sol = solved(kind, alpha, beta, p)
-        assert_kkt(sol, p, a, b)
-        assert sol.d == pytest.approx(solve_closed_form(p, a, b).d, abs=1e-6)
+        assert_kkt(sol, p, a, b, KKT_TOL, kind)
+        assert_agrees(sol, p, a, b, AGREEMENT[kind], kind)
 
 
 @pytest.mark.parametrize("kind", ALL_SOLVERS)
@@ -197,7 +326,7 @@ def test_a_single_point_box_pins_d(kind: str) -> None:
     a, b = weights_of(kind, 1.0, 0.85)
     assert sol.d == 6.0
     grad = 2 * a * (6.0 - p.d_des) + 2 * b * (6.0 - p.d_prev)
-    assert sol.mult_lower - sol.mult_upper == pytest.approx(grad, abs=1e-6)
+    assert sol.mult_lower - sol.mult_upper == pytest.approx(grad, abs=1e-12)
 
 
 def test_direct_jumps_without_smoothing() -> None:
@@ -219,29 +348,19 @@ def test_osqp_duals_are_the_bound_multipliers(
 ) -> None:
     sol = make(kind).solve(DurationProblem(d_des, d_prev, 4.0, 11.0))
     assert sol.ok
-    assert (sol.d, sol.mult_lower, sol.mult_upper) == pytest.approx(want)
+    assert (sol.d, sol.mult_lower, sol.mult_upper) == pytest.approx(want, rel=1e-8, abs=1e-9)
 
 
 @pytest.mark.parametrize("kind", ALL_SOLVERS)
-@pytest.mark.parametrize("field", ["d_des", "d_prev", "d_min", "d_max"])
-@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
-def test_non_finite_input_is_refused(kind: str, field: str, value: float) -> None:
-    p = DurationProblem(**{**vars_of(DurationProblem(10.0, 5.0, 4.0, 11.0)), field: value})
-    sol = make(kind).solve(p)
-    assert not sol.ok and sol.d is None
-    assert "non-finite" in sol.status
+def test_bad_input_is_refused_naming_the_field(kind: str) -> None:
+    """Non-finite, beyond ±MAX_SECONDS, a negative d_min, an empty box (the kit's refusals)."""
+    check_refusals(make(kind), MAX_SECONDS)
 
 
-@pytest.mark.parametrize("kind", ALL_SOLVERS)
-def test_empty_box_is_refused(kind: str) -> None:
-    sol = make(kind).solve(DurationProblem(10.0, 5.0, 11.0, 4.0))
-    assert sol.d is None and "infeasible bounds" in sol.status
-
-
-@pytest.mark.parametrize("kind", ["cvxpy-osqp", "cvxpy-osqp-plain"])
-def test_osqp_refuses_inputs_beyond_its_range(kind: str) -> None:
-    sol = make(kind).solve(DurationProblem(1e12, 5.0, 4.0, 11.0))
-    assert sol.d is None and "beyond" in sol.status
+def test_the_plain_path_refuses_boxes_it_cannot_resolve() -> None:
+    p = DurationProblem(1e9, 5.0, 4.0, 4.0 + 1e-6)
+    assert make("cvxpy-osqp-plain").solve(p).status.startswith("cvxpy/osqp: the box is too narrow")
+    assert make("cvxpy-osqp").solve(p).d == p.d_max
 
 
 @pytest.mark.filterwarnings("ignore:Solution may be inaccurate")
@@ -263,8 +382,9 @@ def test_qp_is_dpp_and_built_once() -> None:
     problem = solver.qp.problem
     assert problem.is_dpp()
     assert sorted(p.name() for p in problem.parameters()) == sorted(
-        ["d_des", "d_prev", "d_min", "d_max"]
+        ["t_des", "t_prev", "x_min", "x_max"]
     )
+    assert problem.variables() == [solver.qp.x], "one variable: no curvature-free helpers"
     per_move(solver, 5.0, [10.0, 5.0])
     assert solver.qp.problem is problem
     plain = make("cvxpy-osqp-plain")
@@ -272,29 +392,37 @@ def test_qp_is_dpp_and_built_once() -> None:
 
 
 @settings(max_examples=25, deadline=None)
-@given(theta=st.tuples(durations, durations, durations, durations), beta=betas)
+@given(
+    theta=st.tuples(*[st.floats(-10.0, 10.0)] * 4),
+    pair=qp_weights(),
+)
 def test_extracted_osqp_form_is_cvxpys_with_one_bound_row(
-    theta: tuple[float, float, float, float], beta: float
+    theta: tuple[float, float, float, float], pair: tuple[float, float]
 ) -> None:
-    """The fast path's data are CVXPY's, with d >= d_min and d <= d_max merged in one row."""
-    qp = build_qp(1.0, beta)
+    """The fast path's data are CVXPY's, with x >= x_min and x <= x_max merged in one row."""
+    qp = build_qp(*pair)
     form = extract_osqp_form(qp)
     P, A, vec = osqp_data(qp, np.array(theta))
     mine = form.offset + form.gain @ np.array(theta)
     n, m, row, col = form.n, form.m, form.bound_row, form.column
-    assert (P != form.P).nnz == 0
-    np.testing.assert_allclose(mine[:n], vec[:n], rtol=1e-12)
+    assert n == 1 and (P != form.P).nnz == 0
+    np.testing.assert_allclose(mine[:n], vec[:n], rtol=1e-12, atol=1e-300)
     assert (mine[n + row], mine[n + m + row]) == pytest.approx((theta[2], theta[3]), rel=1e-12)
     assert form.A.toarray()[row].tolist() == [1.0 if j == col else 0.0 for j in range(n)]
+    assert m == A.shape[0] - 1 == 1
 
-    def rows(a: Any, stacked: Any, count: int, skip: set[int]) -> list[tuple[float, ...]]:
-        lower, upper = stacked[n : n + count], stacked[n + count :]
-        dense = a.toarray()
-        return sorted((*dense[r], lower[r], upper[r]) for r in range(count) if r not in skip)
 
-    bound_rows = {r for r in range(A.shape[0]) if A.toarray()[r, col] and vec[n + r] < -1e29}
-    assert len(bound_rows) == 2 and m == A.shape[0] - 1
-    np.testing.assert_allclose(rows(form.A, mine, m, {row}), rows(A, vec, A.shape[0], bound_rows))
+def test_plugin_modules_import_no_heavy_library() -> None:
+    """The registry imports every plugin module at start-up; cvxpy, osqp and scipy wait for
+    the solver to be built, so `fencekit validate` answers quickly."""
+    code = (
+        "import sys\n"
+        "import fencekit_plugins.optimizers.closed_form, fencekit_plugins.optimizers.cvxpy_osqp\n"
+        "import fencekit_plugins.optimizers.slsqp, fencekit_plugins.optimizers.direct\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('cvxpy', 'osqp', 'scipy')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
 
 
 @pytest.mark.parametrize(
@@ -302,9 +430,12 @@ def test_extracted_osqp_form_is_cvxpys_with_one_bound_row(
     [
         (QPWeights, {"alpha": 0.0}),
         (QPWeights, {"alpha": -1.0}),
+        (QPWeights, {"alpha": 1e-7}),
+        (QPWeights, {"alpha": 2e6}),
         (QPWeights, {"alpha": math.nan}),
         (QPWeights, {"alpha": math.inf}),
         (QPWeights, {"beta": -0.1}),
+        (QPWeights, {"beta": 2e6}),
         (QPWeights, {"beta": math.nan}),
         (QPWeights, {"gamma": 1.0}),
         (CvxpyOsqpSettings, {"alpha": 0.0}),
@@ -320,11 +451,12 @@ def test_extracted_osqp_form_is_cvxpys_with_one_bound_row(
         (DirectSettings, {"alpha": 1.0}),
     ],
 )
-def test_invalid_settings_are_validation_errors(
+def test_invalid_settings_are_validation_errors_naming_the_field(
     model: type[BaseModel], options: dict[str, Any]
 ) -> None:
-    with pytest.raises(ValidationError):
+    with pytest.raises(ValidationError) as info:
         model.model_validate(options)
+    assert next(iter(options)) in str(info.value)
 
 
 def test_paper_weights_are_the_defaults() -> None:

@@ -1,13 +1,26 @@
 """The duration QP solved exactly: the clipped weighted mean of d_des and d_prev.
 
-Also home of what every duration solver shares: the weights model, the input
-checks and the KKT helpers, so that all solvers refuse the same inputs the same way.
+Also home of what every duration solver shares: the weights model, the domain and its
+checks, the scaled form iterative solvers work in, and the KKT helpers, so that all
+solvers accept and refuse the same inputs the same way.
+
+The domain of every built-in duration solver, stated here once:
+
+- d_des and d_prev finite with |value| <= MAX_SECONDS (they are targets of the cost and may
+  lie far outside the box, or below 0);
+- 0 <= d_min <= d_max <= MAX_SECONDS (d_min = d_max pins d to that point);
+- alpha in [WEIGHT_MIN, WEIGHT_MAX], beta in [0, WEIGHT_MAX] (QPWeights validates them), so
+  any ratio alpha / beta from 1e-12 to 1e12, and beta = 0.
+
+Inside it a solver answers "optimal" with KKT multipliers; outside it refuses with d = None
+and a status that names the offending field.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 from pydantic import Field
 
@@ -15,12 +28,34 @@ from fencekit import hookimpl
 from fencekit.registry import PluginSettings
 from fencekit.types import DurationProblem, Solution
 
+MAX_SECONDS = 1e9
+"""Largest |d_des|, |d_prev|, d_max accepted (~31 years): beyond it no input is a duration."""
+WEIGHT_MIN, WEIGHT_MAX = 1e-6, 1e6
+"""alpha >= WEIGHT_MIN keeps the zone's duration in the cost (alpha = 0 would ignore the mode);
+both <= WEIGHT_MAX keep the multipliers, 2 (alpha + beta) |d - d_des|, far from overflow."""
+FIELDS = ("d_des", "d_prev", "d_min", "d_max")
+
 
 class QPWeights(PluginSettings):
-    """Weights of J(d) = alpha (d - d_des)^2 + beta (d - d_prev)^2 (the paper's 1.0 and 0.85)."""
+    """Weights of J(d) = alpha (d - d_des)^2 + beta (d - d_prev)^2 (the paper's 1.0 and 0.85).
 
-    alpha: float = Field(1.0, gt=0, allow_inf_nan=False, description="weight on d - d_des")
-    beta: float = Field(0.85, ge=0, allow_inf_nan=False, description="weight on d - d_prev")
+    Only their ratio moves d*; every solver works with alpha / (alpha + beta).
+    """
+
+    alpha: float = Field(
+        1.0,
+        ge=WEIGHT_MIN,
+        le=WEIGHT_MAX,
+        allow_inf_nan=False,
+        description="weight on d - d_des, in [1e-6, 1e6]",
+    )
+    beta: float = Field(
+        0.85,
+        ge=0,
+        le=WEIGHT_MAX,
+        allow_inf_nan=False,
+        description="weight on d - d_prev, in [0, 1e6]; 0 = no smoothing",
+    )
 
 
 def problem_values(p: DurationProblem) -> tuple[float, float, float, float]:
@@ -28,10 +63,14 @@ def problem_values(p: DurationProblem) -> tuple[float, float, float, float]:
 
 
 def problem_fault(p: DurationProblem) -> str | None:
-    """Why `p` has no answer (non-finite input, empty box), or None when it is solvable."""
-    values = problem_values(p)
-    if not all(math.isfinite(v) for v in values):
-        return f"non-finite input (d_des, d_prev, d_min, d_max) = {values}"
+    """Why `p` is outside the solvers' domain (module docstring), or None when it is inside."""
+    for name, value in zip(FIELDS, problem_values(p), strict=True):
+        if not math.isfinite(value):
+            return f"non-finite input {name} = {value}"
+        if abs(value) > MAX_SECONDS:
+            return f"input {name} = {value:g} s is beyond ±{MAX_SECONDS:g} s"
+    if p.d_min < 0:
+        return f"negative bound d_min = {p.d_min}: a move cannot take negative time"
     if p.d_min > p.d_max:
         return f"infeasible bounds: d_min {p.d_min} > d_max {p.d_max}"
     return None
@@ -56,15 +95,119 @@ def stationarity_multipliers(
     return mu_lower, mu_upper
 
 
-def project(d: float, p: DurationProblem, slack: float) -> float | None:
-    """`d` clipped into [d_min, d_max] if it lies within `slack` of the box, else None.
+def pinned(p: DurationProblem, alpha: float, beta: float) -> Solution:
+    """The exact answer when d_min = d_max: that point, both bounds active."""
+    return Solution(p.d_min, "optimal", *stationarity_multipliers(p.d_min, p, alpha, beta))
 
-    Removes an iterative solver's last ~1e-9 of bound violation, so a returned
-    duration never leaves the safety box; a larger violation is a failed solve.
+
+def answer_span(p: DurationProblem) -> tuple[float, float]:
+    """The interval d* lies in whatever the weights: [d_des, d_prev] (either order) clipped.
+
+    d* is the clipped weighted mean of d_des and d_prev, so it lies between the two, in the
+    box; solvers scale to this interval and tolerances are relative to its width.
     """
-    if not math.isfinite(d) or d < p.d_min - slack or d > p.d_max + slack:
-        return None
-    return min(max(d, p.d_min), p.d_max)
+    low, high = sorted((p.d_des, p.d_prev))
+    return min(max(low, p.d_min), p.d_max), min(max(high, p.d_min), p.d_max)
+
+
+MIN_SCALE = 1e-6
+"""Seconds per unit of x at least, so a one-point answer_span still gives a finite x."""
+
+
+def rounding(p: DurationProblem) -> float:
+    """Seconds of rounding in d* and its gradient that no solver avoids: ~4 ulps of the inputs."""
+    return 1e-15 * (abs(p.d_des) + abs(p.d_prev) + abs(p.d_min) + abs(p.d_max))
+
+
+@dataclass(frozen=True, slots=True)
+class ScaledProblem:
+    """The QP in x = (d - center) / scale with the weights normalised to sum 1:
+
+        min wa (x - t_des)^2 + wb (x - t_prev)^2 = x^2 - 2 c x + const
+        s.t. x_min <= x <= x_max
+
+    centered on answer_span and scaled by its half width or by the weighted mean's distance
+    from its center, whichever is larger. So |c| <= 1 and an interior d* has |x| <= 1
+    whatever the box, the weights or how far the targets lie outside, and the solvers'
+    tolerances are relative to the span: OSQP fixes its cost scaling at setup, and a q
+    of 1e4 there leaves ADMM's residuals unresolvable. J(d) = (alpha + beta) scale^2 (that
+    cost), so a multiplier of J is `mult_scale` times one of the scaled problem.
+    """
+
+    wa: float
+    wb: float
+    t_des: float
+    t_prev: float
+    x_min: float
+    x_max: float
+    center: float
+    scale: float
+    mult_scale: float
+
+    @staticmethod
+    def of(p: DurationProblem, alpha: float, beta: float) -> ScaledProblem:
+        low, high = answer_span(p)
+        center = 0.5 * low + 0.5 * high
+        wa, wb = alpha / (alpha + beta), beta / (alpha + beta)
+        off = abs(wa * p.d_des + wb * p.d_prev - center)
+        scale = max(0.5 * high - 0.5 * low, off, MIN_SCALE)
+        return ScaledProblem(
+            wa=wa,
+            wb=wb,
+            t_des=(p.d_des - center) / scale,
+            t_prev=(p.d_prev - center) / scale,
+            x_min=(p.d_min - center) / scale,
+            x_max=(p.d_max - center) / scale,
+            center=center,
+            scale=scale,
+            mult_scale=(alpha + beta) * scale,
+        )
+
+    @property
+    def linear(self) -> float:
+        """c of x^2 - 2 c x: the cost's linear coefficient (over -2)."""
+        return self.wa * self.t_des + self.wb * self.t_prev
+
+    def seconds(self, x: float, p: DurationProblem, snap: float, toward: float) -> float:
+        """d for x; exactly the bound on the side `toward` points to when x is within `snap`.
+
+        `toward` is the solver's own active side (the sign of its bound dual, or of the
+        descent direction): the box in x can be narrower than `snap` when d* is on a bound
+        and the mean far off, so nearness alone cannot tell which bound.
+        """
+        if toward > 0 and x >= self.x_max - snap:
+            return p.d_max
+        if toward < 0 and x <= self.x_min + snap:
+            return p.d_min
+        return min(max(self.center + self.scale * x, p.d_min), p.d_max)
+
+
+def kkt_fault(
+    sol: Solution, p: DurationProblem, alpha: float, beta: float, tol: float
+) -> str | None:
+    """Why `sol` is not a KKT point of the QP to `tol`, or None.
+
+    The certificate iterative solvers pass before they say "optimal": d in the box, mu >= 0,
+    stationarity grad - mu_lower + mu_upper = 0, and a multiplier above the noise only on
+    its bound. In seconds (grad / 2 (alpha + beta)), relative to answer_span plus the
+    multipliers, with the inputs' rounding as an absolute floor.
+    """
+    d, two_w = sol.d, 2 * (alpha + beta)
+    if d is None or not p.d_min <= d <= p.d_max:
+        return f"d = {d} is outside [{p.d_min}, {p.d_max}]"
+    m_l, m_u = sol.mult_lower / two_w, sol.mult_upper / two_w
+    if not (m_l >= 0 and m_u >= 0):
+        return f"negative or non-finite multipliers ({sol.mult_lower}, {sol.mult_upper})"
+    low, high = answer_span(p)
+    slack = tol * (high - low + m_l + m_u + MIN_SCALE) + rounding(p)
+    residual = gradient(d, p, alpha, beta) / two_w - m_l + m_u
+    if not abs(residual) <= slack:
+        return f"stationarity residual {residual * two_w:.3g} at d = {d}"
+    near = tol * (high - low + MIN_SCALE) + rounding(p)
+    for name, m, gap in (("lower", m_l, d - p.d_min), ("upper", m_u, p.d_max - d)):
+        if m > slack and gap > near:
+            return f"multiplier {m * two_w:.3g} on the inactive {name} bound at d = {d}"
+    return None
 
 
 def solve_closed_form(p: DurationProblem, alpha: float, beta: float) -> Solution:
@@ -73,14 +216,16 @@ def solve_closed_form(p: DurationProblem, alpha: float, beta: float) -> Solution
     if fault:
         return Solution(None, fault)
     unconstrained = (alpha * p.d_des + beta * p.d_prev) / (alpha + beta)
-    if not math.isfinite(unconstrained):
-        return Solution(None, f"overflow in the weighted mean of {problem_values(p)}")
     d = min(max(unconstrained, p.d_min), p.d_max)
     return Solution(d, "optimal", *stationarity_multipliers(d, p, alpha, beta))
 
 
 class ClosedFormSolver:
-    """Exact closed form of the duration QP; the floor for solver benchmarks."""
+    """Exact closed form of the duration QP; the floor for solver benchmarks.
+
+    Domain: the duration domain of closed_form's module docstring; exact on it (the reference
+    the other solvers are held to).
+    """
 
     def __init__(self, settings: QPWeights):
         self.settings = settings

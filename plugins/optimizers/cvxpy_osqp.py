@@ -1,13 +1,16 @@
 """The default duration solver: the QP built once in CVXPY, solved by OSQP.
 
-CVXPY states the problem with d_des, d_prev, d_min, d_max as Parameters (DPP), so
-it is canonicalised once. `problem.solve()` still costs about a millisecond per call
-in CVXPY's Python layers, too slow to run per move against SLSQP. The fast path
-therefore takes the OSQP data CVXPY produced (P, A and the affine map from the four
-parameters to q, l, u), sets up one OSQP solver, and per call only updates q, l, u
-and solves, warm-started from the previous answer. The plain CVXPY path stays
-available (`use_fast_path: false`) and is the reference the fast path is checked
-against when it is built.
+CVXPY states the problem in the scaled form of closed_form.ScaledProblem, with the
+targets and the box as Parameters (DPP), so it is canonicalised once. `problem.solve()`
+still costs about a millisecond per call in CVXPY's Python layers, too slow to run per
+move against SLSQP. The fast path therefore takes the OSQP data CVXPY produced (P, A
+and the affine map from the four parameters to q, l, u), sets up one OSQP solver, and
+per call only updates q, l, u and solves, warm-started from the previous answer. The
+plain CVXPY path stays available (`use_fast_path: false`) and is the reference the fast
+path is checked against when it is built.
+
+cvxpy, osqp and scipy are imported when a solver is built, not with this module: the
+registry imports every plugin module at start-up.
 """
 
 from __future__ import annotations
@@ -15,52 +18,62 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import cvxpy as cp
 import numpy as np
 import numpy.typing as npt
-import osqp
-import scipy.sparse as sp
 from pydantic import Field
 
 from fencekit import hookimpl
 from fencekit.types import DurationProblem, FencekitError, Solution
 
-from .closed_form import (
-    QPWeights,
-    problem_fault,
-    problem_values,
-)
+from .closed_form import QPWeights, ScaledProblem, kkt_fault, pinned, problem_fault
+
+if TYPE_CHECKING:
+    import cvxpy as cp
+    import scipy.sparse as sp
 
 Vector = npt.NDArray[np.float64]
 
-PARAMETERS = ("d_des", "d_prev", "d_min", "d_max")
-MAX_MAGNITUDE = 1e9
-"""Inputs whose magnitudes sum beyond this (seconds) are refused: OSQP treats 1e30
-as infinity, and nothing near that is a move duration."""
-
-INFINITY = float(osqp.constant("OSQP_INFTY"))
+PARAMETERS = ("t_des", "t_prev", "x_min", "x_max")
+"""ScaledProblem's targets and box, the parameters of the CVXPY problem."""
 
 SELF_CHECK = ((10.0, 5.0, 4.0, 11.0), (1.0, 1.0, 4.0, 11.0), (20.0, 20.0, 4.0, 11.0))
 """Problems the fast path must answer as CVXPY does: interior, lower and upper bound active."""
 
+SETUP_THETA = (1.0, 0.0, -1.0, 1.0)
+"""The scaled problem OSQP is set up with: at theta = 0 the box is x = 0, an equality, for
+which OSQP picks a 1000 times larger rho that updating the bounds does not undo."""
+
+PLAIN_MIN_WIDTH = 1e-4
+"""Least box width in the scaled x (closed_form.ScaledProblem) the plain path accepts: on
+CVXPY's two one-sided bound rows ADMM stalls below ~1e-5 (a box narrower than 1e-10 s, or a
+weighted mean ~1e4 box widths outside the box); the fast path's one row has no such limit."""
+
+CERTIFY_TOL = 1e-7
+"""KKT tolerance (relative to the box, closed_form.kkt_fault) an answer must meet to be optimal."""
+
 
 class CvxpyOsqpSettings(QPWeights):
-    """QPWeights plus OSQP's knobs; the defaults agree with the closed form to ~1e-14.
+    """QPWeights plus OSQP's knobs; the defaults agree with the closed form to 1e-9 (of the span).
 
-    Defaults come from stress runs over weights 0.01..100, degenerate problems
-    (d_des on a bound) and boxes down to 1e-4 s wide: no failures, at most 50
-    iterations. At eps 1e-9 ADMM stalls on degenerate problems instead; eps 1e-8
-    with polishing is exact. OSQP's adaptive rho was worse here: warm starts drive
-    its estimate to the floor, after which a change of active set takes thousands
-    of iterations; a fixed rho = 1 fits the cost scaled by 1 / (alpha + beta).
+    OSQP works on closed_form.ScaledProblem: the box is [-1, 1] and the cost x^2 - 2 c x
+    whatever the weights, the box or d_des, so one fixed rho = 1 fits every problem in the
+    domain. Adaptive rho was worse: warm starts drive its estimate to the floor, after which
+    a change of active set takes thousands of iterations. Polishing is off: OSQP prints
+    "Polishing not needed" to stdout for every interior answer whatever `verbose` says
+    (stdout may carry the events), and in one dimension the solver's snap of x onto the
+    bound its dual marks active does polishing's job.
     """
 
-    eps_abs: float = Field(1e-8, gt=0, le=1e-3, allow_inf_nan=False, description="OSQP eps_abs")
-    eps_rel: float = Field(1e-8, gt=0, le=1e-3, allow_inf_nan=False, description="OSQP eps_rel")
+    eps_abs: float = Field(1e-10, gt=0, le=1e-3, allow_inf_nan=False, description="OSQP eps_abs")
+    eps_rel: float = Field(1e-10, gt=0, le=1e-3, allow_inf_nan=False, description="OSQP eps_rel")
     max_iter: int = Field(4000, ge=10, le=1_000_000, description="OSQP iteration limit")
-    polish: bool = Field(True, description="refine the ADMM answer on its active set")
+    polish: bool = Field(
+        False,
+        description="refine the ADMM answer on its active set (OSQP then prints a line to "
+        "stdout for every interior answer)",
+    )
     rho: float = Field(1.0, gt=0, le=1e6, allow_inf_nan=False, description="OSQP step size rho")
     adaptive_rho: bool = Field(False, description="let OSQP adapt rho during a solve")
     relaxation: float = Field(1.2, gt=0, lt=2, description="OSQP relaxation parameter alpha")
@@ -86,39 +99,46 @@ class CvxpyOsqpSettings(QPWeights):
 class DurationQP:
     """The CVXPY problem and the handles a solve reads and writes.
 
-    The cost is J / (alpha + beta): the same minimiser, but OSQP's fixed rho fits
-    any weights, so the iteration count does not grow with them. The constraint
-    duals are therefore the bound multipliers divided by `scale` = alpha + beta.
+    The cost is ScaledProblem's x^2 - 2 (wa t_des + wb t_prev) x, J expanded, divided by
+    (alpha + beta) scale^2 and without its constant. CVXPY's form of the sum of two squares
+    adds one variable per square; with beta = 0 the second has no curvature and ADMM crawls
+    on it (max_iter for d_prev = -1000). The constraint duals times ScaledProblem.mult_scale
+    are the bound multipliers of J.
     """
 
     problem: cp.Problem
-    d: cp.Variable
+    x: cp.Variable
     params: tuple[cp.Parameter, ...]
     lower: cp.Constraint
     upper: cp.Constraint
-    scale: float
 
 
 def build_qp(alpha: float, beta: float) -> DurationQP:
-    d = cp.Variable(name="d")
+    import cvxpy as cp
+
+    x = cp.Variable(name="x")
     params = tuple(cp.Parameter(name=name) for name in PARAMETERS)
-    d_des, d_prev, d_min, d_max = params
-    lower, upper = d >= d_min, d <= d_max
-    scale = alpha + beta
-    cost = alpha / scale * cp.square(d - d_des) + beta / scale * cp.square(d - d_prev)
+    t_des, t_prev, x_min, x_max = params
+    wa, wb = alpha / (alpha + beta), beta / (alpha + beta)
+    lower, upper = x >= x_min, x <= x_max
+    cost = cp.square(x) - 2 * (wa * t_des + wb * t_prev) * x
     problem = cp.Problem(cp.Minimize(cost), [lower, upper])
     if not problem.is_dpp():
         raise FencekitError("cvxpy-osqp: the duration QP is not DPP; it would recompile per call")
-    return DurationQP(problem, d, params, lower, upper, scale)
+    return DurationQP(problem, x, params, lower, upper)
+
+
+def theta_of(s: ScaledProblem) -> tuple[float, float, float, float]:
+    return (s.t_des, s.t_prev, s.x_min, s.x_max)
 
 
 @dataclass(frozen=True)
 class OsqpForm:
     """OSQP data of the CVXPY problem: min 1/2 x'Px + q'x  s.t.  l <= Ax <= u.
 
-    `offset + gain @ theta` is the stacked [q; l; u] for theta = (d_des, d_prev,
-    d_min, d_max). d is x[column]; row `bound_row` is d_min <= d <= d_max, and its
-    dual y times `scale` is mu_upper - mu_lower of J (OSQP: y > 0 on the upper side).
+    `offset + gain @ theta` is the stacked [q; l; u] for theta = (t_des, t_prev, x_min,
+    x_max). The variable is x[column]; row `bound_row` is x_min <= x <= x_max, and its
+    dual y is mu_upper - mu_lower of the scaled cost (OSQP: y > 0 on the upper side).
     """
 
     P: sp.csc_matrix
@@ -127,7 +147,6 @@ class OsqpForm:
     gain: npt.NDArray[np.float64]
     column: int
     bound_row: int
-    scale: float
 
     @property
     def n(self) -> int:
@@ -140,18 +159,29 @@ class OsqpForm:
 
 def _csc(matrix: Any) -> sp.csc_matrix:
     """CSC with the smallest index type, as OSQP's setup wants (scipy picks int32 here)."""
+    import scipy.sparse as sp
+
     m = sp.csc_matrix(matrix)
     return sp.csc_matrix((m.data, m.indices, m.indptr), shape=m.shape)
 
 
+def _osqp_infinity() -> float:
+    import osqp
+
+    return float(osqp.constant("OSQP_INFTY"))
+
+
 def osqp_data(qp: DurationQP, theta: Vector) -> tuple[sp.csc_matrix, sp.csc_matrix, Vector]:
     """P, A and stacked [q; l; u] at theta, laid out as CVXPY's OSQP interface lays them."""
+    import cvxpy as cp
+    import scipy.sparse as sp
+
     for param, value in zip(qp.params, theta, strict=True):
         param.value = float(value)
     data, _, _ = qp.problem.get_problem_data(cp.OSQP)
     s = cp.settings
     n_ineq = data[s.G].shape[0]
-    lower = np.concatenate([data[s.B], np.full(n_ineq, -INFINITY)])
+    lower = np.concatenate([data[s.B], np.full(n_ineq, -_osqp_infinity())])
     upper = np.concatenate([data[s.B], data[s.G]])
     a = sp.vstack([data[s.A], data[s.F]])
     return _csc(sp.triu(data[s.P])), _csc(a), np.concatenate([data[s.Q], lower, upper])
@@ -177,7 +207,7 @@ def _bound_row(a: Vector, lower: Vector, u_gain: Vector, k: int) -> tuple[int, i
     row = int(rows[0])
     cols = np.flatnonzero(a[row])
     c = float(u_gain[row, k])
-    if cols.size != 1 or a[row, cols[0]] != c or lower[row] != -INFINITY:
+    if cols.size != 1 or a[row, cols[0]] != c or lower[row] != -_osqp_infinity():
         raise FencekitError(f"cvxpy-osqp: the {PARAMETERS[k]} row is not a bound on one variable")
     return row, int(cols[0]), c
 
@@ -185,10 +215,8 @@ def _bound_row(a: Vector, lower: Vector, u_gain: Vector, k: int) -> tuple[int, i
 def extract_osqp_form(qp: DurationQP) -> OsqpForm:
     """OSQP's data off CVXPY (DPP makes it affine in theta), bounds merged into one row.
 
-    CVXPY emits d >= d_min and d <= d_max as two one-sided rows. They become the
-    one row d_min <= d <= d_max, OSQP's native box: with two rows ADMM crawls when
-    the box is narrow (a third of stress problems with a 1e-4 s box hit max_iter),
-    with one row every stress problem solves in <= 50 iterations.
+    CVXPY emits x >= x_min and x <= x_max as two one-sided rows. They become the one
+    row x_min <= x <= x_max, OSQP's native box, on which ADMM needs fewer iterations.
     """
     P, A_sparse, offset, gain = _affine_map(qp)
     n, m = P.shape[0], A_sparse.shape[0]
@@ -198,22 +226,24 @@ def extract_osqp_form(qp: DurationQP) -> OsqpForm:
     low, col, c_low = _bound_row(A, offset[n : n + m], gain[n + m :], 2)
     up, col_up, c_up = _bound_row(A, offset[n : n + m], gain[n + m :], 3)
     if col != col_up or c_low >= 0 or c_up <= 0:
-        raise FencekitError("cvxpy-osqp: the bound rows do not bound d from below and above")
+        raise FencekitError("cvxpy-osqp: the bound rows do not bound x from below and above")
     offset, gain = offset.copy(), gain.copy()
     offset[n + up], gain[n + up] = offset[n + m + low] / c_low, gain[n + m + low] / c_low
     offset[n + m + up], gain[n + m + up] = offset[n + m + up] / c_up, gain[n + m + up] / c_up
     A[up] /= c_up
     drop = [n + low, n + m + low]
-    bound_row = up - (low < up)
     return OsqpForm(
         P=P,
         A=_csc(np.delete(A, low, axis=0)),
         offset=np.delete(offset, drop),
         gain=np.delete(gain, drop, axis=0),
         column=col,
-        bound_row=bound_row,
-        scale=qp.scale,
+        bound_row=up - (low < up),
     )
+
+
+Raw = tuple[str, float, float, float]
+"""(status, x, y_lower, y_upper) of one scaled solve; status "solved" on success."""
 
 
 class FastOsqp:
@@ -226,11 +256,13 @@ class FastOsqp:
     """
 
     def __init__(self, form: OsqpForm, settings: CvxpyOsqpSettings):
+        import osqp
+
         if int(osqp.__version__.split(".")[0]) < 1:
             raise FencekitError(f"cvxpy-osqp needs osqp>=1.0, found {osqp.__version__}")
         self.form = form
         n, m = form.n, form.m
-        vec = form.offset
+        vec = form.offset + form.gain @ np.array(SETUP_THETA)
         solver = osqp.OSQP()
         solver.setup(
             form.P,
@@ -250,42 +282,46 @@ class FastOsqp:
             )
         self._wrapper = solver  # owns the extension object
         self._n, self._m = n, m
-        self._q_varies = bool(form.gain[:n].any())
         self._raw = raw
         self._solved = int(osqp.SolverStatus.OSQP_SOLVED)
         self._cold = (np.zeros(n), np.zeros(m))
 
-    def __call__(self, *theta: float) -> tuple[str, float, float, float]:
-        """(OSQP status, d, mu_lower, mu_upper) for theta; status "solved" on success."""
+    def __call__(self, theta: tuple[float, float, float, float]) -> Raw:
         f, n, m = self.form, self._n, self._m
         vec = f.offset + f.gain @ np.array(theta)
-        q = vec[:n] if self._q_varies else None
         raw = self._raw
-        if raw.update_data_vec(q=q, l=vec[n : n + m], u=vec[n + m :]) != 0:
+        if raw.update_data_vec(q=vec[:n], l=vec[n : n + m], u=vec[n + m :]) != 0:
             return "data update rejected", math.nan, math.nan, math.nan
         raw.solve()
         info = raw.info
         if info.status_val != self._solved:
-            raw.warm_start(*self._cold)
+            self.cold_start()
             return str(info.status), math.nan, math.nan, math.nan
         solution = raw.solution
-        y = f.scale * float(solution.y[f.bound_row])
-        return "solved", float(solution.x[f.column]), max(-y, 0.0), max(y, 0.0)
+        y = float(solution.y[f.bound_row])
+        return "solved", float(solution.x[f.column]), max(0.0, -y), max(0.0, y)
+
+    def cold_start(self) -> None:
+        """Forget the last answer: the next solve starts from x = 0, y = 0."""
+        self._raw.warm_start(*self._cold)
 
 
 class CvxpyOsqpSolver:
     """Duration QP built once in CVXPY (DPP), solved by warm-started OSQP (default).
 
-    Returns d*, the status and the bound multipliers (OSQP's constraint duals). An
-    answer within tolerance of the box is clipped into it; any other failure is a
-    non-optimal Solution without d. One instance is not safe to share across threads.
+    Domain: the duration domain of closed_form's module docstring, refused outside it with
+    the offending field named; d_min = d_max is answered exactly. On it the answer agrees
+    with the closed form to 1e-9 of answer_span's width + 1e-6 s, beyond the inputs' rounding
+    (closed_form.rounding; tests/test_optimizers.py AGREEMENT) and
+    passes a KKT certificate (CERTIFY_TOL) before it is "optimal": an answer that fails it
+    is solved again from a cold start, then refused. Returns OSQP's constraint duals as the
+    bound multipliers. One instance is not safe to share across threads.
     """
 
     def __init__(self, settings: CvxpyOsqpSettings):
         self.settings = settings
         self.qp = build_qp(settings.alpha, settings.beta)
         self._options = settings.osqp_options()
-        self._slack = (10 * settings.eps_abs, 10 * settings.eps_rel)
         self.fast: FastOsqp | None = None
         if settings.use_fast_path:
             self.fast = FastOsqp(extract_osqp_form(self.qp), settings)
@@ -294,55 +330,65 @@ class CvxpyOsqpSolver:
             self._compile()
 
     def solve(self, problem: DurationProblem) -> Solution:
-        p = problem
-        # one comparison refuses NaN, infinities and huge inputs: they fail `<=`
-        magnitude = abs(p.d_des) + abs(p.d_prev) + abs(p.d_min) + abs(p.d_max)
-        if not magnitude <= MAX_MAGNITUDE or p.d_min > p.d_max:
-            return Solution(None, problem_fault(p) or f"input beyond {MAX_MAGNITUDE:g} s: {p}")
-        return self.solve_fast(p) if self.fast else self.solve_plain(p)
+        return self._solve(problem, self.fast)
 
-    def solve_fast(self, p: DurationProblem) -> Solution:
-        assert self.fast is not None
-        status, d, mu_lower, mu_upper = self.fast(p.d_des, p.d_prev, p.d_min, p.d_max)
-        if status != "solved":
-            return Solution(None, f"osqp: {status}")
-        return self._answer(p, d, mu_lower, mu_upper, "osqp")
-
-    def solve_plain(self, p: DurationProblem) -> Solution:
+    def solve_plain(self, problem: DurationProblem) -> Solution:
         """The textbook CVXPY call; CVXPY keeps its OSQP solver and warm-starts it.
 
-        CVXPY hands OSQP d >= d_min and d <= d_max as two one-sided rows; on boxes
-        narrower than ~0.1 s OSQP then often runs out of iterations (a non-optimal
-        Solution, so STOP). The fast path merges them and has no such limit.
+        Refuses a box narrower than PLAIN_MIN_WIDTH in x, on which it would stall.
         """
-        for param, value in zip(self.qp.params, problem_values(p), strict=True):
+        return self._solve(problem, None)
+
+    def _solve(self, p: DurationProblem, fast: FastOsqp | None) -> Solution:
+        fault = problem_fault(p)
+        if fault:
+            return Solution(None, fault)
+        a, b = self.settings.alpha, self.settings.beta
+        if p.d_min == p.d_max:
+            return pinned(p, a, b)
+        s = ScaledProblem.of(p, a, b)
+        if not fast and s.x_max - s.x_min < PLAIN_MIN_WIDTH:
+            return Solution(None, f"cvxpy/osqp: the box is too narrow for the plain path: {p}")
+        who = "osqp" if fast else "cvxpy/osqp"
+        sol = self._answer(p, s, fast(theta_of(s)) if fast else self._plain(s), who)
+        if fast and not sol.ok:
+            fast.cold_start()
+            sol = self._answer(p, s, fast(theta_of(s)), who)
+        return sol
+
+    def _plain(self, s: ScaledProblem) -> Raw:
+        import cvxpy as cp
+
+        for param, value in zip(self.qp.params, theta_of(s), strict=True):
             param.value = value
         try:
             self.qp.problem.solve(solver=cp.OSQP, warm_start=True, verbose=False, **self._options)
         except cp.error.SolverError as exc:
-            return Solution(None, f"cvxpy/osqp failed: {exc}")
-        if self.qp.problem.status != cp.OPTIMAL:
-            return Solution(None, f"cvxpy/osqp: {self.qp.problem.status}")
+            return f"failed: {exc}", math.nan, math.nan, math.nan
         qp = self.qp
-        d = math.nan if qp.d.value is None else float(qp.d.value)
-        mu_lower, mu_upper = qp.scale * qp.lower.dual_value, qp.scale * qp.upper.dual_value
-        return self._answer(p, d, float(mu_lower), float(mu_upper), "cvxpy/osqp")
+        if qp.problem.status != cp.OPTIMAL or qp.x.value is None:
+            return str(qp.problem.status), math.nan, math.nan, math.nan
+        y = float(qp.upper.dual_value) - float(qp.lower.dual_value)
+        return "solved", float(qp.x.value), max(0.0, -y), max(0.0, y)
 
-    def _answer(self, p: DurationProblem, d: float, mu_l: float, mu_u: float, who: str) -> Solution:
-        lo, hi = p.d_min, p.d_max
-        if not lo <= d <= hi:  # also NaN
-            abs_slack, rel_slack = self._slack
-            slack = abs_slack + rel_slack * (1 + abs(lo) + abs(hi))
-            if not lo - slack <= d <= hi + slack:
-                return Solution(None, f"{who} answer d = {d} is outside [{lo}, {hi}]")
-            d = min(max(d, lo), hi)
-        if not math.isfinite(mu_l + mu_u):
-            return Solution(None, f"{who} returned non-finite multipliers ({mu_l}, {mu_u})")
-        return Solution(d, "optimal", max(mu_l, 0.0), max(mu_u, 0.0))
+    def _answer(self, p: DurationProblem, s: ScaledProblem, raw: Raw, who: str) -> Solution:
+        status, x, y_lower, y_upper = raw
+        if status != "solved":
+            return Solution(None, f"{who}: {status}")
+        snap = 10 * self.settings.eps_abs
+        if not s.x_min - snap <= x <= s.x_max + snap:  # also NaN
+            return Solution(None, f"{who} answer x = {x} is outside [{s.x_min}, {s.x_max}]")
+        a, b = self.settings.alpha, self.settings.beta
+        d = s.seconds(x, p, snap, y_upper - y_lower)
+        sol = Solution(d, "optimal", s.mult_scale * y_lower, s.mult_scale * y_upper)
+        fault = kkt_fault(sol, p, a, b, CERTIFY_TOL)
+        return Solution(None, f"{who} answer fails KKT for {p}: {fault}") if fault else sol
 
     def _compile(self) -> None:
         """Canonicalise now, so the first move does not wait ~20 ms for CVXPY."""
-        for param, value in zip(self.qp.params, SELF_CHECK[0], strict=True):
+        import cvxpy as cp
+
+        for param, value in zip(self.qp.params, (1.0, 0.0, -1.0, 1.0), strict=True):
             param.value = value
         self.qp.problem.get_problem_data(cp.OSQP)
 
@@ -350,7 +396,7 @@ class CvxpyOsqpSolver:
         """Fail at start-up if the extracted OSQP data do not reproduce CVXPY's answer."""
         for values in SELF_CHECK:
             p = DurationProblem(*values)
-            fast, plain = self.solve_fast(p), self.solve_plain(p)
+            fast, plain = self.solve(p), self.solve_plain(p)
             if fast.d is None or plain.d is None:
                 raise FencekitError(
                     f"cvxpy-osqp cannot solve the reference problem {values} with these settings "
@@ -363,6 +409,8 @@ class CvxpyOsqpSolver:
                     f"cvxpy-osqp fast path disagrees with CVXPY on {values}: {got} vs {want}; "
                     "set use_fast_path: false"
                 )
+        assert self.fast is not None
+        self.fast.cold_start()
 
 
 @hookimpl

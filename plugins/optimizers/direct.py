@@ -20,7 +20,9 @@ class DirectSolver:
 
     The paper's no-SQP baseline (higher efficiency, jerky mode changes). It solves
     min (d - d_des)^2 on the box, i.e. the QP with alpha = 1, beta = 0, and its
-    multipliers come from that problem's stationarity; d_prev is ignored.
+    multipliers come from that problem's stationarity; d_prev is ignored. Domain: the
+    duration domain of closed_form's module docstring (d_prev must be in it too, as for every
+    solver); exact on it, refused outside it with the offending field named.
     """
 
     def __init__(self, settings: DirectSettings):

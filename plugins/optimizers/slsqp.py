@@ -7,33 +7,37 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 from pydantic import Field
-from scipy.optimize import minimize
 
 from fencekit import hookimpl
 from fencekit.types import DurationProblem, Solution
 
 from .closed_form import (
     QPWeights,
+    ScaledProblem,
+    kkt_fault,
+    pinned,
     problem_fault,
-    project,
     stationarity_multipliers,
 )
 
 Vector = npt.NDArray[np.float64]
 
-ACTIVE_TOL = 1e-7
-"""Relative distance at which a bound counts as active (SLSQP converges to ~1e-9 here)."""
+ACTIVE_TOL = 1e-9
+"""Distance in x (a fraction of closed_form.answer_span) at which a bound counts as active."""
+CERTIFY_TOL = 1e-7
+"""KKT tolerance (relative to the box, closed_form.kkt_fault) an answer must meet to be optimal."""
 
 
 class SlsqpSettings(QPWeights):
-    """QPWeights plus SLSQP's stopping rule; the defaults agree with the closed form to ~1e-9."""
+    """QPWeights plus SLSQP's stopping rule; the defaults agree with the closed form to 1e-12
+    (of the span)."""
 
     ftol: float = Field(
-        1e-10,
+        1e-12,
         gt=0,
         le=1e-4,
         allow_inf_nan=False,
-        description="SLSQP precision goal on J / (alpha + beta)",
+        description="SLSQP precision goal on the scaled cost, which is O(1) on the box",
     )
     maxiter: int = Field(100, ge=1, le=10_000, description="SLSQP iteration limit")
 
@@ -41,19 +45,32 @@ class SlsqpSettings(QPWeights):
 class SlsqpSolver:
     """Duration QP solved by scipy SLSQP with bounds, as in the paper (reference, slow).
 
-    SLSQP returns no multipliers for bounds (scipy documents that `multipliers`
-    covers only general constraints), so mult_lower/mult_upper are recovered from
-    stationarity at the returned d: grad J(d) - mu_lower + mu_upper = 0, mu >= 0,
-    with mu nonzero only on a bound d has reached (within ACTIVE_TOL).
+    Domain: the duration domain of closed_form's module docstring, refused outside it with
+    the offending field named; d_min = d_max is answered exactly. On it the answer agrees
+    with the closed form to 1e-12 of answer_span's width + 1e-6 s, beyond the inputs'
+    rounding (tests/test_optimizers.py AGREEMENT), and passes a KKT certificate
+    (CERTIFY_TOL) before it is "optimal"; an answer that fails it is refused.
 
-    SLSQP minimises J / (alpha + beta), which has the same minimiser: its `ftol` is
-    absolute in the cost and its first quasi-Newton step assumes unit curvature, so
-    on J itself its accuracy in d would depend on the weights (3.6e-7 at alpha = 21,
-    beta = 0, against 0 scaled). The start is d_prev clipped into the box.
+    SLSQP's `ftol` is absolute in the cost and its first quasi-Newton step assumes unit
+    curvature, so on J itself it stopped anywhere once d_des was far outside the box
+    (5.0 "optimal" for d_des = 1e6 on [4, 11]). It therefore minimises closed_form's
+    ScaledProblem, x^2 / 2 - c x on [x_min, x_max] with |c| <= 1: cost and gradient are
+    O(1) on the answer's span for every problem in the domain, and the curvature is the
+    unit one SLSQP assumes, so its first step lands on the answer. It starts from the target
+    with the smaller weight, clipped into the box: at least half the span from the answer, so
+    that first step is taken; from d_prev, as the paper starts, SLSQP stopped before it
+    moved whenever the answer was closer than sqrt(ftol), its ftol being absolute in f.
+
+    SLSQP returns no multipliers for bounds (scipy documents that `multipliers` covers
+    only general constraints), so they are recovered from stationarity at the returned d,
+    nonzero only on a bound x has reached within ACTIVE_TOL.
     """
 
     def __init__(self, settings: SlsqpSettings):
+        from scipy.optimize import minimize
+
         self.settings = settings
+        self._minimize = minimize
         self._options = {"ftol": settings.ftol, "maxiter": settings.maxiter}
 
     def solve(self, problem: DurationProblem) -> Solution:
@@ -61,33 +78,35 @@ class SlsqpSolver:
         if fault:
             return Solution(None, fault)
         a, b, p = self.settings.alpha, self.settings.beta, problem
-        wa, wb = a / (a + b), b / (a + b)
+        if p.d_min == p.d_max:
+            return pinned(p, a, b)
+        s = ScaledProblem.of(p, a, b)
+        c = s.linear
 
         def cost(x: Vector) -> float:
-            return float(wa * (x[0] - p.d_des) ** 2 + wb * (x[0] - p.d_prev) ** 2)
+            return float((0.5 * x[0] - c) * x[0])
 
         def grad(x: Vector) -> Vector:
-            return np.array([2 * wa * (x[0] - p.d_des) + 2 * wb * (x[0] - p.d_prev)])
+            return np.array([x[0] - c])
 
-        start = np.array([min(max(p.d_prev, p.d_min), p.d_max)])
+        lighter = s.t_des if s.wa < s.wb else s.t_prev
+        start = np.array([min(max(lighter, s.x_min), s.x_max)])
+        bounds = [(s.x_min, s.x_max)]
         try:
-            res = minimize(
-                cost,
-                start,
-                jac=grad,
-                method="SLSQP",
-                bounds=[(p.d_min, p.d_max)],
-                options=self._options,
+            res = self._minimize(
+                cost, start, jac=grad, method="SLSQP", bounds=bounds, options=self._options
             )
         except (ValueError, ArithmeticError) as exc:
             return Solution(None, f"slsqp failed: {type(exc).__name__}: {exc}")
         if not res.success:
             return Solution(None, f"slsqp: {res.message} (after {res.nit} iterations)")
-        tol = ACTIVE_TOL * (1 + abs(p.d_min) + abs(p.d_max))
-        d = project(float(res.x[0]), p, tol)
-        if d is None:
-            return Solution(None, f"slsqp returned d = {res.x[0]} outside [{p.d_min}, {p.d_max}]")
-        return Solution(d, "optimal", *stationarity_multipliers(d, p, a, b, tol))
+        x = float(res.x[0])
+        if not s.x_min - ACTIVE_TOL <= x <= s.x_max + ACTIVE_TOL:  # also NaN
+            return Solution(None, f"slsqp answer x = {x} is outside [{s.x_min}, {s.x_max}]")
+        d = s.seconds(x, p, ACTIVE_TOL, c - x)
+        sol = Solution(d, "optimal", *stationarity_multipliers(d, p, a, b))
+        fault = kkt_fault(sol, p, a, b, CERTIFY_TOL)
+        return Solution(None, f"slsqp answer fails KKT for {p}: {fault}") if fault else sol
 
 
 @hookimpl
