@@ -18,7 +18,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from fencekit.config import Config, ConfigError, parse_config
 from fencekit.pipeline import FrameResult, Pipeline
 from fencekit.registry import load_registry
-from fencekit.views import Views
+from fencekit.views.hub import Views
 
 TOKEN = "a-test-token-0123456789"
 WALK = [  # in from the left, 1 s in the critical band, out to the right
@@ -36,6 +36,8 @@ def scenario(
     fps: float = 20,
     duration: float = 4.0,
     size: tuple[int, int] = (640, 360),
+    walk: list[list[float]] = WALK,
+    t_buffer_s: float = 0.5,
     inject: list[dict[str, Any]] | None = None,
     **telemetry: Any,
 ) -> Config:
@@ -43,14 +45,14 @@ def scenario(
     data = {
         "source": {
             "plugin": "scenario",
-            "people": [{"size": [120, 300], "path": WALK}],
+            "people": [{"size": [120, 300], "path": walk}],
             "width": size[0],
             "height": size[1],
             "fps": fps,
             "duration": duration,
         },
         "detector": "simulated",
-        "policy": {"plugin": "paper", "t_buffer_s": 0.5, "stop_release_s": 0.25},
+        "policy": {"plugin": "paper", "t_buffer_s": t_buffer_s, "stop_release_s": 0.25},
         "robot": {"plugin": "log", "output": str(tmp_path / "robot.jsonl")},
         "telemetry": {"summary": False, **telemetry},
         "safety": {"watchdog_s": 1.0},

@@ -24,6 +24,7 @@ function show(value, unit, digits, factor = 1) {
 }
 
 function onStatus(s) {
+  if (typeof s.t !== "number") return; // no frame yet
   const banner = $("banner");
   const mode = (s.mode || "").toUpperCase();
   banner.textContent = mode + " \\u2014 " + (s.reason || "");

@@ -38,12 +38,10 @@ class VideoRecorder:
         assert self._size is not None
         if (image.shape[1], image.shape[0]) != self._size:
             image = cv2.resize(image, self._size)
-        if self._last is not None:
-            previous, last_index = self._last
-            gap = index - last_index
-            for _ in range(min(gap - 1, int(MAX_REPEAT_S * self._fps))):
-                self._writer.write(previous)
-                self.written += 1
+        previous, last_index = self._last or (image, -1)  # frames before the first: it
+        for _ in range(min(index - last_index - 1, int(MAX_REPEAT_S * self._fps))):
+            self._writer.write(previous)
+            self.written += 1
         self._writer.write(image)
         self.written += 1
         self._last = (image, index)

@@ -51,12 +51,14 @@ def scene_config(frames: int, workdir: Path) -> Config:
 def control_times(config: Config, views: TelemetryConfig | None, browsers: int) -> list[float]:
     """Milliseconds the control thread spent per frame (step + publish), paced at FPS."""
     from fencekit.pipeline import Pipeline
-    from fencekit.views import Views
+    from fencekit.views.hub import Views
 
     pipeline = Pipeline(config)
     stages = pipeline.stages
     hub = Views(views, stages.zoner, stages.source) if views is not None else None
-    readers = [_Reader(hub.url + path) for path in ("stream.mjpg", "events") for _ in range(browsers)] if hub and hub.url else []
+    url = hub.url if hub is not None else None
+    paths = ("stream.mjpg", "events")
+    readers = [_Reader(url + path) for path in paths for _ in range(browsers)] if url else []
     times: list[float] = []
     stages.source.open()
     stages.robot.connect()
@@ -125,11 +127,16 @@ def run(frames: int, rounds: int, browsers: int) -> dict[str, Any]:
         for _ in range(rounds):
             off += control_times(config, None, 0)
             on += control_times(config, views, browsers)
-    result = {"off": stats(off), "on": stats(on), "browsers": browsers, "rounds": rounds}
-    delta = result["on"]["mean_ms"] - result["off"]["mean_ms"]
-    result["delta_mean_ms"] = round(delta, 4)
-    result["within_budget"] = delta <= BUDGET_MS
-    return result
+    view_off, view_on = stats(off), stats(on)
+    delta = view_on["mean_ms"] - view_off["mean_ms"]
+    return {
+        "off": view_off,
+        "on": view_on,
+        "browsers": browsers,
+        "rounds": rounds,
+        "delta_mean_ms": round(delta, 4),
+        "within_budget": delta <= BUDGET_MS,
+    }
 
 
 def main() -> None:

@@ -1,0 +1,120 @@
+"""The live page in a real browser (headless Chromium) while a scenario replays in real time.
+
+A person walks into the critical zone and out; the page must show the image updating, the
+banner turning STOP while they are in it and NORMAL again only after T_buffer. Screenshots
+are kept in the test's tmp_path; FENCEKIT_VIEW_SCREENSHOT=PATH also saves the STOP one there
+(docs/view.png is made so).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from test_views_web import recorded, scenario, watched
+
+from fencekit.types import Mode
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARGS = [
+    "--no-sandbox",
+    "--headless",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+T_BUFFER = 1.0
+WALK_IN_AND_OUT = [  # attention, then critical from ~1.4 s to ~3.15 s, gone at 3.4 s
+    [1.0, -60, 200],
+    [1.4, 100, 200],
+    [1.8, 320, 200],
+    [2.8, 320, 200],
+    [3.4, 700, 200],
+]
+RECORD_BANNER = """
+window.__banner = [];
+document.addEventListener("DOMContentLoaded", () => {
+  const banner = document.getElementById("banner");
+  new MutationObserver(() => {
+    const last = window.__banner[window.__banner.length - 1];
+    if (banner.dataset.mode && (!last || last.mode !== banner.dataset.mode))
+      window.__banner.push({mode: banner.dataset.mode, t: Number(banner.dataset.t)});
+  }).observe(banner, {attributeFilter: ["data-mode"]});
+});
+"""
+STOP_THEN_NORMAL = """() => window.__banner.some(
+  (b, i) => b.mode === "NORMAL" && window.__banner.slice(0, i).some((a) => a.mode === "STOP"))"""
+
+
+def until(page, predicate: str, timeout_s: float = 20.0) -> None:
+    """Poll a predicate from outside the page (its CSP forbids the in-page eval Playwright's
+    wait_for_function uses, and rightly)."""
+    deadline = time.monotonic() + timeout_s
+    while not page.evaluate(predicate):
+        assert time.monotonic() < deadline, f"not within {timeout_s} s: {predicate}"
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def chromium():
+    if not CHROMIUM.exists():
+        pytest.skip(f"needs Chromium at {CHROMIUM} (Debian: apt-get install -y chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api", reason="needs the playwright package")
+    with sync_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(CHROMIUM), args=ARGS)
+        yield browser
+        browser.close()
+
+
+def test_the_page_follows_a_person_into_the_critical_zone_and_out(chromium, tmp_path):
+    config = scenario(
+        tmp_path,
+        fps=15,
+        duration=6.0,
+        walk=WALK_IN_AND_OUT,
+        t_buffer_s=T_BUFFER,
+        web={"port": 0, "fps": 15},
+    )
+    pipeline, views = watched(config, realtime=True)
+    results = recorded(pipeline)
+    page = chromium.new_page(viewport={"width": 1280, "height": 800})
+    page.add_init_script(RECORD_BANNER)
+    page.goto(views.url, wait_until="domcontentloaded")
+    run = threading.Thread(target=pipeline.run, name="test-run")
+    try:
+        run.start()
+        until(page, "() => document.getElementById('stream').naturalWidth > 0")
+        first = page.locator("#stream").screenshot()
+        until(page, "() => document.getElementById('banner').dataset.mode === 'STOP'")
+        page.screenshot(path=tmp_path / "stop.png")
+        assert page.locator("#stream").screenshot() != first, "the image updates"
+        until(page, STOP_THEN_NORMAL)
+        page.screenshot(path=tmp_path / "normal-again.png")
+        banner = page.evaluate("() => window.__banner")
+        events = page.locator("#events li").all_inner_texts()
+    finally:
+        run.join(30)
+        views.close()
+        page.close()
+
+    modes = [b["mode"] for b in banner]
+    stop = modes.index("STOP")
+    assert "NORMAL" in modes[stop:], modes
+    assert modes[0] in ("NORMAL", "SLOW"), "the person is not in the critical zone at the start"
+    normal_again = next(b for b in banner[stop:] if b["mode"] == "NORMAL")
+    released = next(
+        r.now for r in results if r.now > banner[stop]["t"] and r.decision.mode == Mode.NORMAL
+    )
+    last_seen = max(r.now for r in results if r.detections and r.now < released)
+    assert released - last_seen >= T_BUFFER - 1e-9, "the pipeline waited T_buffer"
+    assert normal_again["t"] >= released, "the page never shows NORMAL before the pipeline"
+    assert any("STOP" in e for e in events), events
+    assert (tmp_path / "stop.png").stat().st_size > 10_000
+    if target := os.environ.get("FENCEKIT_VIEW_SCREENSHOT"):
+        shutil.copy(tmp_path / "stop.png", target)
