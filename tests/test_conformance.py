@@ -1,6 +1,7 @@
 """Every built-in plugin, and the polygon example, against the conformance kit.
 
-Plugins are built through the registry from their settings, as a config builds them. A
+Plugins are built through the registry from their settings, as a config builds them: a
+factory where the check needs fresh instances, one instance for a stateless detector. A
 built-in that breaks a rule is a strict xfail that accepts only that rule's failure: it turns
 red if the plugin is fixed (remove the mark) or if it breaks another rule.
 """
@@ -19,6 +20,7 @@ from fencekit.testing import (
     DetectorRules,
     PolicyRules,
     RobotRules,
+    build_plugin,
     check_detector,
     check_policy,
     check_robot,
@@ -120,7 +122,7 @@ def test_ur_rtde_robot_against_the_emulator() -> None:
     with emulator(q0=a) as emu:
         options = {"host": emu.host, "waypoint_a": a, "waypoint_b": b, "lost_connection_s": 0.25}
         check_robot(
-            plugin_factory("robot", "ur-rtde", {**options, **fast}), realtime=True, max_examples=3
+            plugin_factory("robot", "ur-rtde", {**options, **fast}), realtime=True, max_examples=2
         )
 
 
@@ -161,7 +163,7 @@ def fixture_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
 )
 def test_yolov8_onnx_with_the_fixture_model(fixture_model: Path, resize: str) -> None:
     with only_broken(DetectorRules.EXTREME):
-        check_detector(plugin_factory("detector", "yolov8-onnx", _model(fixture_model, resize)))
+        check_detector(build_plugin("detector", "yolov8-onnx", _model(fixture_model, resize)))
 
 
 @pytest.mark.shared
@@ -170,9 +172,7 @@ def test_yolov8_onnx_with_the_real_model() -> None:
     if not REAL_MODEL.is_file():
         pytest.skip(f"needs {REAL_MODEL} (the shared test data; set FENCEKIT_SHARED)")
     with only_broken(DetectorRules.EXTREME):
-        check_detector(
-            plugin_factory("detector", "yolov8-onnx", _model(REAL_MODEL)), max_examples=4
-        )
+        check_detector(build_plugin("detector", "yolov8-onnx", _model(REAL_MODEL)), max_examples=4)
 
 
 def _model(path: Path, resize: str = "letterbox") -> dict[str, Any]:

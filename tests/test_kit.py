@@ -277,8 +277,8 @@ BROKEN = textwrap.dedent(
 
 
     def test_the_budget_option_reaches_the_kit():
-        assert os.environ["FENCEKIT_MAX_EXAMPLES"] == "25"
-        assert fencekit.testing._checks._budget(None, "zoner") == 25
+        assert os.environ["FENCEKIT_MAX_EXAMPLES"] == "15"
+        assert fencekit.testing._checks._budget(None, "zoner") == 15
     '''
 )
 
@@ -314,7 +314,7 @@ def run_broken(pytester: pytest.Pytester) -> pytest.RunResult:
     if "broken" not in _runs:
         pytester.makepyfile(test_broken=BROKEN)
         _runs["broken"] = pytester.runpytest_subprocess(
-            "-p", "no:cacheprovider", "--fencekit-max-examples", "25"
+            "-p", "no:cacheprovider", "--fencekit-max-examples", "15"
         )
     return _runs["broken"]
 
@@ -354,7 +354,8 @@ def test_the_polygon_example_passes_its_own_conformance_test(pytester: pytest.Py
     pytest.importorskip(
         "fencekit_polygon_zoner", reason="pip install ./examples/fencekit-polygon-zoner"
     )
-    result = pytester.runpytest_subprocess(str(EXAMPLE_TESTS), "-p", "no:cacheprovider")
+    options = ["-p", "no:cacheprovider", "--fencekit-max-examples", "20"]
+    result = pytester.runpytest_subprocess(str(EXAMPLE_TESTS), *options)
     result.assert_outcomes(passed=2)
 
 

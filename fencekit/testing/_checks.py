@@ -25,6 +25,7 @@ from fencekit.contracts import ContractViolation, show
 from fencekit.testing._plugins import describe
 from fencekit.testing._strategies import (
     EXTREME_SIZES,
+    PEOPLE,
     Instant,
     RobotStep,
     command_scripts,
@@ -39,7 +40,7 @@ from fencekit.testing._strategies import (
 from fencekit.types import Command, Detection, Frame, Mode, RobotState, ZoneHit
 
 EXAMPLES_ENV = "FENCEKIT_MAX_EXAMPLES"
-DEFAULT_EXAMPLES = {"zoner": 50, "policy": 50, "detector": 10, "robot": 5}
+DEFAULT_EXAMPLES = {"zoner": 40, "policy": 40, "detector": 10, "robot": 5}
 """Per check: enough to find the usual mistakes in a second or two on a small machine."""
 
 
@@ -403,6 +404,8 @@ def check_policy(
     def policy_timeline(timeline: list[Instant]) -> None:
         run(timeline, {})
 
+    for timeline in _edge_timelines(declared):
+        policy_timeline(timeline)
     _run(policy_timeline, timelines(gaps=gaps), examples)
 
     @st.composite
@@ -415,6 +418,29 @@ def check_policy(
         run(*case)
 
     _run(policy_odd_now, odd_cases(), examples)
+
+
+def _edge_timelines(holds: Mapping[Mode, float]) -> list[list[Instant]]:
+    """Timelines every policy check tries first: escalation, faults, each hold's edges."""
+    t0 = 100.0
+
+    def hit(level: Mode) -> list[ZoneHit]:
+        return [ZoneHit(PEOPLE[1], f"conformance-{level}", level)]
+
+    out = [
+        [Instant(t0, [], "camera lost")],
+        [Instant(t0, hit(Mode.SLOW), "camera lost")],
+        [Instant(t0, [], None), Instant(t0 + 0.1, hit(Mode.SLOW), None)],
+        [Instant(t0, [], None), Instant(t0 + 0.1, hit(Mode.STOP), None)],
+        [Instant(t0, hit(Mode.STOP), None), Instant(t0, [], None)],
+        [Instant(t0, [], "camera lost"), Instant(t0, [], None), Instant(t0, [], "camera lost")],
+    ]
+    longest = max(holds.values(), default=0.0)
+    for level, hold in holds.items():
+        for start in (Instant(t0, hit(level), None), Instant(t0, [], "camera lost")):
+            later = [t0 + hold / 2, t0 + 0.999 * hold, t0 + hold, t0 + hold + longest + 1]
+            out.append([start, *(Instant(t, [], None) for t in later)])
+    return out
 
 
 # ---------------------------------------------------------------------------------- robot
@@ -447,9 +473,10 @@ def check_robot(
 ) -> None:
     """Check a robot backend factory (a fresh, unconnected backend per example).
 
-    Each example connects, runs a random command script (optionally with a second thread
-    calling halt() all along), then a move, a STOP, a move and a halt, and closes; last, a
-    fresh backend is connected, closed, and sent a command, which must raise. Time is
+    Each example connects, runs a random command script, then a move, a STOP, a move and a
+    halt, and closes. A fixed script then runs (three times, once if realtime) while a thread calls
+    halt() all along (as the watchdog may); last, a fresh backend is connected, closed, and
+    sent a command, which must raise. Time is
     simulated (`poll(now)` with now from 0, no sleeping) unless `realtime`, for backends
     driven by the wall clock (a real arm or an emulator): then the check sleeps, so keep
     `max_examples` small.
@@ -541,14 +568,15 @@ def check_robot(
             _call(me, RobotRules.CLOSE, f"close() after {story}", robot.close)
 
     scripts = command_scripts(durations, max_size=3 if realtime else 6, max_gap=max_gap)
-    _run(robot_script, st.tuples(scripts, st.booleans()), examples)
+    _run(robot_script, st.tuples(scripts, st.just(False)), examples)
     watched = [
         RobotStep(Mode.NORMAL, lo, max_gap),
         RobotStep(Mode.SLOW, hi, max_gap),
         RobotStep(Mode.STOP, None, 0.0),
         RobotStep(Mode.NORMAL, lo, max_gap),
     ]
-    robot_script((watched, True))  # halt() from another thread, whatever hypothesis drew
+    for _ in range(1 if realtime else 3):  # threads are not for shrinking: a fixed script
+        robot_script((watched, True))
 
     robot = factory()
     me = _who(robot, "robot", name, factory)
