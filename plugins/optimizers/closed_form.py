@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from pydantic import Field
 
@@ -64,6 +64,9 @@ def problem_values(p: DurationProblem) -> tuple[float, float, float, float]:
 
 def problem_fault(p: DurationProblem) -> str | None:
     """Why `p` is outside the solvers' domain (module docstring), or None when it is inside."""
+    inside = abs(p.d_des) <= MAX_SECONDS and abs(p.d_prev) <= MAX_SECONDS
+    if inside and 0 <= p.d_min <= p.d_max <= MAX_SECONDS:  # the common case; NaN fails it
+        return None
     for name, value in zip(FIELDS, problem_values(p), strict=True):
         if not math.isfinite(value):
             return f"non-finite input {name} = {value}"
@@ -119,8 +122,7 @@ def rounding(p: DurationProblem) -> float:
     return 1e-15 * (abs(p.d_des) + abs(p.d_prev) + abs(p.d_min) + abs(p.d_max))
 
 
-@dataclass(frozen=True, slots=True)
-class ScaledProblem:
+class ScaledProblem(NamedTuple):
     """The QP in x = (d - center) / scale with the weights normalised to sum 1:
 
         min wa (x - t_des)^2 + wb (x - t_prev)^2 = x^2 - 2 c x + const
@@ -131,7 +133,8 @@ class ScaledProblem:
     whatever the box, the weights or how far the targets lie outside, and the solvers'
     tolerances are relative to the span: OSQP fixes its cost scaling at setup, and a q
     of 1e4 there leaves ADMM's residuals unresolvable. J(d) = (alpha + beta) scale^2 (that
-    cost), so a multiplier of J is `mult_scale` times one of the scaled problem.
+    cost), so a multiplier of J is `mult_scale` times one of the scaled problem. A tuple,
+    being built once per solve on the control thread.
     """
 
     wa: float
@@ -144,14 +147,14 @@ class ScaledProblem:
     scale: float
     mult_scale: float
 
-    @staticmethod
-    def of(p: DurationProblem, alpha: float, beta: float) -> ScaledProblem:
+    @classmethod
+    def of(cls, p: DurationProblem, alpha: float, beta: float) -> ScaledProblem:
         low, high = answer_span(p)
         center = 0.5 * low + 0.5 * high
         wa, wb = alpha / (alpha + beta), beta / (alpha + beta)
         off = abs(wa * p.d_des + wb * p.d_prev - center)
         scale = max(0.5 * high - 0.5 * low, off, MIN_SCALE)
-        return ScaledProblem(
+        return cls(
             wa=wa,
             wb=wb,
             t_des=(p.d_des - center) / scale,
