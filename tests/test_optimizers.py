@@ -363,6 +363,32 @@ def test_the_plain_path_refuses_boxes_it_cannot_resolve() -> None:
     assert make("cvxpy-osqp").solve(p).d == p.d_max
 
 
+def test_an_osqp_answer_that_fails_kkt_is_refused() -> None:
+    """The certificate: an answer OSQP calls solved but is not a KKT point is never optimal."""
+    solver = make("cvxpy-osqp")
+    assert isinstance(solver, CvxpyOsqpSolver)
+    p = DurationProblem(10.0, 5.0, *PAPER_BOX)
+    s = ScaledProblem.of(p, 1.0, 0.85)
+    off_by_a_millisecond = ("solved", s.linear + 1e-3 / s.scale, 0.0, 0.0)
+    sol = solver._answer(p, s, off_by_a_millisecond, "osqp")
+    assert sol.d is None and "fails KKT" in sol.status and "stationarity" in sol.status
+    on_the_wrong_bound = ("solved", s.x_max, 0.0, 1.0)
+    sol = solver._answer(p, s, on_the_wrong_bound, "osqp")
+    assert sol.d is None and "fails KKT" in sol.status
+
+
+def test_an_slsqp_answer_that_fails_kkt_is_refused() -> None:
+    """SLSQP stopping short, as it did on far targets, is refused rather than "optimal"."""
+    solver = SlsqpSolver(SlsqpSettings())
+
+    def stops_at_the_start(cost: Any, start: Any, **_: Any) -> Any:
+        return type("Result", (), {"success": True, "x": start, "nit": 1, "message": ""})()
+
+    solver._minimize = stops_at_the_start
+    sol = solver.solve(DurationProblem(1e6, 5.0, *PAPER_BOX))
+    assert sol.d is None and "fails KKT" in sol.status
+
+
 @pytest.mark.filterwarnings("ignore:Solution may be inaccurate")
 def test_plain_path_reports_osqp_giving_up() -> None:
     solver = CvxpyOsqpSolver(CvxpyOsqpSettings(max_iter=10, use_fast_path=False))

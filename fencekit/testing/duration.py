@@ -141,6 +141,7 @@ EDGE_PROBLEMS = (
     DurationProblem(7.5, -1000.0, *PAPER_BOX),  # d_prev far below; with beta = 0 d* = 7.5
     DurationProblem(MAX_SECONDS, -MAX_SECONDS, *PAPER_BOX),  # both at the domain's edge
     DurationProblem(10.0, 5.0, 6.0, 6.0),  # d_min = d_max
+    DurationProblem(6.0, 6.0, 6.0, 6.0),  # d_min = d_max = both targets: no gradient at all
     DurationProblem(28.8, 53.7, 61.80877, 61.8103),  # a 1.5 ms box above both targets
     DurationProblem(5.0, 5.0 + 1e-9, 0.0, MAX_SECONDS),  # a 1 ns span in a huge box
 )
@@ -210,7 +211,7 @@ def assert_agrees(
     allowed = agreement_tolerance(p, rtol)
     assert sol.d is not None and abs(sol.d - want) <= allowed, (
         f"{where}: d = {sol.d!r}, closed form {want!r}, "
-        f"difference {abs((sol.d or math.nan) - want):.3g} s > {allowed:.3g} s"
+        f"difference {abs((math.nan if sol.d is None else sol.d) - want):.3g} s > {allowed:.3g} s"
     )
 
 

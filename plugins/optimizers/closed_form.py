@@ -114,7 +114,9 @@ def answer_span(p: DurationProblem) -> tuple[float, float]:
 
 
 MIN_SCALE = 1e-6
-"""Seconds per unit of x at least, so a one-point answer_span still gives a finite x."""
+"""Seconds per unit of x at least (or the half box, if narrower), so a one-point answer_span
+still gives a finite x, and the box in x is not narrower than OSQP's 1e-4, below which OSQP
+takes the bound row for an equality and a 1000 times larger rho."""
 
 
 def rounding(p: DurationProblem) -> float:
@@ -153,7 +155,8 @@ class ScaledProblem(NamedTuple):
         center = 0.5 * low + 0.5 * high
         wa, wb = alpha / (alpha + beta), beta / (alpha + beta)
         off = abs(wa * p.d_des + wb * p.d_prev - center)
-        scale = max(0.5 * high - 0.5 * low, off, MIN_SCALE)
+        half_box = 0.5 * p.d_max - 0.5 * p.d_min
+        scale = max(0.5 * high - 0.5 * low, off, min(MIN_SCALE, half_box))
         return cls(
             wa=wa,
             wb=wb,

@@ -22,7 +22,7 @@ from .closed_form import (
 
 Vector = npt.NDArray[np.float64]
 
-ACTIVE_TOL = 1e-9
+ACTIVE_TOL = 1e-12
 """Distance in x (a fraction of closed_form.answer_span) at which a bound counts as active."""
 CERTIFY_TOL = 1e-7
 """KKT tolerance (relative to the box, closed_form.kkt_fault) an answer must meet to be optimal."""
