@@ -1,0 +1,392 @@
+"""yolov8-onnx on OpenVINO beside onnxruntime: which runtime and precision, and the same people.
+
+The fixture models (tests/onnx_fixture.py) exercise the OpenVINO path without ../shared; the
+agreement with onnxruntime on the real float model needs ../shared (or FENCEKIT_SHARED).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+from fencekit_plugins.detectors import _runtimes
+from fencekit_plugins.detectors._runtimes import OnnxRuntime, OpenVinoRuntime, choose_runtime
+from fencekit_plugins.detectors.yolov8_onnx import MODEL_ENV, YoloV8Detector, YoloV8Settings
+from fencekit_tools.bench.runtimes import REFERENCE, SETTINGS, iou
+from onnx import TensorProto, helper, numpy_helper
+from onnx_fixture import FakeBox, build_model
+
+from fencekit.types import FencekitError, Frame, StageFault
+
+openvino = pytest.importorskip("openvino", reason="needs the openvino extra (CI installs it)")
+
+PERSON = FakeBox(320, 320, 100, 200, 0, 0.9)
+INSTALL_LINE = "runtime openvino needs pip install 'fencekit[openvino]'"
+
+
+@pytest.fixture(autouse=True)
+def _no_model_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(MODEL_ENV, raising=False)
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
+    root = tmp_path_factory.mktemp("onnx")
+    cache: dict[str, Path] = {}
+
+    def make(boxes: tuple[FakeBox, ...] = (PERSON,), **kw: Any) -> Path:
+        key = repr((boxes, sorted(kw.items())))
+        if key not in cache:
+            cache[key] = build_model(root / f"m{len(cache)}.onnx", boxes, **kw)
+        return cache[key]
+
+    return make
+
+
+@pytest.fixture(scope="module")
+def quantized(models: Callable[..., Path]) -> Path:
+    """The fixture model with a DynamicQuantizeLinear -> ConvInteger branch, as in an
+    int8-quantized export; the branch adds 0 so the output stays the same."""
+    model = onnx.load(str(models()))
+    g = model.graph
+    for node in g.node:  # z = 0 * mean(input) becomes z0 + 0 * mean(ConvInteger(...))
+        if list(node.output) == ["z"]:
+            node.output[0] = "z0"
+    g.initializer.append(numpy_helper.from_array(np.ones((1, 3, 1, 1), np.uint8), "w_q"))
+    g.node.extend(
+        [
+            helper.make_node("DynamicQuantizeLinear", ["images"], ["x_q", "x_s", "x_zp"]),
+            helper.make_node("ConvInteger", ["x_q", "w_q", "x_zp"], ["conv_i"]),
+            helper.make_node("Cast", ["conv_i"], ["conv_f"], to=TensorProto.FLOAT),
+            helper.make_node("ReduceMean", ["conv_f"], ["conv_m"], keepdims=0),
+            helper.make_node("Mul", ["conv_m", "zero"], ["z_q"]),
+            helper.make_node("Add", ["z0", "z_q"], ["z"]),
+        ]
+    )
+    model = _toposort(model)
+    onnx.checker.check_model(model)
+    path = models().with_name("quantized.onnx")
+    onnx.save(model, str(path))
+    return path
+
+
+def _toposort(model: onnx.ModelProto) -> onnx.ModelProto:
+    """ONNX needs nodes in order; the branch was appended after its consumers."""
+    known = {i.name for i in model.graph.input} | {i.name for i in model.graph.initializer}
+    pending, ordered = list(model.graph.node), []
+    while pending:
+        ready = [n for n in pending if all(i in known or not i for i in n.input)]
+        assert ready, "cycle in the fixture graph"
+        for n in ready:
+            ordered.append(n)
+            known.update(n.output)
+            pending.remove(n)
+    del model.graph.node[:]
+    model.graph.node.extend(ordered)
+    return model
+
+
+def detector(path: Path, **kw: Any) -> YoloV8Detector:
+    return YoloV8Detector(YoloV8Settings(model=path, **kw))
+
+
+def _frame(h: int = 720, w: int = 1280, value: int = 60) -> Frame:
+    return Frame(np.full((h, w, 3), value, np.uint8), 0, 0.0)
+
+
+def _without_openvino(monkeypatch: pytest.MonkeyPatch) -> None:
+    """As if the extra were not installed: `import openvino` raises ImportError."""
+    monkeypatch.setitem(sys.modules, "openvino", None)
+
+
+def _cpu_with(monkeypatch: pytest.MonkeyPatch, capabilities: list[str]) -> None:
+    """OpenVINO reporting these CPU optimization capabilities (e.g. a CPU without BF16)."""
+    real = openvino.Core
+
+    class Core(real):  # type: ignore[misc, valid-type]
+        def get_property(self, device: str, name: str) -> Any:
+            if name == "OPTIMIZATION_CAPABILITIES":
+                return capabilities
+            return super().get_property(device, name)
+
+    monkeypatch.setattr(openvino, "Core", Core)
+
+
+# --- which runtime -----------------------------------------------------------------------
+
+
+def test_auto_runs_a_float_graph_on_openvino(models: Any, caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.INFO, logger="fencekit.detector"):
+        det = detector(models())
+    assert isinstance(det.runtime, OpenVinoRuntime)
+    assert det.runtime_reason == "auto: float graph and openvino is installed"
+    (line,) = [r.getMessage() for r in caplog.records if r.levelno == logging.INFO]
+    for part in ("runtime openvino", "device CPU", f"precision {det.runtime.precision}", "threads"):
+        assert part in line
+    assert "auto: float graph and openvino is installed" in line
+
+
+def test_auto_keeps_a_quantized_graph_on_onnxruntime(
+    quantized: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with caplog.at_level(logging.INFO, logger="fencekit.detector"):
+        det = detector(quantized)
+    assert isinstance(det.runtime, OnnxRuntime)
+    assert det.runtime_reason == (
+        "auto: quantized graph (ConvInteger, DynamicQuantizeLinear), which OpenVINO runs slower"
+    )
+    assert "runtime onnxruntime, providers ['CPUExecutionProvider']" in caplog.text
+    (d,) = det.detect(_frame())
+    assert d.score == pytest.approx(0.9, abs=1e-5)
+
+
+def test_auto_without_openvino_falls_back_to_onnxruntime(
+    models: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _without_openvino(monkeypatch)
+    det = detector(models())
+    assert isinstance(det.runtime, OnnxRuntime)
+    assert det.runtime_reason == "auto: float graph, but openvino is not installed"
+
+
+def test_auto_on_a_file_that_is_no_onnx_graph_uses_onnxruntime(models: Any, tmp_path: Path) -> None:
+    import onnxruntime as ort
+
+    ort_file = tmp_path / "model.ort"  # onnxruntime's own format: OpenVINO cannot read it
+    opts = ort.SessionOptions()
+    opts.optimized_model_filepath = str(ort_file)
+    opts.add_session_config_entry("session.save_model_format", "ORT")
+    ort.InferenceSession(str(models()), opts, providers=["CPUExecutionProvider"])
+    det = detector(ort_file)
+    assert isinstance(det.runtime, OnnxRuntime)
+    assert det.runtime_reason == "auto: the file is not an ONNX protobuf graph"
+
+
+@pytest.mark.parametrize(
+    ("runtime", "expected"), [("onnxruntime", OnnxRuntime), ("openvino", OpenVinoRuntime)]
+)
+def test_explicit_runtime_wins(quantized: Path, runtime: str, expected: type) -> None:
+    det = detector(quantized, runtime=runtime)
+    assert isinstance(det.runtime, expected) and det.runtime_reason == "set in the config"
+    (d,) = det.detect(_frame())
+    assert d.score == pytest.approx(0.9, abs=1e-5)
+
+
+def test_choose_runtime_rule() -> None:
+    assert choose_runtime("auto", "auto", {"Conv", "Sigmoid"})[0] == "openvino"
+    assert choose_runtime("auto", "auto", {"Conv", "QuantizeLinear"})[0] == "onnxruntime"
+    assert choose_runtime("auto", "auto", None)[0] == "onnxruntime"
+    assert choose_runtime("onnxruntime", "auto", {"Conv"})[0] == "onnxruntime"
+
+
+def test_onnxruntime_stays_the_reference(models: Any) -> None:
+    assert YoloV8Settings.model_fields["runtime"].default == "auto"
+    assert next(s for s in SETTINGS if s.name == REFERENCE).runtime == "onnxruntime"
+    reference = detector(models(), runtime="onnxruntime")
+    assert reference.session is reference.runtime.session  # type: ignore[attr-defined]
+    assert reference.session.get_providers() == ["CPUExecutionProvider"]
+    with pytest.raises(AttributeError, match="runs on openvino, not onnxruntime"):
+        _ = detector(models()).session
+
+
+# --- the missing extra -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "options", [{"runtime": "openvino"}, {"runtime": "auto", "precision": "bf16"}]
+)
+def test_missing_openvino_is_one_clear_line(
+    models: Any, monkeypatch: pytest.MonkeyPatch, options: dict[str, str]
+) -> None:
+    _without_openvino(monkeypatch)
+    with pytest.raises(FencekitError) as err:
+        detector(models(), **options)
+    message = str(err.value)
+    assert message.startswith(f"detector.runtime: {INSTALL_LINE}")
+    assert "\n" not in message and not isinstance(err.value, ImportError)
+
+
+def test_building_the_plugin_imports_no_runtime() -> None:
+    code = (
+        "import sys\n"
+        "import fencekit_plugins.detectors.yolov8_onnx\n"
+        "from fencekit.registry import load_registry\n"
+        "load_registry()\n"
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'openvino', 'onnxruntime'}))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+# --- precision ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("precision", ["f32", "bf16", "f16"])
+def test_precision_is_what_openvino_compiled(models: Any, precision: str) -> None:
+    wanted = {"f32": "FP32", "bf16": "BF16", "f16": "FP16"}[precision]
+    if wanted not in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+        pytest.skip(f"this CPU has no {precision}")
+    det = detector(models(), runtime="openvino", precision=precision)
+    hint = det.runtime.compiled.get_property("INFERENCE_PRECISION_HINT")  # type: ignore[attr-defined]
+    assert str(hint.get_type_name()) == precision
+    (d,) = det.detect(_frame())
+    assert d.score == pytest.approx(0.9, abs=2e-3)
+
+
+@pytest.mark.parametrize("precision", ["bf16", "f16"])
+def test_a_precision_the_cpu_lacks_is_refused(
+    models: Any, monkeypatch: pytest.MonkeyPatch, precision: str
+) -> None:
+    _cpu_with(monkeypatch, ["FP32", "INT8"])
+    with pytest.raises(FencekitError, match=rf"detector.precision: {precision} is not supported "):
+        detector(models(), runtime="openvino", precision=precision)
+
+
+def test_auto_precision_follows_native_bf16(models: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    _cpu_with(monkeypatch, ["FP32", "BF16", "INT8"])
+    det = detector(models(), runtime="openvino")
+    assert det.runtime.precision == "bf16"  # type: ignore[attr-defined]
+    _cpu_with(monkeypatch, ["FP32", "FP16", "INT8"])
+    det = detector(models(), runtime="openvino")
+    assert det.runtime.precision == "f32"  # type: ignore[attr-defined]
+    assert "no native BF16" in det.runtime.describe()
+
+
+@pytest.mark.parametrize("precision", ["bf16", "f16"])
+def test_onnxruntime_refuses_a_lower_precision(models: Any, precision: str) -> None:
+    with pytest.raises(FencekitError, match=rf"detector.precision: {precision} needs runtime"):
+        detector(models(), runtime="onnxruntime", precision=precision)
+
+
+# --- the OpenVINO path decodes like the reference ----------------------------------------
+
+
+@pytest.mark.parametrize("resize", ["letterbox", "stretch"])
+@pytest.mark.parametrize("sigmoid", [True, False], ids=["probabilities", "logits"])
+def test_openvino_f32_decodes_as_onnxruntime(models: Any, resize: str, sigmoid: bool) -> None:
+    edge = FakeBox(620, 150, 80, 40, 0, 0.8)
+    path = models((PERSON, edge), sigmoid=sigmoid)
+    ov_det = detector(path, runtime="openvino", precision="f32", resize=resize)
+    reference = detector(path, runtime="onnxruntime", resize=resize)
+    assert ov_det.score_mode == reference.score_mode
+    for frame in (_frame(), _frame(1080, 810), _frame(640, 640)):
+        got, ref = ov_det.detect(frame), reference.detect(frame)
+        assert [(d.class_id, d.label) for d in got] == [(d.class_id, d.label) for d in ref]
+        flat = [v for d in got for v in (d.x1, d.y1, d.x2, d.y2, d.score)]
+        assert flat == pytest.approx([v for d in ref for v in (d.x1, d.y1, d.x2, d.y2, d.score)])
+
+
+def test_openvino_nan_is_a_stage_fault(models: Any) -> None:
+    det = detector(models(nan_on_black=True), runtime="openvino", resize="stretch")
+    assert len(det.detect(_frame(value=10))) == 1
+    with pytest.raises(StageFault, match="NaN/Inf"):
+        det.detect(_frame(value=0))
+
+
+def test_openvino_dynamic_input_uses_imgsz(models: Any) -> None:
+    det = detector(models(input_hw=None, imgsz="[320, 480]"), runtime="openvino")
+    assert det.input_size == (320, 480) and det.names is not None and det.names[0] == "person"
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"transpose_output": True}, r"80 classes.*\[1, 4\+nc, N\]"),
+        ({"flatten_output": True}, r"expected output \[1, 4\+nc, N\]"),
+        ({"channels": 1}, r"expected one image input of shape \[1, 3, H, W\]"),
+    ],
+    ids=["transposed", "rank2", "gray"],
+)
+def test_openvino_startup_failures_say_what_was_expected(
+    models: Any, kw: dict[str, Any], match: str
+) -> None:
+    with pytest.raises(FencekitError, match=match):
+        detector(models(**kw), runtime="openvino")
+
+
+def test_openvino_on_a_broken_file(tmp_path: Path, models: Any) -> None:
+    broken = tmp_path / "t.onnx"
+    broken.write_bytes(models().read_bytes()[:300])
+    with pytest.raises(FencekitError, match="not a loadable ONNX model"):
+        detector(broken, runtime="openvino")
+
+
+# --- the real float model on ../shared: the same people ----------------------------------
+
+SHARED = Path(os.environ.get("FENCEKIT_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+IMAGES = SHARED / "images"
+MARGIN = {"yolov8n_f32.onnx": 0.01, "yolov8n_int8.onnx": 0.03}
+"""A reference score this close to tau may fall either side. The int8 graph quantizes its
+activations too, so its scores move further (a 0.529 person in parking scores < 0.5)."""
+FLOOR = 0.3
+
+needs_shared = pytest.mark.skipif(
+    not all((SHARED / "models" / s.model).is_file() for s in SETTINGS) or not IMAGES.is_dir(),
+    reason=f"needs the shared models and images in {SHARED} (set FENCEKIT_SHARED)",
+)
+
+
+@pytest.fixture(scope="module")
+def found() -> Iterator[Callable[[str], dict[str, list[list[float]]]]]:
+    """Person boxes above FLOOR per image, for one setting; each setting is built once."""
+    frames = {p.name: cv2.imread(str(p)) for p in sorted(IMAGES.iterdir())}
+    cache: dict[str, dict[str, list[list[float]]]] = {}
+
+    def run(name: str) -> dict[str, list[list[float]]]:
+        if name not in cache:
+            setting = next(s for s in SETTINGS if s.name == name)
+            try:
+                det = YoloV8Detector(YoloV8Settings(**setting.options(SHARED, tau=FLOOR)))
+            except FencekitError as exc:
+                pytest.skip(str(exc))
+            cache[name] = {
+                image: [
+                    [d.x1, d.y1, d.x2, d.y2, d.score]
+                    for d in det.detect(Frame(px, 0, 0.0))
+                    if d.class_id == 0
+                ]
+                for image, px in frames.items()
+            }
+        return cache[name]
+
+    yield run
+
+
+@needs_shared
+@pytest.mark.parametrize("tau", [0.65, 0.5])
+@pytest.mark.parametrize("setting", [s.name for s in SETTINGS if s.name != REFERENCE])
+def test_every_runtime_finds_the_reference_people_on_the_shared_images(
+    found: Callable[[str], dict[str, list[list[float]]]], setting: str, tau: float
+) -> None:
+    reference, got = found(REFERENCE), found(setting)
+    margin = MARGIN[next(s.model for s in SETTINGS if s.name == setting)]
+    for image, ref_boxes in reference.items():
+        sure = [b for b in ref_boxes if b[4] > tau + margin]
+        maybe = [b for b in ref_boxes if b[4] > tau - margin]
+        kept = [b for b in got[image] if b[4] > tau]
+        assert bool(sure) <= bool(kept) <= bool(maybe), (image, sure, kept)
+        for box in sure:
+            best = max((iou(box, b) for b in kept), default=0.0)
+            assert best >= 0.9, (image, box, kept)
+        for box in kept:
+            assert max((iou(box, b) for b in maybe), default=0.0) >= 0.5, (image, box, maybe)
+
+
+@needs_shared
+def test_auto_on_the_shared_models() -> None:
+    f32 = detector(SHARED / "models" / "yolov8n_f32.onnx")
+    int8 = detector(SHARED / "models" / "yolov8n_int8.onnx")
+    assert isinstance(f32.runtime, OpenVinoRuntime) and isinstance(int8.runtime, OnnxRuntime)
+    assert "ConvInteger" in int8.runtime_reason
+    assert _runtimes.AUTO_BF16_NEEDS == "BF16"
