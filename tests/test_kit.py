@@ -374,3 +374,30 @@ def test_the_pytest_plugin_can_be_turned_off(pytester: pytest.Pytester) -> None:
     off = pytester.runpytest_subprocess("-p", "no:cacheprovider", "-p", "no:fencekit")
     off.assert_outcomes(errors=1)
     assert "fixture 'fencekit_registry' not found" in off.stdout.str()
+
+
+# --- built-ins declared wrongly: the checks discriminate on real code too -----------------
+def test_a_zoner_declared_monotone_toward_the_wrong_point_fails() -> None:
+    from fencekit.testing import check_zoner, plugin_factory
+
+    zoner = plugin_factory("zoner", "vertical-three")
+    with pytest.raises(AssertionError, match=r"vertical-three.*monotone: moving a box toward"):
+        check_zoner(zoner, monotone_toward=(0.0, None), max_examples=20)
+
+
+def test_a_policy_declared_with_longer_holds_than_it_keeps_fails() -> None:
+    from fencekit.testing import check_policy, plugin_factory
+    from fencekit.types import Mode
+
+    paper = plugin_factory("policy", "paper", {"stop_release_s": 1.0, "t_buffer_s": 3.0})
+    with pytest.raises(AssertionError, match=r"'paper'.*stop is kept 2 s after"):
+        check_policy(paper, holds={Mode.STOP: 2.0, Mode.SLOW: 3.0})
+
+
+def test_a_policy_without_holds_fails_the_same_instant_rule() -> None:
+    from fencekit.testing import PolicyRules, check_policy, plugin_factory
+
+    paper = plugin_factory("policy", "paper", {"stop_release_s": 0.0, "t_buffer_s": 0.0})
+    with pytest.raises(AssertionError, match="never de-escalates within the same instant"):
+        check_policy(paper)
+    assert PolicyRules.INSTANT.startswith("never de-escalates")

@@ -251,11 +251,6 @@ def check_zoner(
         assert again == text, _broke(who, ZonerRules.LAYOUT, call, "two calls differ")
         return set(first)
 
-    for w, h in EXTREME_SIZES:
-        layout_names(w, h)
-        got = zones([], w, h, ZonerRules.EMPTY)
-        assert got == [], _broke(who, ZonerRules.EMPTY, f"zones([], {w}, {h})", f"got {show(got)}")
-
     @st.composite
     def cases(draw: st.DrawFn) -> tuple[int, int, list[Detection]]:
         w, h = draw(sizes)
@@ -289,6 +284,12 @@ def check_zoner(
             who, ZonerRules.LAYOUT, f"layout({w}, {h})", f"no entry for zones {sorted(missing)}"
         )
 
+    for w, h in EXTREME_SIZES:  # first the extremes, every time: no people, the whole frame
+        layout_names(w, h)
+        got = zones([], w, h, ZonerRules.EMPTY)
+        assert got == [], _broke(who, ZonerRules.EMPTY, f"zones([], {w}, {h})", f"got {show(got)}")
+        whole, point = Detection(0, 0, w, h, 0.9), Detection(w / 2, h / 2, w / 2, h / 2, 0.5)
+        zoner_boxes((w, h, [whole, point]))
     _run(zoner_boxes, cases(), examples)
     if monotone_toward is None:
         return
@@ -314,7 +315,26 @@ def check_zoner(
             f"demanded {before}, then {after}",
         )
 
+    for probe in _monotone_probes(1280, 720, fx is None, fy is None):
+        zoner_moves(probe)
     _run(zoner_moves, moves(), examples)
+
+
+def _monotone_probes(
+    w: int, h: int, x_free: bool, y_free: bool
+) -> list[tuple[int, int, Detection, float]]:
+    """A grid of narrow and wide boxes across the frame, each moved part and all the way."""
+    steps = [i / 10 for i in range(11)]
+    xs, ys = ([0.5] if x_free else steps), ([0.5] if y_free else steps)
+    probes = []
+    for fx in xs:
+        for fy in ys:
+            for size in (0.0, 0.05, 0.2):
+                half_w, half_h = size * w / 2, size * h / 2
+                cx, cy = fx * w, fy * h
+                det = Detection(cx - half_w, cy - half_h, cx + half_w, cy + half_h, 0.9)
+                probes += [(w, h, det, t) for t in (0.5, 1.0)]
+    return probes
 
 
 # --------------------------------------------------------------------------------- policy
@@ -347,13 +367,7 @@ def check_policy(
         previous_now = math.nan
         for i, step in enumerate(timeline):
             now = odd.get(i, step.now)
-            call = _Text(
-                lambda i=i, step=step, now=now: (
-                    f"call {i + 1} of {len(timeline)}: "
-                    f"decide({show(step.hits, 300)}, now={now!r}, fault={step.fault!r}), "
-                    f"after {show(timeline[:i], 300)}"
-                )
-            )
+            call = _decide_call(timeline, i, now)
             is_odd = not math.isfinite(now)
             try:
                 got = p.decide(list(step.hits), now, step.fault)
@@ -420,6 +434,16 @@ def check_policy(
     _run(policy_odd_now, odd_cases(), examples)
 
 
+def _decide_call(timeline: list[Instant], i: int, now: float) -> _Text:
+    step = timeline[i]
+    return _Text(
+        lambda: (
+            f"call {i + 1} of {len(timeline)}: decide({show(step.hits, 300)}, now={now!r}, "
+            f"fault={step.fault!r}), after {show(timeline[:i], 300)}"
+        )
+    )
+
+
 def _edge_timelines(holds: Mapping[Mode, float]) -> list[list[Instant]]:
     """Timelines every policy check tries first: escalation, faults, each hold's edges."""
     t0 = 100.0
@@ -474,12 +498,11 @@ def check_robot(
     """Check a robot backend factory (a fresh, unconnected backend per example).
 
     Each example connects, runs a random command script, then a move, a STOP, a move and a
-    halt, and closes. A fixed script then runs (three times, once if realtime) while a thread calls
-    halt() all along (as the watchdog may); last, a fresh backend is connected, closed, and
-    sent a command, which must raise. Time is
-    simulated (`poll(now)` with now from 0, no sleeping) unless `realtime`, for backends
-    driven by the wall clock (a real arm or an emulator): then the check sleeps, so keep
-    `max_examples` small.
+    halt, and closes. A fixed script then runs (3 times; once if `realtime`) while another
+    thread calls halt() all along, as the watchdog may. Last, a fresh backend is connected,
+    closed and sent a command, which must raise. Time is simulated (`poll(now)` with now from
+    0, no sleeping) unless `realtime`, for backends driven by the wall clock (a real arm or an
+    emulator): then the check sleeps, so keep `max_examples` small.
     """
     factory = _factory(robot_factory, "execute", "robot")
     examples = _budget(max_examples, "robot")
