@@ -6,14 +6,19 @@ as a plugin author's tests would, and each failure must name the plugin and the 
 
 from __future__ import annotations
 
+import functools
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from fencekit.testing import DetectorRules, PolicyRules, RobotRules, ZonerRules
+from fencekit.testing import DetectorRules, PolicyRules, RobotRules, ZonerRules, installed_registry
 
 pytest_plugins = ["pytester"]
 
@@ -401,3 +406,28 @@ def test_a_policy_without_holds_fails_the_same_instant_rule() -> None:
     with pytest.raises(AssertionError, match="never de-escalates within the same instant"):
         check_policy(paper)
     assert PolicyRules.INSTANT.startswith("never de-escalates")
+
+
+# --- the strategies draw what the contracts accept ------------------------------------------
+@settings(max_examples=30, deadline=None)
+@given(st.data())
+def test_the_strategies_draw_valid_inputs(data: st.DataObject) -> None:
+    from fencekit.contracts import check_detections
+    from fencekit.testing import detection_lists, frame_sizes, frames, timelines, zone_layouts
+
+    frame = data.draw(frames(frame_sizes(max_side=64), truth=True))
+    w, h = frame.width, frame.height
+    assert frame.pixels.shape == (h, w, 3) and frame.pixels.dtype == np.uint8 and min(w, h) >= 1
+    check_detections(list(frame.truth or ()), w, h)
+    check_detections(data.draw(detection_lists(w, h)), w, h)
+    nows = [step.now for step in data.draw(timelines())]
+    assert nows == sorted(nows)
+    polygon = polygon_settings()
+    if polygon is not None:  # the layouts are what a polygon zoner takes
+        polygon.model_validate({"zones": data.draw(zone_layouts())})
+
+
+@functools.cache
+def polygon_settings() -> Any:
+    info = installed_registry().get("zoners", "polygon")
+    return None if info is None else info.settings_model
