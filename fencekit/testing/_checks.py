@@ -46,6 +46,8 @@ DEFAULT_EXAMPLES = {"zoner": 40, "policy": 40, "detector": 10, "robot": 5}
 
 # ---------------------------------------------------------------------------- the rules
 class ZonerRules:
+    """The rules check_zoner enforces, in the words its failures quote."""
+
     OUTPUT = "zones() returns a list of ZoneHit, each about one of the given boxes, level a Mode"
     EMPTY = "no people, no hits: zones([]) is []"
     EVERY_BOX = "every box lands in a zone (pass covers_frame=False for a zoner with free space)"
@@ -60,6 +62,8 @@ class ZonerRules:
 
 
 class PolicyRules:
+    """The rules check_policy enforces, in the words its failures quote."""
+
     OUTPUT = "decide() returns a Decision whose mode is a Mode and reason a str"
     FAULT = "fault => STOP, every time"
     ESCALATION = "escalation is immediate: a hit demanding SLOW or STOP gets at least that at once"
@@ -77,6 +81,8 @@ class PolicyRules:
 
 
 class RobotRules:
+    """The rules check_robot enforces, in the words its failures quote."""
+
     CONNECT = "connect() succeeds (the check needs a reachable arm or emulator)"
     STATE = "poll() returns a RobotState (finite numbers, bool flags, plain extras)"
     EXECUTE = "execute() accepts every valid command (NORMAL/SLOW with a duration, STOP)"
@@ -90,6 +96,8 @@ class RobotRules:
 
 
 class DetectorRules:
+    """The rules check_detector enforces, in the words its failures quote."""
+
     NONE = "0 people is an empty list, never None"
     OUTPUT = (
         "detect() returns a list of Detection: finite ordered boxes in frame coordinates "
