@@ -478,8 +478,6 @@ class Pipeline:
             decision = Decision(Mode.STOP, f"fault: {'; '.join(faults)}")
         else:
             self._unheard.clear()
-        if decision.mode != Mode.STOP and faults:  # a fault the policy was not told of
-            decision = Decision(Mode.STOP, f"fault: {'; '.join(faults)}")
         t1 = time.perf_counter()
         try:
             command = s.controller.step(decision, self.robot_state, index, now)

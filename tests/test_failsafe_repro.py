@@ -31,7 +31,7 @@ from fencekit.audit import read_audit
 from fencekit.config import parse_config
 from fencekit.controller import MotionController
 from fencekit.pipeline import FrameResult, Pipeline, Stages
-from fencekit.types import Command, Detection, Frame, Mode, RobotState
+from fencekit.types import Command, Decision, Detection, Frame, Mode, RobotState
 
 W, H = 640, 360
 PIXELS = np.zeros((H, W, 3), np.uint8)
@@ -163,9 +163,14 @@ class SlowSolver(ClosedFormSolver):
         super().__init__(QPWeights())
         self.seconds, self.frames, self.source = seconds, frames, source
 
+    then: Any = None
+    """Called after the slow solve (e.g. a stop request arriving at that moment)."""
+
     def solve(self, problem):
         if self.source.i - 1 in self.frames:
             time.sleep(self.seconds)
+            if self.then is not None:
+                self.then()
         return super().solve(problem)
 
 
@@ -202,6 +207,57 @@ def test_a_watchdog_trip_during_the_decision_refuses_its_move(tmp_path, registry
     after = [c for t, c in robot.received if t > halted[0]]
     assert after and after[0].mode == Mode.STOP, after[:2]
     assert after[0].frame_index == SLOW_FRAME, "the move decided before the trip never left"
+
+
+def test_a_stop_request_during_the_decision_refuses_its_move(tmp_path, registry):
+    """SIGTERM arrives while the optimizer solves (a handler runs on the loop's thread, as
+    here): the move being decided may not leave, even before the stop thread halts."""
+    source = Replay(30)
+    run, robot, _ = pipeline(tmp_path, registry, Detector(), source)
+    solver = SlowSolver(0.0, {SLOW_FRAME}, source)
+    solver.then = lambda: run.request_stop("signal SIGTERM")
+    run.stages.controller = MotionController(solver, run.config.motion)
+    robot.awaiting = True
+    run.run()
+    at_stop = [c for _, c in robot.received if c.frame_index == SLOW_FRAME]
+    assert [c.mode for c in at_stop] == [Mode.STOP], at_stop
+    assert at_stop[0].reason == "run ending: signal SIGTERM"
+
+
+class CarelessPolicy(PaperPolicy):
+    """Returns NORMAL whatever it is told, faults included."""
+
+    def decide(self, hits, now, fault):
+        super().decide(hits, now, fault)
+        return Decision(Mode.NORMAL, "careless")
+
+
+def test_a_policy_that_moves_during_a_fault_is_itself_a_fault(tmp_path, registry):
+    run, robot, results = pipeline(tmp_path, registry, Detector({2: None}), Replay(5))
+    run.stages.policy = CarelessPolicy(PaperPolicySettings())
+    run.run()
+    assert results[2].faults[-1] == "policy 'paper' returned normal during a fault"
+    assert results[2].decision.mode == Mode.STOP
+    assert [c.mode for _, c in robot.received if c.frame_index == 2] == [Mode.STOP]
+
+
+def test_the_door_to_the_robot_refuses_a_move_while_a_fault_is_active(tmp_path, registry):
+    """Whatever the stages before it did, `_execute` sends STOP instead of a move when the
+    frame has a fault, a fault is latched or one is still to be told to the policy."""
+    run, robot, _ = pipeline(tmp_path, registry, Detector(), Replay(1))
+    move = Command(Mode.NORMAL, 5.0, "test", 0, 0.0, seq=1)
+    for setup in (
+        lambda: ["detector broke"],
+        lambda: setattr(run, "_latch", "watchdog: tripped") or [],
+        lambda: run._hear_later(["source failed"]) or [],
+    ):
+        run._latch, run._unheard = None, {}
+        faults = setup()
+        sent = run._execute(move, faults, time.monotonic(), {})
+        assert sent.mode == Mode.STOP and robot.received[-1][1] is sent
+        assert sent.reason.startswith("fault: ")
+    run._latch, run._unheard = None, {}
+    assert run._execute(move, [], time.monotonic(), {}) is move, "and lets a clean move through"
 
 
 BAD_VALUES = [
@@ -262,18 +318,30 @@ def test_a_detector_answer_that_is_not_a_list_of_detections_is_a_fault(tmp_path,
 @example(10**5000)
 @example(-(2**64))
 @example(float("inf"))
+@example(-1e300)
+@example(60.0)
+@example(math.nextafter(60.0, 61.0))
 def test_any_non_number_or_out_of_range_coordinate_is_a_fault(tmp_path_factory, registry, value):
     tmp = tmp_path_factory.mktemp("fuzz")
     run, _, results = pipeline(
         tmp, registry, Detector({1: [bad_detection("x1", value)]}), Replay(3)
     )
     run.run()
-    number = isinstance(value, int | float) and not isinstance(value, bool)
-    finite = number and abs(value) < 1e300 and math.isfinite(value)
-    if finite and value <= 60:  # x2 = 60: any x1 up to it makes a box reaching into the frame
+    if (
+        finite_number(value) and value <= 60
+    ):  # x2 = 60: any x1 up to it makes a box reaching into the frame
         assert results[1].faults == []
     else:
         assert results[1].decision.mode == Mode.STOP and results[1].faults
+
+
+def finite_number(value: object) -> bool:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
 
 
 def test_a_sustained_fault_is_one_record_with_a_count(tmp_path, registry):

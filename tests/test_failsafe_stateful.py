@@ -131,6 +131,9 @@ class Script:
         self.robot_poll: dict[int, Any] = {}
         self.stall = threading.Event()
         self.stalling = threading.Event()
+        self.solver: dict[int, str] = {}
+        self.solving = threading.Event()
+        self.solved = threading.Event()
         self.frame = -1
 
 
@@ -184,6 +187,20 @@ class Policy(PaperPolicy):
         if action == "normal_always":
             return Decision(Mode.NORMAL, "ignores faults")
         return decision
+
+
+class Solver(ClosedFormSolver):
+    """The real solver; on a scripted frame it waits for the test before answering."""
+
+    def __init__(self, script: Script):
+        super().__init__(QPWeights())
+        self.script = script
+
+    def solve(self, problem: Any) -> Any:
+        if self.script.solver.get(self.script.frame) == "slow":
+            self.script.solving.set()
+            self.script.solved.wait(WAIT_S)
+        return super().solve(problem)
 
 
 class Robot:
@@ -258,7 +275,7 @@ class FailSafe(RuleBasedStateMachine):
             Detector(self.script),
             Zoner(self.script),
             Policy(self.script),
-            MotionController(ClosedFormSolver(QPWeights()), config.motion),
+            MotionController(Solver(self.script), config.motion),
             self.robot,
         )
         self.done: queue.Queue[FrameResult] = queue.Queue()
@@ -381,6 +398,32 @@ class FailSafe(RuleBasedStateMachine):
         if self.stalled:
             assert any("gave no answer" in f or "watchdog" in f for f in result.faults)
 
+    @precondition(lambda self: not self.stopped)
+    @rule()
+    def optimizer_slower_than_the_bound(self) -> None:
+        """The move is decided on a fresh frame, but the solve outlasts the bound: at the
+        door to the robot the decision is too old (and the watchdog may trip)."""
+        self.script.solving.clear()
+        self.script.solved.clear()
+        index = self.index
+        self.index += 1
+        self.script.solver[index] = "slow"
+        self.in_order = self.clock()
+        t = self.clock()
+        self.feed.items.put(Frame(PIXELS, index, t))
+        wait_for(lambda: self.script.solving.is_set() or not self.done.empty())
+        if not self.script.solving.is_set():  # no move this frame: the solver was not asked
+            if not self.stalled:
+                self.clean[index] = t
+            self.done.get(timeout=WAIT_S)
+            return
+        self.clock.advance(BOUND + 0.001)
+        self._fault_now()
+        self.script.solved.set()
+        result = self.done.get(timeout=WAIT_S)
+        assert result.decision.mode == Mode.STOP and self.robot.stopped, result.faults
+        assert any("old when sent" in f or "watchdog" in f for f in result.faults)
+
     @precondition(lambda self: self.stalled and not self.stopped)
     @rule()
     def hung_detector_comes_back(self) -> None:
@@ -477,6 +520,7 @@ class FailSafe(RuleBasedStateMachine):
 
     def teardown(self) -> None:
         self.script.stall.set()
+        self.script.solved.set()
         self.pipeline.request_stop("test over")
         self.feed.items.put(None)  # unblocks the capture thread: a live camera that ended
         self.thread.join(timeout=WAIT_S)
