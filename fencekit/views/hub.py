@@ -10,9 +10,11 @@ is logged and switched off; the run, and the robot, never notice.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -44,6 +46,8 @@ FPS_WINDOW_S = 2.0
 MAX_LAYOUTS = 8
 """Frame sizes whose zone layers are kept (a folder of images may have many sizes)."""
 CLOSE_WAIT_S = 5.0
+VIEW_NICE = 10
+"""How much lower the view threads' CPU priority is than the control loop's (Linux nice)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,7 +95,8 @@ class Views:
         self._dead = False
         self._layouts: dict[tuple[int, int], overlay.ZoneLayer | None] = {}
         self._stamps: deque[float] = deque(maxlen=256)
-        self._history: deque[dict[str, Any]] = deque(maxlen=HISTORY)
+        self._history: tuple[dict[str, Any], ...] = ()
+        """Replaced, never changed, so request threads read it without a lock."""
         self._last: Digest | None = None
         self._d: float | None = None
         self._status: dict[str, Any] = {"running": True, "frame": None}
@@ -155,8 +160,8 @@ class Views:
         """The newest frame's mode, reason, d*, timings and the views' own counts."""
         return self._status
 
-    def history(self) -> list[dict[str, Any]]:
-        return list(self._history)
+    def history(self) -> tuple[dict[str, Any], ...]:
+        return self._history
 
     def close(self) -> None:
         """Draw the last frame, finish the video file, stop the web server."""
@@ -166,10 +171,11 @@ class Views:
         if self._thread.is_alive():
             log.warning("the view thread did not finish within %g s", CLOSE_WAIT_S)
         if self.web is not None:
-            self.web.close()
+            _close("web", self.web.close)
 
     # --- the view thread -------------------------------------------------------------
     def _run(self) -> None:
+        lower_priority()
         try:
             self._serve()
         except Exception as exc:
@@ -179,7 +185,7 @@ class Views:
         finally:
             self._status = {**self._status, "running": False}
             if self.video is not None:
-                self._guard("video", self.video.close)
+                _close("video", self.video.close)
 
     def _serve(self) -> None:
         drawn: FrameResult | None = None
@@ -219,7 +225,7 @@ class Views:
             previous, self._last = self._last, d
             if previous is None or _changed(previous, d):
                 event = _change_event(d)
-                self._history.append(event)
+                self._history = (*self._history[1 - HISTORY :], event)
                 if self.web is not None:
                     self._guard("web", self.web.send_event, "change", event)
         if self._last is not None:
@@ -235,9 +241,9 @@ class Views:
         return d.published - d.t_capture if self.source.live else _work_ms(d.timings_ms) / 1e3
 
     def _draw(self, result: FrameResult) -> None:
-        if "render" in self.disabled:
-            return
         status = self._status
+        if self.web is not None:  # the page's numbers go on even if drawing has failed
+            self._guard("web", self.web.send_event, "status", status)
         image = self._guard("render", lambda: overlay.render(self._scene(result, status)))
         if image is None:
             return
@@ -247,7 +253,6 @@ class Views:
             self._guard("video", self.video.write, image, result.frame.index, fps)
         if self.web is not None:
             self._guard("web", self.web.send_frame, image)
-            self._guard("web", self.web.send_event, "status", status)
 
     def _scene(self, result: FrameResult, status: dict[str, Any]) -> Scene:
         px = result.frame.pixels
@@ -327,6 +332,25 @@ class Views:
             self.disabled[name] = f"{type(exc).__name__}: {exc}"
             log.error("view output %r failed and is off for this run: %s", name, exc)
             return None
+
+
+def _close(name: str, close: Callable[[], None]) -> None:
+    """Close an output, also one switched off after a failure; never raises."""
+    try:
+        close()
+    except Exception as exc:
+        log.error("view output %r did not close cleanly: %s", name, exc)
+
+
+def lower_priority() -> None:
+    """Make the calling thread yield the CPU to the control loop and the detector.
+
+    On Linux a thread's nice value is its own (and inherited by the threads it starts, so
+    the web server's request threads follow). Elsewhere this is a no-op.
+    """
+    with contextlib.suppress(AttributeError, OSError):
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + VIEW_NICE)
 
 
 def _work_ms(timings_ms: dict[str, float]) -> float:

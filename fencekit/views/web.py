@@ -25,6 +25,7 @@ import numpy as np
 
 from fencekit.config import WebConfig
 from fencekit.errors import FencekitError
+from fencekit.views.hub import lower_priority
 from fencekit.views.page import CSP, HTML
 
 if TYPE_CHECKING:
@@ -135,11 +136,13 @@ class WebServer:
                 f"{exc.strerror or exc}"
             ) from None
         self.port = int(self.httpd.server_address[1])
-        self._thread = threading.Thread(
-            target=self.httpd.serve_forever, args=(0.2,), name="fencekit-web", daemon=True
-        )
+        self._thread = threading.Thread(target=self._serve, name="fencekit-web", daemon=True)
         self._thread.start()
         log.info("live view on %s", self.url)
+
+    def _serve(self) -> None:
+        lower_priority()  # and so every request thread started from here
+        self.httpd.serve_forever(poll_interval=0.2)
 
     @property
     def url(self) -> str:

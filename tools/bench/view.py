@@ -118,31 +118,37 @@ def stats(times: list[float]) -> dict[str, float]:
 
 
 def run(frames: int, rounds: int, browsers: int) -> dict[str, Any]:
+    """Off and on in alternating rounds; the verdict is the median of the paired differences
+    of round means, so the load other programs put on the machine cancels out."""
     off: list[float] = []
     on: list[float] = []
+    differences: list[float] = []
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
         config = scene_config(frames, workdir)
         views = TelemetryConfig(video=str(workdir / "view.mp4"), web={"port": 0})
         for _ in range(rounds):
-            off += control_times(config, None, 0)
-            on += control_times(config, views, browsers)
-    view_off, view_on = stats(off), stats(on)
-    delta = view_on["mean_ms"] - view_off["mean_ms"]
+            round_off = control_times(config, None, 0)
+            round_on = control_times(config, views, browsers)
+            differences.append(float(np.mean(round_on) - np.mean(round_off)))
+            off += round_off
+            on += round_on
+    delta = float(np.median(differences))
     return {
-        "off": view_off,
-        "on": view_on,
+        "off": stats(off),
+        "on": stats(on),
         "browsers": browsers,
         "rounds": rounds,
-        "delta_mean_ms": round(delta, 4),
+        "round_differences_ms": [round(d, 4) for d in differences],
+        "delta_ms": round(delta, 4),
         "within_budget": delta <= BUDGET_MS,
     }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--frames", type=int, default=300, help="frames per round (30 fps)")
-    parser.add_argument("--rounds", type=int, default=2, help="off/on rounds, alternating")
+    parser.add_argument("--frames", type=int, default=150, help="frames per round (30 fps)")
+    parser.add_argument("--rounds", type=int, default=6, help="off/on rounds, alternating")
     parser.add_argument("--browsers", type=int, default=2, help="MJPEG + SSE readers")
     args = parser.parse_args()
     result = run(args.frames, args.rounds, args.browsers)
@@ -150,8 +156,8 @@ def main() -> None:
     off, on = result["off"], result["on"]
     print(
         f"control thread per frame: views off {off['mean_ms']:.3f} ms (p99 {off['p99_ms']:.3f}), "
-        f"on {on['mean_ms']:.3f} ms (p99 {on['p99_ms']:.3f}); difference "
-        f"{result['delta_mean_ms']:+.3f} ms, budget {BUDGET_MS} ms: "
+        f"on {on['mean_ms']:.3f} ms (p99 {on['p99_ms']:.3f}); median paired difference "
+        f"{result['delta_ms']:+.3f} ms, budget {BUDGET_MS} ms: "
         f"{'within' if result['within_budget'] else 'OVER'}"
     )
 
