@@ -92,7 +92,9 @@ def test_the_page_follows_a_person_into_the_critical_zone_and_out(chromium, tmp_
         until(page, "() => document.getElementById('stream').naturalWidth > 0")
         first = page.locator("#stream").screenshot()
         until(page, "() => document.getElementById('banner').dataset.mode === 'STOP'")
-        page.screenshot(path=tmp_path / "stop.png")
+        later = int(page.locator("#frame").inner_text()) + 4
+        until(page, f"() => Number(document.getElementById('frame').textContent) > {later}")
+        page.screenshot(path=tmp_path / "stop.png")  # the image has caught up with the banner
         assert page.locator("#stream").screenshot() != first, "the image updates"
         until(page, STOP_THEN_NORMAL)
         page.screenshot(path=tmp_path / "normal-again.png")

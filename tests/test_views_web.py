@@ -321,3 +321,25 @@ def test_beyond_max_clients_a_browser_is_told_to_come_back(tmp_path):
         for sock in held:
             sock.close()
         views.close()
+
+
+def test_events_replay_the_recent_changes_once_then_the_status(finished):
+    views, _ = finished
+    parts = urllib.parse.urlsplit(views.url)
+    conn = http.client.HTTPConnection(parts.hostname, parts.port, timeout=5)
+    conn.request("GET", "/events")
+    response = conn.getresponse()
+    assert response.getheader("Content-Type") == "text/event-stream"
+    text = b""
+    while b"event: status" not in text:
+        text += response.read1(65536)
+    conn.close()
+    changes = [
+        json.loads(block.split("data: ", 1)[1])
+        for block in text.decode().split("\n\n")
+        if block.startswith("event: change")
+    ]
+    frames = [c["frame"] for c in changes]
+    assert frames == sorted(set(frames)), "in order, none twice"
+    assert {"normal", "slow", "stop"} <= {c["mode"] for c in changes}
+    assert any("detector" in f for c in changes for f in c["faults"]), "the injected fault"

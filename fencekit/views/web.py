@@ -267,6 +267,8 @@ class _Handler(BaseHTTPRequestHandler):
             self._reply(503, b"too many viewers\n", "text/plain", {"Retry-After": "5"})
             return
         queue = fanout.subscribe()
+        sent: set[bytes] = set()
+        """What was sent before the queue's turn came (the queue may hold it too)."""
         try:
             self.send_response(200)
             self._headers(content_type, {"Connection": "close"})
@@ -276,10 +278,11 @@ class _Handler(BaseHTTPRequestHandler):
                     queue.put(web.jpeg)
             else:
                 self.wfile.write(b"retry: 2000\n\n")
-                for event in web.views.history():
-                    self.wfile.write(sse("change", event))
+                history = [sse("change", event) for event in web.views.history()]
+                sent = set(history)
+                self.wfile.write(b"".join(history))
                 self.wfile.write(sse("status", web.views.status()))
-            self._pump(queue, part, fanout is web.events)
+            self._pump(queue, part, fanout is web.events, sent)
         except OSError:  # the browser went away, or stalled past CLIENT_TIMEOUT_S
             pass
         finally:
@@ -287,11 +290,13 @@ class _Handler(BaseHTTPRequestHandler):
             web.leave_stream()
             self.close_connection = True
 
-    def _pump(self, queue: ClientQueue, part: Any, keepalive: bool) -> None:
+    def _pump(self, queue: ClientQueue, part: Any, keepalive: bool, sent: set[bytes]) -> None:
         quiet_since = time.monotonic()
         while not queue.closed:
             item = queue.get(timeout=1.0)
-            if item is not None:
+            if item in sent:
+                sent.discard(item)
+            elif item is not None:
                 self.wfile.write(part(item))
                 quiet_since = time.monotonic()
             elif keepalive and time.monotonic() - quiet_since > KEEPALIVE_S:
