@@ -120,3 +120,26 @@ def test_the_page_follows_a_person_into_the_critical_zone_and_out(chromium, tmp_
     assert (tmp_path / "stop.png").stat().st_size > 10_000
     if target := os.environ.get("FENCEKIT_VIEW_SCREENSHOT"):
         shutil.copy(tmp_path / "stop.png", target)
+
+
+def test_with_a_token_the_page_passes_it_to_the_stream_and_the_events(chromium, tmp_path):
+    token = "browser-token-0123456789"
+    config = scenario(tmp_path, duration=3.0, web={"port": 0, "token": token})
+    pipeline, views = watched(config, realtime=True)
+    run = threading.Thread(target=pipeline.run, name="test-run")
+    page = chromium.new_page()
+    try:
+        assert page.goto(views.url).status == 401
+        page.goto(f"{views.url}?token={token}", wait_until="domcontentloaded")
+        run.start()
+        until(page, "() => document.getElementById('stream').naturalWidth === 640")
+        until(
+            page,
+            "() => /^(NORMAL|SLOW|STOP)$/.test(document.getElementById('banner').dataset.mode)",
+        )
+        assert token in page.locator("a[data-path=status]").get_attribute("href")
+    finally:
+        if run.is_alive():
+            run.join(30)
+        views.close()
+        page.close()

@@ -383,6 +383,7 @@ def _facts(status: dict[str, Any]) -> list[str]:
         _fact("", status.get("fps"), "{:.1f} fps"),
         _fact("age", status.get("frame_age_s"), "{:.0f} ms", 1e3),
         f"frame {status.get('frame')}",
+        _fact("t", status.get("t"), "{:.2f} s"),
     ]
     if status.get("item"):
         facts.append(str(status["item"]))

@@ -103,7 +103,12 @@ events.onerror = () => {
   banner.className = "";
   banner.dataset.mode = "DISCONNECTED";
 };
-window.addEventListener("load", () => { $("stream").src = withToken("stream.mjpg"); });
+window.addEventListener("load", () => {
+  $("stream").src = withToken("stream.mjpg");
+  for (const link of document.querySelectorAll("a[data-path]")) {
+    link.href = withToken(link.dataset.path);
+  }
+});
 """
 
 STYLE = """
@@ -127,6 +132,7 @@ h2 { font-size: 15px; margin: 16px 0 6px; }
 #events li.stop { color: #ff8a80; }
 #events li.slow { color: #ffcc80; }
 .legend { color: #bbb; font-size: 12px; }
+a { color: #90caf9; }
 """
 
 HTML = f"""<!doctype html>
@@ -160,8 +166,9 @@ HTML = f"""<!doctype html>
 <h2>recent events</h2>
 <ol id="events"></ol>
 <p class="legend">Read-only view: nothing here can move or configure the robot.
-<a href="status" style="color:#90caf9">status</a>,
-<a href="metrics" style="color:#90caf9">metrics</a></p>
+<a data-path="status" href="status">status</a>,
+<a data-path="metrics" href="metrics">metrics</a>,
+<a data-path="snapshot.jpg" href="snapshot.jpg">snapshot</a></p>
 </aside>
 </main>
 <script>{SCRIPT}</script>
