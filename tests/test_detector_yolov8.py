@@ -223,6 +223,23 @@ def test_preprocess_reuses_one_tensor_and_repads_on_a_new_size(models: Any) -> N
     assert det.preprocess(flipped).shape == (1, 3, 640, 640)
 
 
+def test_prepare_gives_each_frame_in_flight_its_own_buffer(models: Any) -> None:
+    det = detector(models())
+    rng = np.random.default_rng(5)
+    a, b = (rng.integers(0, 256, (720, 1280, 3), np.uint8) for _ in range(2))
+    first, second = det.prepare(a), det.prepare(b)
+    assert first.buffer is not second.buffer
+    assert np.array_equal(first.buffer.tensor, det.preprocess(a))
+    assert np.array_equal(second.buffer.tensor, det.preprocess(b))
+    used = second.buffer
+    del second  # the frame is gone: its buffer is reused, and repadded only for a new size
+    third = det.prepare(np.zeros((1280, 720, 3), np.uint8))
+    assert third.buffer is used and np.allclose(third.buffer.tensor[0, :, :, :140], PAD)
+    with pytest.raises(StageFault, match="frame"):
+        det.prepare(np.zeros((720, 1280), np.uint8))
+    assert det.prepare(a).buffer is not first.buffer
+
+
 # --- score mode, input size, metadata ------------------------------------------------------
 
 

@@ -17,6 +17,7 @@ import ast
 import logging
 import math
 import os
+import weakref
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -342,6 +343,25 @@ def _frame_error(pixels: object) -> str | None:
     return None
 
 
+class InputBuffer:
+    """One input tensor and the scratch images that fill it; the pad is written once per size."""
+
+    def __init__(self, input_size: tuple[int, int]):
+        self.tensor: F32 = np.empty((1, 3, *input_size), np.float32)
+        self.size: tuple[int, int] | None = None
+        self.resized: npt.NDArray[np.uint8] = np.empty((0, 0, 3), np.uint8)
+        self.planes: list[npt.NDArray[np.uint8]] = []
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedInput:
+    """A frame's input tensor made by `YoloV8Detector.prepare`, carried with the frame."""
+
+    detector: YoloV8Detector
+    pixels: npt.NDArray[np.uint8]
+    buffer: InputBuffer
+
+
 class YoloV8Detector:
     """YOLOv8 ONNX on onnxruntime or OpenVINO, letterboxed; the paper's default detector."""
 
@@ -370,10 +390,9 @@ class YoloV8Detector:
             letterbox_geometry if settings.resize == "letterbox" else stretch_geometry
         )
         self._geometries: dict[tuple[int, int], Geometry] = {}
-        self._tensor: F32 = np.empty((1, 3, *self.input_size), np.float32)
-        self._tensor_for: tuple[int, int] | None = None
-        self._resized: npt.NDArray[np.uint8] = np.empty((0, 0, 3), np.uint8)
-        self._planes: list[npt.NDArray[np.uint8]] = []
+        self._input = InputBuffer(self.input_size)
+        self._spare: list[InputBuffer] = []
+        """Buffers of prepared frames that are gone, for `prepare` to reuse."""
         probe = self._probe(where)
         self.num_classes = probe.shape[1] - 4
         self._output_shape = probe.shape
@@ -420,9 +439,10 @@ class YoloV8Detector:
 
     def _probe(self, where: str) -> F32:
         """One run on a gray frame: checks the real output shape and warms the session up."""
-        self._tensor.fill(PAD_VALUE / 255.0)
+        self._input.tensor.fill(PAD_VALUE / 255.0)
+        self._input.size = None
         try:
-            out = self.runtime.run(self._tensor)
+            out = self.runtime.run(self._input.tensor)
         except StageFault as exc:
             raise FencekitError(f"{where}: a probe run failed: {exc}") from None
         ok = (
@@ -513,25 +533,49 @@ class YoloV8Detector:
 
     def preprocess(self, frame: npt.NDArray[np.uint8]) -> F32:
         """BGR uint8 HxWx3 -> the (reused) 1x3xHxW float32 RGB tensor in [0, 1]."""
+        return self._fill(self._input, frame)
+
+    def prepare(self, pixels: npt.NDArray[np.uint8]) -> PreparedInput:
+        """The input tensor for `pixels`, made before `detect` needs it.
+
+        The capture thread calls this for the next frame while the current one is in
+        inference, so letterboxing is off the critical path. Each prepared frame has its own
+        buffer, which goes back to a pool only when nothing holds the frame any more.
+        """
+        try:
+            buffer = self._spare.pop()
+        except IndexError:
+            buffer = InputBuffer(self.input_size)
+        try:
+            self._fill(buffer, pixels)
+        except BaseException:
+            self._spare.append(buffer)
+            raise
+        prepared = PreparedInput(self, pixels, buffer)
+        weakref.finalize(prepared, self._spare.append, buffer)
+        return prepared
+
+    def _fill(self, buffer: InputBuffer, frame: npt.NDArray[np.uint8]) -> F32:
         error = _frame_error(frame)
         if error:
             raise StageFault(f"yolov8-onnx: {error}")
         h, w = frame.shape[:2]
         geo = self.geometry(h, w)
-        if self._tensor_for != (h, w):
-            self._tensor.fill(PAD_VALUE / 255.0)
-            self._resized = np.empty((geo.new_h, geo.new_w, 3), np.uint8)
-            self._planes = [np.empty((geo.new_h, geo.new_w), np.uint8) for _ in range(3)]
-            self._tensor_for = (h, w)
+        if buffer.size != (h, w):
+            buffer.tensor.fill(PAD_VALUE / 255.0)
+            buffer.resized = np.empty((geo.new_h, geo.new_w, 3), np.uint8)
+            buffer.planes = [np.empty((geo.new_h, geo.new_w), np.uint8) for _ in range(3)]
+            buffer.size = (h, w)
         import cv2
 
         src = frame if frame.flags.c_contiguous else np.ascontiguousarray(frame)
-        cv2.resize(src, (geo.new_w, geo.new_h), dst=self._resized, interpolation=cv2.INTER_LINEAR)
-        cv2.split(self._resized, self._planes)
-        region = self._tensor[0, :, geo.top : geo.top + geo.new_h, geo.left : geo.left + geo.new_w]
-        for channel, plane in zip(region, reversed(self._planes), strict=True):  # BGR -> RGB
+        cv2.resize(src, (geo.new_w, geo.new_h), dst=buffer.resized, interpolation=cv2.INTER_LINEAR)
+        cv2.split(buffer.resized, buffer.planes)
+        tensor = buffer.tensor
+        region = tensor[0, :, geo.top : geo.top + geo.new_h, geo.left : geo.left + geo.new_w]
+        for channel, plane in zip(region, reversed(buffer.planes), strict=True):  # BGR -> RGB
             np.multiply(plane, np.float32(1 / 255), out=channel)
-        return self._tensor
+        return tensor
 
     def run(self, tensor: F32) -> npt.NDArray[Any]:
         """The raw output; on OpenVINO it is valid until the next run."""
@@ -611,7 +655,16 @@ class YoloV8Detector:
         return Detection(x1, y1, x2, y2, score, class_id, label)
 
     def detect(self, frame: Frame) -> list[Detection]:
-        tensor = self.preprocess(frame.pixels)
+        """Uses the frame's prepared tensor when it is this detector's for these pixels."""
+        prepared = getattr(frame, "prepared", None)
+        if (
+            isinstance(prepared, PreparedInput)
+            and prepared.detector is self
+            and prepared.pixels is frame.pixels
+        ):
+            tensor = prepared.buffer.tensor
+        else:
+            tensor = self.preprocess(frame.pixels)
         return self.postprocess(self.run(tensor), frame.pixels.shape)
 
 

@@ -3,9 +3,9 @@
 For every video in <shared>/video (*.mp4, *.gif) and each resize mode, the fraction of frames
 with at least one person above a score threshold (0.5 as in SOURCES.md, and the paper's 0.65).
 Then the framework's own cost per 1280x720 frame: preprocess and postprocess, timed apart from
-session.run.
+the inference. Every runtime and precision side by side: fencekit_tools.bench.runtimes.
 
-    python -m fencekit_tools.bench.recall [--shared DIR] [--json out.json]
+    python -m fencekit_tools.bench.recall [--shared DIR] [--runtime R] [--json out.json]
 """
 
 from __future__ import annotations
@@ -56,13 +56,15 @@ def frames(path: Path) -> Iterator[npt.NDArray[np.uint8]]:
 
 
 def best_person_score(det: Any, frame: npt.NDArray[np.uint8]) -> float:
-    raw = det.session.run(None, {det.input_name: det.preprocess(frame)})[0]
+    raw = det.run(det.preprocess(frame))
     return max((d.score for d in det.postprocess(raw, frame.shape)), default=0.0)
 
 
-def recall(model: Path, shared: Path) -> list[dict[str, Any]]:
+def recall(model: Path, shared: Path, runtime: str) -> list[dict[str, Any]]:
     dets = {
-        r: build_plugin("detectors", "yolov8-onnx", model=model, resize=r, tau=FLOOR)
+        r: build_plugin(
+            "detectors", "yolov8-onnx", model=model, resize=r, tau=FLOOR, runtime=runtime
+        )
         for r in RESIZES
     }
     rows = []
@@ -98,7 +100,7 @@ def _median_ms(fn: Callable[[], object], n: int) -> float:
     return round(statistics.median(times) * 1e3, 3)
 
 
-def overhead(model: Path, shared: Path) -> list[dict[str, Any]]:
+def overhead(model: Path, shared: Path, runtime: str) -> list[dict[str, Any]]:
     """Median ms per 1280x720 frame at the default settings (zidane.jpg: two people)."""
     read = cv2.imread(str(shared / "images" / "zidane.jpg"))
     if read is None or read.shape[:2] != (720, 1280):
@@ -106,13 +108,12 @@ def overhead(model: Path, shared: Path) -> list[dict[str, Any]]:
     image: npt.NDArray[np.uint8] = np.asarray(read, dtype=np.uint8)
     rows = []
     for resize in RESIZES:
-        det = build_plugin("detectors", "yolov8-onnx", model=model, resize=resize)
+        det = build_plugin("detectors", "yolov8-onnx", model=model, resize=resize, runtime=runtime)
         tensor = det.preprocess(image)
-        raw = det.session.run(None, {det.input_name: tensor})[0]
-        feed = {det.input_name: tensor}
+        raw = det.run(tensor).copy()  # OpenVINO reuses its output buffer
         pre = _median_ms(partial(det.preprocess, image), 500)
         post = _median_ms(partial(det.postprocess, raw, image.shape), 500)
-        run = _median_ms(partial(det.session.run, None, feed), 30)
+        run = _median_ms(partial(det.run, tensor), 30)
         rows.append(
             {
                 "resize": resize,
@@ -120,6 +121,7 @@ def overhead(model: Path, shared: Path) -> list[dict[str, Any]]:
                 "postprocess_ms": post,
                 "framework_ms": round(pre + post, 3),
                 "session_run_ms": run,
+                "runtime": det.runtime.describe(),
                 "detections": len(det.postprocess(raw, image.shape)),
             }
         )
@@ -162,6 +164,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--model", type=Path, help="default: <shared>/models/yolov8n_int8.onnx")
     parser.add_argument("--json", type=Path, help="also write the results here")
     parser.add_argument("--overhead-only", action="store_true")
+    parser.add_argument(
+        "--runtime",
+        choices=("auto", "onnxruntime", "openvino"),
+        default="auto",
+        help="detector.runtime (auto keeps the int8 model on onnxruntime)",
+    )
     args = parser.parse_args(argv)
     model = args.model or args.shared / "models" / "yolov8n_int8.onnx"
     if not model.is_file():
@@ -172,8 +180,8 @@ def main(argv: list[str] | None = None) -> None:
         "onnxruntime": onnxruntime.__version__,
         "opencv": cv2.__version__,
         "model": model.name,
-        "overhead": overhead(model, args.shared),
-        "recall": [] if args.overhead_only else recall(model, args.shared),
+        "overhead": overhead(model, args.shared, args.runtime),
+        "recall": [] if args.overhead_only else recall(model, args.shared, args.runtime),
     }
     if args.json:
         args.json.write_text(json.dumps(result, indent=1) + "\n")
