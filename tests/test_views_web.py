@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import http.client
 import json
 import socket
@@ -62,8 +63,10 @@ def scenario(
 
 
 def watched(config: Config, realtime: bool = False) -> tuple[Pipeline, Views]:
-    """A pipeline and the views its telemetry section asks for."""
-    pipeline = Pipeline(config, realtime=realtime)
+    """A pipeline and the views its telemetry section asks for, fed from its on_frame hook
+    (the pipeline itself gets none), so they outlive the run for the test to ask."""
+    without = config.telemetry.model_copy(update={"web": None, "video": None})
+    pipeline = Pipeline(dataclasses.replace(config, telemetry=without), realtime=realtime)
     views = Views(
         config.telemetry,
         pipeline.stages.zoner,

@@ -164,7 +164,9 @@ class Views:
         return self._history
 
     def close(self) -> None:
-        """Draw the last frame, finish the video file, stop the web server."""
+        """Draw the last frame, finish the video file, stop the web server (once)."""
+        if self._closing.is_set():
+            return
         self._closing.set()
         self._wake.set()
         self._thread.join(CLOSE_WAIT_S)
