@@ -136,7 +136,7 @@ class TelemetryConfig(Section):
     )
     web: WebConfig | None = Field(
         None,
-        description="serve the live view, /status and /metrics over HTTP (true = the "
+        description="serve the live view, /status and /metrics over HTTP ({} = the "
         "defaults); null = off",
     )
 
@@ -146,11 +146,6 @@ class TelemetryConfig(Section):
         if video is not None and Path(video).suffix.lower() not in VIDEO_SUFFIXES:
             raise ValueError(f"must end in one of {', '.join(VIDEO_SUFFIXES)}, got {video!r}")
         return video
-
-    @field_validator("web", mode="before")
-    @classmethod
-    def _web_switch(cls, web: object) -> object:
-        return {} if web is True else None if web is False else web
 
 
 FAULT_KINDS: dict[str, tuple[str, ...]] = {

@@ -231,6 +231,8 @@ def test_serving_other_machines_needs_the_setting_and_a_token(tmp_path):
     with pytest.raises(ConfigError) as short:
         scenario(tmp_path, web={"token": "short-secret"})
     assert "short-secret" not in short.value.errors[0], "a token is never echoed"
+    shown = scenario(tmp_path, web={"token": TOKEN}).as_dict()["telemetry"]["web"]
+    assert shown["token"] == "**********", "nor printed by `fencekit validate --print`"
 
 
 def test_on_all_interfaces_without_the_token_it_is_401(tmp_path):
