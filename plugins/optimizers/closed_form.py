@@ -113,10 +113,11 @@ def answer_span(p: DurationProblem) -> tuple[float, float]:
     return min(max(low, p.d_min), p.d_max), min(max(high, p.d_min), p.d_max)
 
 
-MIN_SCALE = 1e-6
-"""Seconds per unit of x at least (or the half box, if narrower), so a one-point answer_span
-still gives a finite x, and the box in x is not narrower than OSQP's 1e-4, below which OSQP
-takes the bound row for an equality and a 1000 times larger rho."""
+SPAN_FLOOR = 1e-6
+"""Seconds added to answer_span's width in tolerances, so a one-point span has one."""
+MIN_SCALE = 1e-18
+"""Seconds per unit of x at least: keeps x finite (|x| <= 1e27, below OSQP's infinity 1e30)
+when answer_span is one point or subnormally narrow."""
 
 
 def rounding(p: DurationProblem) -> float:
@@ -131,12 +132,14 @@ class ScaledProblem(NamedTuple):
         s.t. x_min <= x <= x_max
 
     centered on answer_span and scaled by its half width or by the weighted mean's distance
-    from its center, whichever is larger. So |c| <= 1 and an interior d* has |x| <= 1
-    whatever the box, the weights or how far the targets lie outside, and the solvers'
-    tolerances are relative to the span: OSQP fixes its cost scaling at setup, and a q
-    of 1e4 there leaves ADMM's residuals unresolvable. J(d) = (alpha + beta) scale^2 (that
-    cost), so a multiplier of J is `mult_scale` times one of the scaled problem. A tuple,
-    being built once per solve on the control thread.
+    from its center, whichever is larger, at least MIN_SCALE.
+    So |c| <= 1 and an interior d* has |x| <= 1 whatever the box, the weights or how far the
+    targets lie outside, and the solvers' tolerances are relative to the span: OSQP fixes
+    its cost scaling at setup, and a q of 1e4 there leaves ADMM's residuals unresolvable.
+    Unless d* is on a bound the box in x is at least [-1, 1], wider than the 1e-4 below
+    which OSQP takes the bound row for an equality and a 1000 times larger rho.
+    J(d) = (alpha + beta) scale^2 (that cost), so a multiplier of J is `mult_scale` times
+    one of the scaled problem. A tuple, being built once per solve on the control thread.
     """
 
     wa: float
@@ -155,8 +158,7 @@ class ScaledProblem(NamedTuple):
         center = 0.5 * low + 0.5 * high
         wa, wb = alpha / (alpha + beta), beta / (alpha + beta)
         off = abs(wa * p.d_des + wb * p.d_prev - center)
-        half_box = 0.5 * p.d_max - 0.5 * p.d_min
-        scale = max(0.5 * high - 0.5 * low, off, min(MIN_SCALE, half_box))
+        scale = max(0.5 * high - 0.5 * low, off, MIN_SCALE)
         return cls(
             wa=wa,
             wb=wb,
@@ -205,11 +207,11 @@ def kkt_fault(
     if not (m_l >= 0 and m_u >= 0):
         return f"negative or non-finite multipliers ({sol.mult_lower}, {sol.mult_upper})"
     low, high = answer_span(p)
-    slack = tol * (high - low + m_l + m_u + MIN_SCALE) + rounding(p)
+    slack = tol * (high - low + m_l + m_u + SPAN_FLOOR) + rounding(p)
     residual = gradient(d, p, alpha, beta) / two_w - m_l + m_u
     if not abs(residual) <= slack:
         return f"stationarity residual {residual * two_w:.3g} at d = {d}"
-    near = tol * (high - low + MIN_SCALE) + rounding(p)
+    near = tol * (high - low + SPAN_FLOOR) + rounding(p)
     for name, m, gap in (("lower", m_l, d - p.d_min), ("upper", m_u, p.d_max - d)):
         if m > slack and gap > near:
             return f"multiplier {m * two_w:.3g} on the inactive {name} bound at d = {d}"
