@@ -18,8 +18,6 @@ import pytest
 
 from fencekit.testing import (
     DetectorRules,
-    PolicyRules,
-    RobotRules,
     build_plugin,
     check_detector,
     check_policy,
@@ -77,13 +75,6 @@ def test_polygon_example() -> None:
 
 
 # -------------------------------------------------------------------------------- policies
-NAN_NOW = (
-    "finding: a NaN `now` releases every hold (paper.py compares `now - last < hold`, False for "
-    "NaN, and stores last_stop/last_slow = NaN, so later holds are lost too)"
-)
-
-
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=NAN_NOW)
 @pytest.mark.parametrize(
     "options",
     [{}, {"t_buffer_s": 2.0, "stop_release_s": 0.0}],
@@ -92,24 +83,16 @@ NAN_NOW = (
 def test_paper_policy(options: dict[str, float]) -> None:
     settings = {"t_buffer_s": 3.0, "stop_release_s": 1.0, **options}
     holds = {Mode.STOP: settings["stop_release_s"], Mode.SLOW: settings["t_buffer_s"]}
-    with only_broken(PolicyRules.ODD_NOW):
-        check_policy(plugin_factory("policy", "paper", settings), holds=holds)
+    check_policy(plugin_factory("policy", "paper", settings), holds=holds)
 
 
 # ---------------------------------------------------------------------------------- robots
-EXECUTE_AFTER_CLOSE = "finding: execute() after close() returns instead of raising"
-
-
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=EXECUTE_AFTER_CLOSE)
 def test_log_robot(tmp_path: Path) -> None:
-    with only_broken(RobotRules.CLOSED):
-        check_robot(plugin_factory("robot", "log", {"output": str(tmp_path / "commands.jsonl")}))
+    check_robot(plugin_factory("robot", "log", {"output": str(tmp_path / "commands.jsonl")}))
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=EXECUTE_AFTER_CLOSE)
 def test_sim_robot() -> None:
-    with only_broken(RobotRules.CLOSED):
-        check_robot(plugin_factory("robot", "sim", {"stop_decel": 0.5}))
+    check_robot(plugin_factory("robot", "sim", {"stop_decel": 0.5}))
 
 
 def test_ur_rtde_robot_against_the_emulator() -> None:

@@ -39,6 +39,8 @@ class PaperPolicy:
         self.last_slow = -math.inf
 
     def decide(self, hits: list[ZoneHit], now: float, fault: str | None) -> Decision:
+        if not math.isfinite(now):
+            raise ValueError(f"paper policy: time must be finite, got {now!r}")
         demanded = max((h.level for h in hits), default=Mode.NORMAL)
         if fault is not None:
             demanded = Mode.STOP

@@ -12,7 +12,7 @@ from pydantic import Field
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import Command, Mode, Register, RobotBackend, RobotState
+from fencekit.types import Command, Mode, Register, RobotBackend, RobotState, StageFault
 
 
 class LogRobotSettings(PluginSettings):
@@ -34,8 +34,10 @@ class LogRobot:
         self.legs = 0
         self.leg_end: float | None = None
         self.now = 0.0
+        self.closed = False
 
     def connect(self) -> None:
+        self.closed = False
         if self.settings.output == "-":
             self._out = sys.stdout
         else:
@@ -44,6 +46,8 @@ class LogRobot:
             self._out = path.open("w", encoding="utf-8")
 
     def execute(self, command: Command) -> None:
+        if self.closed:
+            raise StageFault(f"log robot: {command.mode} command after close()")
         self._write({"command": command.as_dict(), "target": self.target})
         if command.mode == Mode.STOP:
             self.leg_end = None
@@ -75,6 +79,7 @@ class LogRobot:
         )
 
     def close(self) -> None:
+        self.closed = True
         if self._out is not None and self._out is not sys.stdout:
             self._out.close()
         self._out = None

@@ -201,6 +201,7 @@ class SimArm:
         self.delta = self.b - self.a
         self.length = float(np.max(np.abs(self.delta)))
         self._lock = threading.Lock()
+        self.closed = False
         self._reset()
 
     def _reset(self) -> None:
@@ -225,12 +226,15 @@ class SimArm:
 
     def connect(self) -> None:
         with self._lock:
+            self.closed = False
             self._reset()
 
     def close(self) -> None:
-        pass
+        self.closed = True
 
     def execute(self, command: Command) -> None:
+        if self.closed:
+            raise StageFault(f"sim arm: {command.mode} command after close()")
         if command.mode != Mode.STOP and (
             command.duration is None or not math.isfinite(command.duration) or command.duration <= 0
         ):
