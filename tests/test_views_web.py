@@ -173,8 +173,9 @@ def test_metrics_live_in_a_registry_of_their_own(finished, tmp_path):
 
 
 def _stages(tmp_path):
-    stages = Pipeline(scenario(tmp_path)).stages
-    return stages.zoner, stages.source
+    """A zoner and a source for views without a pipeline."""
+    config = scenario(tmp_path)
+    return config.stages["zoner"].build(), config.stages["source"].build()
 
 
 @pytest.mark.parametrize("method", ["POST", "PUT", "DELETE", "PATCH"])
@@ -348,3 +349,30 @@ def test_events_replay_the_recent_changes_once_then_the_status(finished):
     assert frames == sorted(set(frames)), "in order, none twice"
     assert {"normal", "slow", "stop"} <= {c["mode"] for c in changes}
     assert any("detector" in f for c in changes for f in c["faults"]), "the injected fault"
+
+
+def test_silent_connections_cannot_pile_up_threads(tmp_path):
+    from fencekit.views.web import connection_limit
+
+    config = scenario(tmp_path, web={"port": 0, "max_clients": 2})
+    views = Views(config.telemetry, *_stages(tmp_path))
+    limit = connection_limit(config.telemetry.web)
+    silent = [socket.create_connection(("127.0.0.1", views.web.port)) for _ in range(limit)]
+    try:
+        deadline = time.monotonic() + 5
+        while views.web.httpd.connections._value > 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        threads = threading.active_count()
+        with pytest.raises((ConnectionError, http.client.RemoteDisconnected)):
+            request(views.url + "status")
+        assert threading.active_count() <= threads, "the extra connection got no thread"
+        for sock in silent[:4]:
+            sock.close()
+        deadline = time.monotonic() + 5
+        while views.web.httpd.connections._value == 0 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert request(views.url + "status")[0] == 200, "served again once they are gone"
+    finally:
+        for sock in silent:
+            sock.close()
+        views.close()

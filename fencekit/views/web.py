@@ -195,13 +195,34 @@ def sse(kind: str, data: dict[str, Any]) -> bytes:
 
 
 class _Server(ThreadingHTTPServer):
+    """One thread per connection, but never more than a bound: sockets that open and say
+    nothing would otherwise each hold a thread for CLIENT_TIMEOUT_S."""
+
     daemon_threads = True
     allow_reuse_address = True
 
     def __init__(self, host: str, port: int, web: WebServer):
         self.address_family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.web = web
+        self.connections = threading.BoundedSemaphore(connection_limit(web.settings))
         super().__init__((host.strip("[]"), port), _Handler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        if not self.connections.acquire(blocking=False):
+            self.shutdown_request(request)  # too many at once: closed unanswered
+            return
+        super().process_request(request, client_address)
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.connections.release()
+
+
+def connection_limit(settings: WebConfig) -> int:
+    """Connections at once: every stream allowed, and as many again for plain requests."""
+    return 2 * settings.max_clients + 8
 
 
 class _Handler(BaseHTTPRequestHandler):
