@@ -48,7 +48,8 @@ def test_plugins_guide_covers_every_hook_and_links_the_reference():
 
 
 def test_the_guides_example_plugin_works_as_written(tmp_path, monkeypatch):
-    """docs/PLUGINS.md's detector, exactly as printed, registers, validates and detects."""
+    """docs/PLUGINS.md's detector, exactly as printed, registers, validates, detects and passes
+    the conformance kit, as the guide says it does."""
     import numpy as np
 
     from fencekit.config import ConfigError, parse_config
@@ -73,6 +74,9 @@ def test_the_guides_example_plugin_works_as_written(tmp_path, monkeypatch):
     moved[100:250, 300:360] = 220
     (person,) = detector.detect(Frame(moved, 30, 3.0))
     assert (person.x1, person.y1, person.x2, person.y2) == (300, 100, 360, 250)
+    from fencekit.testing import check_detector
+
+    check_detector(fencekit_motion_doc.MotionDetector(fencekit_motion_doc.MotionSettings()))
     try:
         parse_config({**base, "detector": {"plugin": "motion", "min_area_px": 0}}, registry)
     except ConfigError as exc:
