@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from typing import IO, Any
 
 BAR = 24
@@ -21,6 +22,19 @@ INTERVAL_S = 0.5
 def wanted(quiet: bool, source: Any) -> bool:
     """On a terminal, for a replay (a live source has no end to show), unless -q."""
     return not quiet and not source.live and sys.stdout.isatty() and sys.stderr.isatty()
+
+
+def for_run(pipeline: Any, quiet: bool, max_frames: int | None) -> AbstractContextManager[Any]:
+    """The progress line for a `fencekit run` when it is wanted, else nothing."""
+    source = pipeline.stages.source
+    if not wanted(quiet, source) or pipeline.config.telemetry.events == "-":
+        return nullcontext()
+
+    def total() -> int | None:
+        frames = source_length(source)
+        return min(frames, max_frames) if frames and max_frames else frames or max_frames
+
+    return Progress(lambda: (pipeline.stats.frames, pipeline.mode), total)
 
 
 def source_length(source: Any) -> int | None:
