@@ -359,14 +359,19 @@ class CvxpyOsqpSolver:
     def _plain(self, s: ScaledProblem) -> Raw:
         import cvxpy as cp
 
-        for param, value in zip(self.qp.params, theta_of(s), strict=True):
-            param.value = value
-        try:
-            self.qp.problem.solve(solver=cp.OSQP, warm_start=True, verbose=False, **self._options)
-        except cp.error.SolverError as exc:
-            return f"failed: {exc}", math.nan, math.nan, math.nan
         qp = self.qp
-        if qp.problem.status != cp.OPTIMAL or qp.x.value is None:
+        for param, value in zip(qp.params, theta_of(s), strict=True):
+            param.value = value
+        for warm_start in (True, False):  # a warm start far from the answer can stall ADMM
+            try:
+                qp.problem.solve(
+                    solver=cp.OSQP, warm_start=warm_start, verbose=False, **self._options
+                )
+            except cp.error.SolverError as exc:
+                return f"failed: {exc}", math.nan, math.nan, math.nan
+            if qp.problem.status == cp.OPTIMAL and qp.x.value is not None:
+                break
+        else:
             return str(qp.problem.status), math.nan, math.nan, math.nan
         y = float(qp.upper.dual_value) - float(qp.lower.dual_value)
         return "solved", float(qp.x.value), max(0.0, -y), max(0.0, y)

@@ -4,7 +4,9 @@ Half the steps replay the paper's run per move (normal, then a person in attenti
 critical and attention zones, then gone; d_prev is the last answer), half are random
 (d_des, d_prev) around the box, so bounds are active too. Every solver gets the same
 problems, built through the plugin registry as the pipeline builds them; the
-garbage collector is paused while a solver runs, as timeit does.
+garbage collector is paused while a solver runs, as timeit does. The solver modules
+import cvxpy, osqp and scipy only when a solver is built; that one-off cost is timed
+first (`lazy_import_ms`), so `build_ms` is the build alone.
 
     python -m fencekit_tools.bench.solver --steps 10000 --out bench_solver.json
 
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import importlib
 import json
 import platform
 import random
@@ -85,6 +88,10 @@ def _percentile(values: list[float], q: float) -> float:
 def run(steps: int = 10_000, seed: int = 0) -> dict[str, Any]:
     """Time every solver on the same sequence; returns the numbers printed by `main`."""
     registry = load_registry()
+    t0 = time.perf_counter()
+    for module in ("cvxpy", "osqp", "scipy.optimize"):
+        importlib.import_module(module)
+    lazy_import_ms = (time.perf_counter() - t0) * 1e3
     seq = problems(steps, seed)
     exact = [_exact(p) for p in seq]
     results: dict[str, dict[str, float]] = {}
@@ -108,7 +115,13 @@ def run(steps: int = 10_000, seed: int = 0) -> dict[str, Any]:
     slsqp = results["slsqp"]["median_us"]
     for row in results.values():
         row["speedup_vs_slsqp"] = slsqp / row["median_us"]
-    return {"steps": steps, "seed": seed, "environment": _environment(), "solvers": results}
+    return {
+        "steps": steps,
+        "seed": seed,
+        "environment": _environment(),
+        "lazy_import_ms": lazy_import_ms,
+        "solvers": results,
+    }
 
 
 def _environment() -> dict[str, str]:
@@ -120,6 +133,7 @@ def _environment() -> dict[str, str]:
 
 def _print(report: dict[str, Any]) -> None:
     print(f"{report['steps']} solves per solver; {report['environment']}")
+    print(f"importing cvxpy, osqp, scipy.optimize (first build): {report['lazy_import_ms']:.0f} ms")
     head = f"{'solver':<20}{'median µs':>11}{'p99 µs':>10}{'vs SLSQP':>10}{'max |d-cf|':>12}"
     print(head + f"{'failures':>10}{'build ms':>10}")
     for label, r in report["solvers"].items():
