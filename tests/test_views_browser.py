@@ -30,12 +30,12 @@ ARGS = [
     "--no-first-run",
 ]
 T_BUFFER = 1.0
-WALK_IN_AND_OUT = [  # attention, then critical from ~1.4 s to ~3.15 s, gone at 3.4 s
-    [1.0, -60, 200],
-    [1.4, 100, 200],
-    [1.8, 320, 200],
-    [2.8, 320, 200],
-    [3.4, 700, 200],
+WALK_IN_AND_OUT = [  # attention, critical from ~0.8 s to ~1.9 s, gone at 2.1 s
+    [0.3, -60, 200],
+    [0.6, 100, 200],
+    [0.9, 320, 200],
+    [1.6, 320, 200],
+    [2.1, 700, 200],
 ]
 RECORD_BANNER = """
 window.__banner = [];
@@ -76,7 +76,7 @@ def test_the_page_follows_a_person_into_the_critical_zone_and_out(chromium, tmp_
     config = scenario(
         tmp_path,
         fps=15,
-        duration=6.0,
+        duration=3.8,  # NORMAL again at 2.1 s + T_buffer
         walk=WALK_IN_AND_OUT,
         t_buffer_s=T_BUFFER,
         web={"port": 0, "fps": 15},
@@ -124,7 +124,7 @@ def test_the_page_follows_a_person_into_the_critical_zone_and_out(chromium, tmp_
 
 def test_with_a_token_the_page_passes_it_to_the_stream_and_the_events(chromium, tmp_path):
     token = "browser-token-0123456789"
-    config = scenario(tmp_path, duration=3.0, web={"port": 0, "token": token})
+    config = scenario(tmp_path, duration=2.0, web={"port": 0, "token": token})
     pipeline, views = watched(config, realtime=True)
     run = threading.Thread(target=pipeline.run, name="test-run")
     page = chromium.new_page()

@@ -88,13 +88,13 @@ def test_a_renderer_that_raises_or_hangs_never_reaches_the_loop(tmp_path, monkey
         raise RuntimeError("drawing failed")
 
     monkeypatch.setattr(overlay, "render", broken)
-    pipeline, views = watched(scenario(tmp_path, web={"port": 0}), realtime=True)
+    pipeline, views = watched(scenario(tmp_path, duration=2.5, web={"port": 0}), realtime=True)
     results = recorded(pipeline)
     summary = pipeline.run()
     settle(views, results)
     status = request(views.url + "status")[0]
     views.close()
-    assert decisions(results) == plain_decisions(tmp_path)
+    assert decisions(results) == plain_decisions(tmp_path, duration=2.5)
     assert summary["faults"] == {} and pipeline._trips == 0
     assert "render" in views.disabled and status == 200, "the rest of the web view still serves"
 

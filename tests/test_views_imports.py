@@ -8,30 +8,24 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAVY = ("fencekit.views", "cv2", "prometheus_client", "playwright")
-
-
-def loaded_after(code: str) -> set[str]:
-    script = f"import sys\n{code}\nprint('\\n'.join(sorted(sys.modules)))"
-    out = subprocess.run(
-        [sys.executable, "-c", script], capture_output=True, text=True, check=True, cwd=ROOT
-    )
-    return set(out.stdout.split())
-
-
-def test_the_core_and_the_cli_load_no_view():
-    loaded = loaded_after("import fencekit.pipeline, fencekit.config, fencekit.cli")
-    assert not {m for m in loaded if m.startswith(HEAVY)}
-
-
-def test_a_pipeline_without_video_or_web_builds_no_view():
-    code = """
+PROGRAM = """
+import sys
+import fencekit.pipeline, fencekit.config, fencekit.cli
+print(" ".join(sys.modules))
 from fencekit.config import parse_config
 from fencekit.pipeline import Pipeline
 from fencekit.registry import load_registry
 walk = [{"size": [10, 10], "path": [[0, 5, 5], [1, 6, 6]]}]
 data = {"source": {"plugin": "scenario", "people": walk}, "detector": "simulated"}
-config = parse_config(data, load_registry())
-Pipeline(config)
+Pipeline(parse_config(data, load_registry()))
+print(" ".join(sys.modules))
 """
-    loaded = loaded_after(code)
-    assert not {m for m in loaded if m.startswith(("fencekit.views", "prometheus_client"))}
+
+
+def test_the_core_the_cli_and_a_pipeline_without_video_or_web_load_no_view():
+    out = subprocess.run(
+        [sys.executable, "-c", PROGRAM], capture_output=True, text=True, check=True, cwd=ROOT
+    )
+    imported, built = (line.split() for line in out.stdout.splitlines())
+    assert not [m for m in imported if m.startswith(HEAVY)]
+    assert not [m for m in built if m.startswith(("fencekit.views", "prometheus_client"))]

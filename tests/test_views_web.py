@@ -284,11 +284,12 @@ def stalled_client(url: str) -> socket.socket:
 
 
 def test_twenty_browsers_and_a_stalled_one_do_not_touch_the_control_loop(tmp_path):
-    plain = Pipeline(scenario(tmp_path / "plain", size=(1280, 720)))
+    plain = Pipeline(scenario(tmp_path / "plain", duration=3.0, size=(1280, 720)))
     expected = recorded(plain)
     plain.run()
 
-    config = scenario(tmp_path, size=(1280, 720), web={"port": 0, "fps": 20, "jpeg_quality": 95})
+    web = {"port": 0, "fps": 20, "jpeg_quality": 95}
+    config = scenario(tmp_path, duration=3.0, size=(1280, 720), web=web)
     pipeline, views = watched(config, realtime=True)
     results = recorded(pipeline)
     stalled = [stalled_client(views.url) for _ in range(2)]
