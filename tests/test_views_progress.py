@@ -8,7 +8,6 @@ import itertools
 from fencekit_plugins.sources.scenario import ScenarioSettings, ScenarioSource
 from test_views_web import scenario
 
-from fencekit.pipeline import Pipeline
 from fencekit.types import Mode
 from fencekit.views import progress
 
@@ -31,7 +30,7 @@ def test_drawn_from_its_own_thread_and_ended_with_a_newline():
 
 
 def test_only_on_a_terminal_for_a_replay_and_never_with_quiet(tmp_path, monkeypatch):
-    source = Pipeline(scenario(tmp_path)).stages.source
+    source = scenario(tmp_path).stages["source"].build()
     assert not progress.wanted(False, source), "pytest captures stdout: not a terminal"
     monkeypatch.setattr("sys.stdout.isatty", lambda: True, raising=False)
     monkeypatch.setattr("sys.stderr.isatty", lambda: True, raising=False)

@@ -17,6 +17,8 @@ from typing import IO, Any
 
 BAR = 24
 INTERVAL_S = 0.5
+POLL_S = 0.02
+"""How often the first frame is looked for: the length is asked while the source is open."""
 
 
 def wanted(quiet: bool, source: Any) -> bool:
@@ -83,14 +85,17 @@ class Progress:
         self._draw(final=True)
 
     def _run(self) -> None:
-        while not self._stop.wait(self.interval_s):
-            self._draw()
+        drawn = 0.0
+        while not self._stop.wait(POLL_S):
+            if self._known is None and self.state()[0] > 0:
+                self._known = self.total()  # now, while the source is open
+            if time.monotonic() - drawn >= self.interval_s:
+                self._draw()
+                drawn = time.monotonic()
 
     def _draw(self, final: bool = False) -> None:
         try:
             frames, mode = self.state()
-            if frames > 0 and self._known is None:
-                self._known = self.total()
             line = render_line(frames, self._known, time.monotonic() - self._start, mode)
             width = shutil.get_terminal_size((100, 20)).columns - 1
             self.out.write("\r\x1b[2K" + line[:width] + ("\n" if final else ""))
