@@ -77,12 +77,12 @@ class Views:
         telemetry: TelemetryConfig,
         zoner: Zoner,
         source: Source,
-        counters: Callable[[], tuple[int, int]] | None = None,
+        counts: Callable[[], tuple[int, int]] | None = None,
     ):
-        """`counters()` gives (frames dropped by the live capture, watchdog trips)."""
+        """`counts()` gives (frames dropped by the live capture, watchdog trips)."""
         self.zoner = zoner
         self.source = source
-        self.counters = counters
+        self.counts = counts
         self.published = 0
         self.lost = 0
         self.rendered = 0
@@ -233,7 +233,7 @@ class Views:
         if self._last is not None:
             self._status = self._make_status(self._last)
         if self.metrics is not None:
-            dropped, trips = self.counters() if self.counters is not None else (0, 0)
+            dropped, trips = self.counts() if self.counts is not None else (0, 0)
             clients = self.web.clients() if self.web is not None else 0
             skipped = max(0, self.published - self.rendered)
             self._guard("metrics", self.metrics.count, dropped, skipped, trips, clients)
