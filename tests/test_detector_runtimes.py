@@ -130,9 +130,8 @@ def test_auto_runs_a_float_graph_on_openvino(models: Any, caplog: pytest.LogCapt
     assert isinstance(det.runtime, OpenVinoRuntime)
     assert det.runtime_reason == "auto: float graph and openvino is installed"
     (line,) = [r.getMessage() for r in caplog.records if r.levelno == logging.INFO]
-    for part in ("runtime openvino", "device CPU", f"precision {det.runtime.precision}", "threads"):
-        assert part in line
-    assert "auto: float graph and openvino is installed" in line
+    assert "runtime openvino (auto: float graph and openvino is installed), device CPU" in line
+    assert f"precision {det.runtime.precision} (" in line and "threads" in line
 
 
 def test_auto_keeps_a_quantized_graph_on_onnxruntime(
@@ -144,7 +143,8 @@ def test_auto_keeps_a_quantized_graph_on_onnxruntime(
     assert det.runtime_reason == (
         "auto: quantized graph (ConvInteger, DynamicQuantizeLinear), which OpenVINO runs slower"
     )
-    assert "runtime onnxruntime, providers ['CPUExecutionProvider']" in caplog.text
+    assert "runtime onnxruntime (auto: quantized graph" in caplog.text
+    assert "providers ['CPUExecutionProvider'], threads intra 2 inter 0" in caplog.text
     (d,) = det.detect(_frame())
     assert d.score == pytest.approx(0.9, abs=1e-5)
 

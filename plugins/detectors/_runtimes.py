@@ -77,7 +77,7 @@ class Runtime(Protocol):
         ...
 
     def describe(self) -> str:
-        """What the log line says about the runtime: providers or device, precision, threads."""
+        """For the log line: providers or device, precision, threads."""
         ...
 
 
@@ -203,7 +203,7 @@ class OnnxRuntime:
     def describe(self) -> str:
         s = self.settings
         return (
-            f"runtime onnxruntime, providers {self.session.get_providers()}, "
+            f"providers {self.session.get_providers()}, "
             f"threads intra {s.intra_op_threads} inter {s.inter_op_threads}"
         )
 
@@ -272,7 +272,7 @@ class OpenVinoRuntime:
 
     def describe(self) -> str:
         return (
-            f"runtime openvino, device CPU, precision {self.precision} "
+            f"device CPU, precision {self.precision} "
             f"({self.precision_reason}), threads {self.threads}"
         )
 

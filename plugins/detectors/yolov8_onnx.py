@@ -509,7 +509,7 @@ class YoloV8Detector:
         resize = "letterbox (pad 114, centred)" if s.resize == "letterbox" else "stretch"
         log.info(
             "yolov8-onnx: model %s, input %dx%d (HxW), output %s, score mode %s (%s), "
-            "resize %s, tau %g, classes %s, nms_iou %g, %s (%s)",
+            "resize %s, tau %g, classes %s, nms_iou %g, runtime %s (%s), %s",
             self.model_path,
             *self.input_size,
             list(self._output_shape),
@@ -519,8 +519,9 @@ class YoloV8Detector:
             s.tau,
             s.classes,
             s.nms_iou,
-            self.runtime.describe(),
+            self.runtime.name,
             self.runtime_reason,
+            self.runtime.describe(),
         )
 
     # --- per frame ---
