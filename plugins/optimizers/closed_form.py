@@ -103,26 +103,11 @@ def pinned(p: DurationProblem, alpha: float, beta: float) -> Solution:
     return Solution(p.d_min, "optimal", *stationarity_multipliers(p.d_min, p, alpha, beta))
 
 
-def answer_span(p: DurationProblem) -> tuple[float, float]:
-    """The interval d* lies in whatever the weights: [d_des, d_prev] (either order) clipped.
-
-    d* is the clipped weighted mean of d_des and d_prev, so it lies between the two, in the
-    box; solvers scale to this interval and tolerances are relative to its width.
-    """
-    low, high = sorted((p.d_des, p.d_prev))
-    return min(max(low, p.d_min), p.d_max), min(max(high, p.d_min), p.d_max)
-
-
 SPAN_FLOOR = 1e-6
-"""Seconds added to answer_span's width in tolerances, so a one-point span has one."""
+"""Seconds added to the span's width in tolerances, so a one-point span has one."""
 MIN_SCALE = 1e-18
 """Seconds per unit of x at least: keeps x finite (|x| <= 1e27, below OSQP's infinity 1e30)
-when answer_span is one point or subnormally narrow."""
-
-
-def rounding(p: DurationProblem) -> float:
-    """Seconds of rounding in d* and its gradient that no solver avoids: ~4 ulps of the inputs."""
-    return 1e-15 * (abs(p.d_des) + abs(p.d_prev) + abs(p.d_min) + abs(p.d_max))
+when the span is one point or subnormally narrow."""
 
 
 class ScaledProblem(NamedTuple):
@@ -131,13 +116,14 @@ class ScaledProblem(NamedTuple):
         min wa (x - t_des)^2 + wb (x - t_prev)^2 = x^2 - 2 c x + const
         s.t. x_min <= x <= x_max
 
-    centered on answer_span and scaled by its half width or by the weighted mean's distance
-    from its center, whichever is larger, at least MIN_SCALE.
-    So |c| <= 1 and an interior d* has |x| <= 1 whatever the box, the weights or how far the
-    targets lie outside, and the solvers' tolerances are relative to the span: OSQP fixes
-    its cost scaling at setup, and a q of 1e4 there leaves ADMM's residuals unresolvable.
-    Unless d* is on a bound the box in x is at least [-1, 1], wider than the 1e-4 below
-    which OSQP takes the bound row for an equality and a 1000 times larger rho.
+    centered on the span, the interval d* lies in whatever the weights ([d_des, d_prev] in
+    either order, clipped into the box), and scaled by its half width or by the weighted
+    mean's distance from its center, whichever is larger, at least MIN_SCALE. So |c| <= 1
+    and an interior d* has |x| <= 1 whatever the box, the weights or how far the targets
+    lie outside, and the solvers' tolerances are relative to the span (`span`, in x): OSQP
+    fixes its cost scaling at setup, and a q of 1e4 there leaves ADMM's residuals
+    unresolvable. Unless d* is on a bound the box in x is at least [-1, 1], wider than the
+    1e-4 below which OSQP takes the bound row for an equality and a 1000 times larger rho.
     J(d) = (alpha + beta) scale^2 (that cost), so a multiplier of J is `mult_scale` times
     one of the scaled problem. A tuple, being built once per solve on the control thread.
     """
@@ -151,24 +137,31 @@ class ScaledProblem(NamedTuple):
     center: float
     scale: float
     mult_scale: float
+    span: float
+    noise: float
 
     @classmethod
     def of(cls, p: DurationProblem, alpha: float, beta: float) -> ScaledProblem:
-        low, high = answer_span(p)
+        d_des, d_prev, d_min, d_max = p.d_des, p.d_prev, p.d_min, p.d_max
+        low, high = (d_des, d_prev) if d_des <= d_prev else (d_prev, d_des)  # the span
+        low, high = min(max(low, d_min), d_max), min(max(high, d_min), d_max)
         center = 0.5 * low + 0.5 * high
-        wa, wb = alpha / (alpha + beta), beta / (alpha + beta)
-        off = abs(wa * p.d_des + wb * p.d_prev - center)
-        scale = max(0.5 * high - 0.5 * low, off, MIN_SCALE)
+        weight = alpha + beta
+        wa, wb = alpha / weight, beta / weight
+        scale = max(0.5 * high - 0.5 * low, abs(wa * d_des + wb * d_prev - center), MIN_SCALE)
+        noise = 1e-15 * (abs(d_des) + abs(d_prev) + d_min + d_max)  # ~4 ulps of the inputs
         return cls(
-            wa=wa,
-            wb=wb,
-            t_des=(p.d_des - center) / scale,
-            t_prev=(p.d_prev - center) / scale,
-            x_min=(p.d_min - center) / scale,
-            x_max=(p.d_max - center) / scale,
-            center=center,
-            scale=scale,
-            mult_scale=(alpha + beta) * scale,
+            wa,
+            wb,
+            (d_des - center) / scale,
+            (d_prev - center) / scale,
+            (d_min - center) / scale,
+            (d_max - center) / scale,
+            center,
+            scale,
+            weight * scale,
+            (high - low + SPAN_FLOOR) / scale,
+            noise / scale,
         )
 
     @property
@@ -176,46 +169,35 @@ class ScaledProblem(NamedTuple):
         """c of x^2 - 2 c x: the cost's linear coefficient (over -2)."""
         return self.wa * self.t_des + self.wb * self.t_prev
 
-    def seconds(self, x: float, p: DurationProblem, snap: float, toward: float) -> float:
-        """d for x; exactly the bound on the side `toward` points to when x is within `snap`.
+    def answer(
+        self, p: DurationProblem, x: float, y_lower: float, y_upper: float, snap: float, tol: float
+    ) -> Solution | str:
+        """The certified Solution for a solver's x and bound duals y >= 0 of x^2 - 2 c x, or
+        why it is not a KKT point of the scaled QP to `tol`.
 
-        `toward` is the solver's own active side (the sign of its bound dual, or of the
-        descent direction): the box in x can be narrower than `snap` when d* is on a bound
-        and the mean far off, so nearness alone cannot tell which bound.
+        x within `snap` of the bound its dual marks active is that bound exactly (the box in x
+        can be narrower than `snap` when d* is on a bound and the mean far off, so nearness
+        alone cannot tell which). The certificate, in x over the span, with the inputs'
+        rounding as a floor: stationarity x - c + (y_upper - y_lower) / 2 = 0, and a dual
+        above that noise only on its bound.
         """
-        if toward > 0 and x >= self.x_max - snap:
-            return p.d_max
-        if toward < 0 and x <= self.x_min + snap:
-            return p.d_min
-        return min(max(self.center + self.scale * x, p.d_min), p.d_max)
-
-
-def kkt_fault(
-    sol: Solution, p: DurationProblem, alpha: float, beta: float, tol: float
-) -> str | None:
-    """Why `sol` is not a KKT point of the QP to `tol`, or None.
-
-    The certificate iterative solvers pass before they say "optimal": d in the box, mu >= 0,
-    stationarity grad - mu_lower + mu_upper = 0, and a multiplier above the noise only on
-    its bound. In seconds (grad / 2 (alpha + beta)), relative to answer_span plus the
-    multipliers, with the inputs' rounding as an absolute floor.
-    """
-    d, two_w = sol.d, 2 * (alpha + beta)
-    if d is None or not p.d_min <= d <= p.d_max:
-        return f"d = {d} is outside [{p.d_min}, {p.d_max}]"
-    m_l, m_u = sol.mult_lower / two_w, sol.mult_upper / two_w
-    if not (m_l >= 0 and m_u >= 0):
-        return f"negative or non-finite multipliers ({sol.mult_lower}, {sol.mult_upper})"
-    low, high = answer_span(p)
-    slack = tol * (high - low + m_l + m_u + SPAN_FLOOR) + rounding(p)
-    residual = gradient(d, p, alpha, beta) / two_w - m_l + m_u
-    if not abs(residual) <= slack:
-        return f"stationarity residual {residual * two_w:.3g} at d = {d}"
-    near = tol * (high - low + SPAN_FLOOR) + rounding(p)
-    for name, m, gap in (("lower", m_l, d - p.d_min), ("upper", m_u, p.d_max - d)):
-        if m > slack and gap > near:
-            return f"multiplier {m * two_w:.3g} on the inactive {name} bound at d = {d}"
-    return None
+        if y_upper > y_lower and x >= self.x_max - snap:
+            x, d = self.x_max, p.d_max
+        elif y_lower > y_upper and x <= self.x_min + snap:
+            x, d = self.x_min, p.d_min
+        else:
+            x = min(max(x, self.x_min), self.x_max)
+            d = min(max(self.center + self.scale * x, p.d_min), p.d_max)
+        slack = tol * (self.span + 0.5 * (y_lower + y_upper)) + self.noise
+        residual = x - self.linear + 0.5 * (y_upper - y_lower)
+        if not abs(residual) <= slack:  # also NaN
+            return f"stationarity residual {residual:.3g} (of the span {self.span:.3g}) at d = {d}"
+        near = tol * self.span + self.noise
+        if (0.5 * y_lower > slack and x - self.x_min > near) or (
+            0.5 * y_upper > slack and self.x_max - x > near
+        ):
+            return f"a bound dual ({y_lower}, {y_upper}) off its bound at d = {d}"
+        return Solution(d, "optimal", self.mult_scale * y_lower, self.mult_scale * y_upper)
 
 
 def solve_closed_form(p: DurationProblem, alpha: float, beta: float) -> Solution:

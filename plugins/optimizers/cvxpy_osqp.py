@@ -27,7 +27,7 @@ from pydantic import Field
 from fencekit import hookimpl
 from fencekit.types import DurationProblem, FencekitError, Solution
 
-from .closed_form import QPWeights, ScaledProblem, kkt_fault, pinned, problem_fault
+from .closed_form import QPWeights, ScaledProblem, pinned, problem_fault
 
 if TYPE_CHECKING:
     import cvxpy as cp
@@ -51,7 +51,7 @@ CVXPY's two one-sided bound rows ADMM stalls below ~1e-5 (a box narrower than 1e
 weighted mean ~1e4 box widths outside the box); the fast path's one row has no such limit."""
 
 CERTIFY_TOL = 1e-7
-"""KKT tolerance (relative to the box, closed_form.kkt_fault) an answer must meet to be optimal."""
+"""KKT tolerance (of the span, ScaledProblem.answer) an answer must meet to be optimal."""
 
 
 class CvxpyOsqpSettings(QPWeights):
@@ -281,16 +281,22 @@ class FastOsqp:
                 "set use_fast_path: false"
             )
         self._wrapper = solver  # owns the extension object
-        self._n, self._m = n, m
+        self._rows = [
+            (o, *g) for o, g in zip(form.offset.tolist(), form.gain.tolist(), strict=True)
+        ]
+        self._vec = np.empty(n + 2 * m)
+        self._q, self._l, self._u = self._vec[:n], self._vec[n : n + m], self._vec[n + m :]
         self._raw = raw
         self._solved = int(osqp.SolverStatus.OSQP_SOLVED)
         self._cold = (np.zeros(n), np.zeros(m))
 
     def __call__(self, theta: tuple[float, float, float, float]) -> Raw:
-        f, n, m = self.form, self._n, self._m
-        vec = f.offset + f.gain @ np.array(theta)
-        raw = self._raw
-        if raw.update_data_vec(q=vec[:n], l=vec[n : n + m], u=vec[n + m :]) != 0:
+        t0, t1, t2, t3 = theta
+        vec = self._vec  # [q; l; u] = offset + gain @ theta, in place: q, l, u are its views
+        for i, (o, g0, g1, g2, g3) in enumerate(self._rows):
+            vec[i] = o + g0 * t0 + g1 * t1 + g2 * t2 + g3 * t3
+        raw, f = self._raw, self.form
+        if raw.update_data_vec(q=self._q, l=self._l, u=self._u) != 0:
             return "data update rejected", math.nan, math.nan, math.nan
         raw.solve()
         info = raw.info
@@ -383,11 +389,12 @@ class CvxpyOsqpSolver:
         snap = 10 * self.settings.eps_abs
         if not s.x_min - snap <= x <= s.x_max + snap:  # also NaN
             return Solution(None, f"{who} answer x = {x} is outside [{s.x_min}, {s.x_max}]")
-        a, b = self.settings.alpha, self.settings.beta
-        d = s.seconds(x, p, snap, y_upper - y_lower)
-        sol = Solution(d, "optimal", s.mult_scale * y_lower, s.mult_scale * y_upper)
-        fault = kkt_fault(sol, p, a, b, CERTIFY_TOL)
-        return Solution(None, f"{who} answer fails KKT for {p}: {fault}") if fault else sol
+        sol = s.answer(p, x, y_lower, y_upper, snap, CERTIFY_TOL)
+        return (
+            Solution(None, f"{who} answer fails KKT for {p}: {sol}")
+            if isinstance(sol, str)
+            else sol
+        )
 
     def _compile(self) -> None:
         """Canonicalise now, so the first move does not wait ~20 ms for CVXPY."""

@@ -14,10 +14,8 @@ from fencekit.types import DurationProblem, Solution
 from .closed_form import (
     QPWeights,
     ScaledProblem,
-    kkt_fault,
     pinned,
     problem_fault,
-    stationarity_multipliers,
 )
 
 Vector = npt.NDArray[np.float64]
@@ -25,7 +23,7 @@ Vector = npt.NDArray[np.float64]
 ACTIVE_TOL = 1e-12
 """Distance in x (a fraction of closed_form.answer_span) at which a bound counts as active."""
 CERTIFY_TOL = 1e-7
-"""KKT tolerance (relative to the box, closed_form.kkt_fault) an answer must meet to be optimal."""
+"""KKT tolerance (of the span, ScaledProblem.answer) an answer must meet to be optimal."""
 
 
 class SlsqpSettings(QPWeights):
@@ -103,10 +101,15 @@ class SlsqpSolver:
         x = float(res.x[0])
         if not s.x_min - ACTIVE_TOL <= x <= s.x_max + ACTIVE_TOL:  # also NaN
             return Solution(None, f"slsqp answer x = {x} is outside [{s.x_min}, {s.x_max}]")
-        d = s.seconds(x, p, ACTIVE_TOL, c - x)
-        sol = Solution(d, "optimal", *stationarity_multipliers(d, p, a, b))
-        fault = kkt_fault(sol, p, a, b, CERTIFY_TOL)
-        return Solution(None, f"slsqp answer fails KKT for {p}: {fault}") if fault else sol
+        # duals of x^2 - 2 c x from stationarity at a bound x has reached, 0 elsewhere
+        y_lower = max(2 * (s.x_min - c), 0.0) if x <= s.x_min + ACTIVE_TOL else 0.0
+        y_upper = max(2 * (c - s.x_max), 0.0) if x >= s.x_max - ACTIVE_TOL else 0.0
+        sol = s.answer(p, x, y_lower, y_upper, ACTIVE_TOL, CERTIFY_TOL)
+        return (
+            Solution(None, f"slsqp answer fails KKT for {p}: {sol}")
+            if isinstance(sol, str)
+            else sol
+        )
 
 
 @hookimpl
