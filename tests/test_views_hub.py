@@ -118,3 +118,15 @@ def test_publish_never_raises_whatever_it_is_given(tmp_path):
         views.publish("not a result")  # type: ignore[arg-type]
     finally:
         views.close()
+
+
+def test_the_loops_own_counts_reach_the_metrics(tmp_path):
+    pipeline, views = watched(scenario(tmp_path, duration=1.0, web={"port": 0}))
+    views.counts = lambda: (7, 3)  # frames the capture dropped, watchdog trips
+    results = recorded(pipeline)
+    pipeline.run()
+    settle(views, results)
+    metrics = request(views.url + "metrics")[2].decode()
+    views.close()
+    assert 'fencekit_dropped_frames_total{where="capture"} 7.0' in metrics
+    assert "fencekit_watchdog_trips_total 3.0" in metrics
