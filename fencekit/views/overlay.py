@@ -7,15 +7,12 @@ third-party zoner's zones are drawn without any change here.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from fencekit.types import Mode
-
-log = logging.getLogger("fencekit.views")
 
 COLOURS: dict[Mode, tuple[int, int, int]] = {
     Mode.NORMAL: (80, 175, 76),  # BGR: green
