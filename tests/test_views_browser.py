@@ -48,6 +48,13 @@ document.addEventListener("DOMContentLoaded", () => {
   }).observe(banner, {attributeFilter: ["data-mode"]});
 });
 """
+CHART_PIXELS = """() => {
+  const chart = document.getElementById("chart");
+  const rgba = chart.getContext("2d").getImageData(0, 0, chart.width, chart.height).data;
+  let drawn = 0;
+  for (let i = 3; i < rgba.length; i += 4) if (rgba[i] > 0) drawn++;
+  return drawn;
+}"""
 STOP_THEN_NORMAL = """() => window.__banner.some(
   (b, i) => b.mode === "NORMAL" && window.__banner.slice(0, i).some((a) => a.mode === "STOP"))"""
 
@@ -99,6 +106,7 @@ def test_the_page_follows_a_person_into_the_critical_zone_and_out(chromium, tmp_
         until(page, STOP_THEN_NORMAL)
         page.screenshot(path=tmp_path / "normal-again.png")
         banner = page.evaluate("() => window.__banner")
+        charted = page.evaluate(CHART_PIXELS)
         events = page.locator("#events li").all_inner_texts()
     finally:
         run.join(30)
@@ -117,6 +125,7 @@ def test_the_page_follows_a_person_into_the_critical_zone_and_out(chromium, tmp_
     assert released - last_seen >= T_BUFFER - 1e-9, "the pipeline waited T_buffer"
     assert normal_again["t"] >= released, "the page never shows NORMAL before the pipeline"
     assert any("STOP" in e for e in events), events
+    assert charted > 1000, "the chart of d* and latency is drawn"
     assert (tmp_path / "stop.png").stat().st_size > 10_000
     if target := os.environ.get("FENCEKIT_VIEW_SCREENSHOT"):
         shutil.copy(tmp_path / "stop.png", target)
