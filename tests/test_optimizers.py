@@ -178,25 +178,46 @@ class OptimalWithoutField:
         return Solution(None, "cannot")
 
 
+class MultipliersOnInactiveBounds:
+    """Stationary (the two cancel) but not complementary."""
+
+    def solve(self, p: DurationProblem) -> Solution:
+        sol = solve_closed_form(p, 1.0, 0.85)
+        return replace(sol, mult_lower=sol.mult_lower + 1.0, mult_upper=sol.mult_upper + 1.0)
+
+
+class SlightlyOff:
+    """0.1 µs off inside the box: a KKT point to 1e-6, not the optimum to 1e-9."""
+
+    def solve(self, p: DurationProblem) -> Solution:
+        sol = solve_closed_form(p, 1.0, 0.85)
+        if sol.d is None or not p.d_min < sol.d + 1e-7 < p.d_max:
+            return sol
+        return replace(sol, d=sol.d + 1e-7)
+
+
 @pytest.mark.parametrize(
     ("solver", "qp", "message"),
     [
         (StopsEarly(), True, "stationarity.*at d = 5.0"),
-        (LeavesTheBox(), False, "outside [4.0, 11.0]"),
+        (MultipliersOnInactiveBounds(), True, "complementary slackness: mu_(lower|upper)"),
+        (SlightlyOff(), True, "closed form 7.70270270"),
+        (LeavesTheBox(), False, "outside \\[4.0, 11.0\\]"),
         (OptimalWithoutField(), False, "does not name d_des"),
     ],
 )
 def test_the_kit_catches_broken_solvers(solver: Any, qp: bool, message: str) -> None:
-    with pytest.raises(AssertionError, match=message.replace("[", r"\[")) as info:
+    with pytest.raises(AssertionError, match=message) as info:
         check_duration_solver(
             lambda alpha, beta: solver,
             qp=qp,
+            rtol=1e-9,
             weights=st.just((1.0, 0.85)),
             edge_weights=[(1.0, 0.85)],
             domain_edges=False,
             max_examples=5,
         )
-    assert "DurationProblem(" in str(info.value) or "on DurationProblem" in str(info.value)
+    assert "on DurationProblem(" in str(info.value), "the message names the problem"
 
 
 # --- the issue's failures, as they were found ------------------------------------------------
@@ -375,6 +396,34 @@ def test_an_osqp_answer_that_fails_kkt_is_refused() -> None:
     on_the_wrong_bound = ("solved", s.x_max, 0.0, 1.0)
     sol = solver._answer(p, s, on_the_wrong_bound, "osqp")
     assert sol.d is None and "fails KKT" in sol.status
+    duals_on_both_inactive_bounds = ("solved", s.linear, 1.0, 1.0)  # stationary, not slack
+    sol = solver._answer(p, s, duals_on_both_inactive_bounds, "osqp")
+    assert sol.d is None and "off its bound" in sol.status
+
+
+@pytest.mark.filterwarnings("ignore:Solution may be inaccurate")
+def test_plain_path_solves_again_cold_when_the_warm_start_stalls() -> None:
+    """Found by the kit: after a far-off problem, CVXPY's warm start left ADMM at max_iter."""
+    solver = CvxpyOsqpSolver(CvxpyOsqpSettings(alpha=1e-6, beta=1e6, use_fast_path=False))
+    assert solver.solve(DurationProblem(5.03e8, 1.43e7, 4.0, 4.93e7)).ok
+    p = DurationProblem(74.0078757879918, 0.9999999999999994, 74.0077827138054, 74.0154663738)
+    assert_agrees(solver.solve(p), p, 1e-6, 1e6, AGREEMENT["cvxpy-osqp-plain"])
+
+
+@pytest.mark.parametrize("kind", ["slsqp", "cvxpy-osqp"])
+def test_a_single_point_box_is_answered_without_the_solver(kind: str) -> None:
+    """d_min = d_max is solved exactly: the point, multipliers from stationarity."""
+    solver: Any = SlsqpSolver(SlsqpSettings()) if kind == "slsqp" else make(kind)
+    untouched = ("_minimize",) if kind == "slsqp" else ("fast", "qp")
+    saved = {name: getattr(solver, name) for name in untouched}
+    try:
+        for name in untouched:
+            setattr(solver, name, None)
+        sol = solver.solve(DurationProblem(10.0, 5.0, 6.0, 6.0))
+    finally:
+        for name, value in saved.items():
+            setattr(solver, name, value)
+    assert (sol.d, sol.mult_lower, sol.mult_upper) == pytest.approx((6.0, 0.0, 6.3), abs=1e-12)
 
 
 def test_an_slsqp_answer_that_fails_kkt_is_refused() -> None:

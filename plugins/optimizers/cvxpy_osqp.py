@@ -319,9 +319,9 @@ class CvxpyOsqpSolver:
     the offending field named; d_min = d_max is answered exactly. On it the answer agrees
     with the closed form to 1e-9 of answer_span's width + 1e-6 s, beyond the inputs' rounding
     (closed_form.rounding; tests/test_optimizers.py AGREEMENT) and
-    passes a KKT certificate (CERTIFY_TOL) before it is "optimal": an answer that fails it
-    is solved again from a cold start, then refused. Returns OSQP's constraint duals as the
-    bound multipliers. One instance is not safe to share across threads.
+    passes a KKT certificate (CERTIFY_TOL) before it is "optimal"; an answer that fails it
+    is refused. Returns OSQP's constraint duals as the bound multipliers. One instance is
+    not safe to share across threads.
     """
 
     def __init__(self, settings: CvxpyOsqpSettings):
@@ -356,11 +356,7 @@ class CvxpyOsqpSolver:
         if not fast and s.x_max - s.x_min < PLAIN_MIN_WIDTH:
             return Solution(None, f"cvxpy/osqp: the box is too narrow for the plain path: {p}")
         who = "osqp" if fast else "cvxpy/osqp"
-        sol = self._answer(p, s, fast(theta_of(s)) if fast else self._plain(s), who)
-        if fast and not sol.ok:
-            fast.cold_start()
-            sol = self._answer(p, s, fast(theta_of(s)), who)
-        return sol
+        return self._answer(p, s, fast(theta_of(s)) if fast else self._plain(s), who)
 
     def _plain(self, s: ScaledProblem) -> Raw:
         import cvxpy as cp
