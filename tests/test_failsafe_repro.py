@@ -398,7 +398,7 @@ def test_sigterm_while_the_detector_hangs_halts_at_once_and_exits(tmp_path):
         text=True,
     )
     try:
-        wait_until(lambda: any(r["kind"] == "halt" for r in records(audit)), 60)
+        wait_until(lambda: "gave no answer" in (audit.read_text() if audit.exists() else ""), 60)
         time.sleep(0.3)  # well inside the 8 s stall
         halts_before = len(robot_halts(robot_log))
         sent = time.monotonic()
