@@ -191,7 +191,7 @@ class SlightlyOff:
 
     def solve(self, p: DurationProblem) -> Solution:
         sol = solve_closed_form(p, 1.0, 0.85)
-        if sol.d is None or not p.d_min < sol.d + 1e-7 < p.d_max:
+        if sol.d is None or not p.d_min < sol.d < sol.d + 1e-7 < p.d_max:
             return sol
         return replace(sol, d=sol.d + 1e-7)
 
