@@ -396,9 +396,24 @@ def test_an_osqp_answer_that_fails_kkt_is_refused() -> None:
     on_the_wrong_bound = ("solved", s.x_max, 0.0, 1.0)
     sol = solver._answer(p, s, on_the_wrong_bound, "osqp")
     assert sol.d is None and "fails KKT" in sol.status
-    duals_on_both_inactive_bounds = ("solved", s.linear, 1.0, 1.0)  # stationary, not slack
-    sol = solver._answer(p, s, duals_on_both_inactive_bounds, "osqp")
-    assert sol.d is None and "off its bound" in sol.status
+    for y_lower, y_upper in ((1.0, 1.0), (1.0, 0.0), (0.0, 1.0)):  # stationary, not slack
+        x = s.linear + 0.5 * (y_lower - y_upper)
+        sol = solver._answer(p, s, ("solved", x, y_lower, y_upper), "osqp")
+        assert sol.d is None and "off its bound" in sol.status, (y_lower, y_upper)
+
+
+def test_the_scaled_answer_never_leaves_the_box_by_rounding() -> None:
+    """center + scale * x_min is 4.523406786561232 here, 3 ulps below d_min."""
+    p = DurationProblem(
+        d_des=182.00320293980795,
+        d_prev=106.8395936521448,
+        d_min=4.523406786561235,
+        d_max=33.21670862601958,
+    )
+    s = ScaledProblem.of(p, 1.0, 0.85)
+    assert s.center + s.scale * s.x_min < p.d_min
+    sol = s.answer(p, s.x_min, 0.0, 0.0, 1e-9, tol=1e12)  # the clip alone, not the KKT
+    assert isinstance(sol, Solution) and sol.d == p.d_min
 
 
 @pytest.mark.filterwarnings("ignore:Solution may be inaccurate")
