@@ -157,6 +157,7 @@ class Pipeline:
         self._latch: str | None = None
         """A watchdog trip: STOP until a fresh frame has passed the whole pipeline."""
         self._trips = 0
+        self.watchdog_trips = 0
         self._unheard: dict[str, str] = {}
         """Faults the policy has not been told of yet (it must, for its holds to start)."""
         self._ended = False
@@ -264,7 +265,7 @@ class Pipeline:
         timeout = self.watchdog_timeout()
         if timeout is None:
             return None
-        dog = Watchdog(timeout, self._trip, self.clock)
+        dog = Watchdog(timeout, self._watchdog_trip, self.clock)
         dog.start()
         return dog
 
@@ -554,6 +555,10 @@ class Pipeline:
     def _hear_later(self, causes: list[str]) -> None:
         for cause in causes:
             self._unheard.setdefault(cause_key(cause), cause)
+
+    def _watchdog_trip(self, cause: str) -> None:
+        self.watchdog_trips += 1
+        self._trip(cause)
 
     def _trip(self, cause: str) -> None:
         """Halt from another thread (watchdog, stop request) and latch STOP in the loop."""

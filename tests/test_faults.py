@@ -206,7 +206,8 @@ def test_a_stalled_loop_is_halted_within_the_bound(
     config = make_config(
         tmp_path, model, empty_scene, registry, faults=faults, safety={"watchdog_s": 0.25}
     )
-    Pipeline(config, on_frame=results.append).run()
+    pipeline = Pipeline(config, on_frame=results.append)
+    pipeline.run()
     causes = audit_causes(tmp_path)
     assert any(c.startswith("watchdog:") or "gave no answer within" in c for c in causes), causes
     assert Mode.STOP in (results[at].decision.mode, results[at + 1].decision.mode)
@@ -216,6 +217,7 @@ def test_a_stalled_loop_is_halted_within_the_bound(
     if stage != "detector":  # the loop itself was stuck: only the watchdog could halt
         halts = [r for r in robot_log(tmp_path) if "halt" in r]
         assert halts and halts[0]["halt"].startswith("watchdog: no frame completed for")
+        assert pipeline.watchdog_trips >= 1
 
 
 def test_live_source_disconnect_and_reconnect(tmp_path, model, empty_scene, registry):
