@@ -259,6 +259,10 @@ def test_osqp_solves_beta_zero_with_a_far_d_prev(kind: str) -> None:
 @example(pair=(1.0, 0.85), p=DurationProblem(10.0, 5.0, 6.0, 6.0))
 @example(pair=(WEIGHT_MIN, WEIGHT_MAX), p=DurationProblem(MAX_SECONDS, 5.0, *PAPER_BOX))
 @example(pair=(WEIGHT_MAX, WEIGHT_MIN), p=DurationProblem(-MAX_SECONDS, 5.0, *PAPER_BOX))
+@example(  # the weighted mean's offset (2e-11 s) below an ulp of d_prev (found by the kit)
+    pair=(WEIGHT_MIN, WEIGHT_MAX),
+    p=DurationProblem(15925115.141858842, 15925135.141858842, 15925135.141858842, 31850270.28),
+)
 def test_qp_solvers_agree(pair: tuple[float, float], p: DurationProblem) -> None:
     """Every QP solver is a KKT point within its AGREEMENT of the kit's closed form, and
     its multipliers agree with the exact ones: they are unique unless d_min = d_max."""

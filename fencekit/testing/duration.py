@@ -29,10 +29,33 @@ from hypothesis import strategies as st
 
 from fencekit.types import DurationProblem, DurationSolver, Solution
 
+__all__ = [
+    "EDGE_PROBLEMS",
+    "EDGE_WEIGHTS",
+    "MAX_SECONDS",
+    "MIN_SPAN",
+    "PAPER_BOX",
+    "PAPER_WEIGHTS",
+    "WEIGHT_MAX",
+    "WEIGHT_MIN",
+    "Build",
+    "agreement_tolerance",
+    "answer_span",
+    "assert_agrees",
+    "assert_contract",
+    "assert_kkt",
+    "check_duration_solver",
+    "check_refusals",
+    "closed_form",
+    "duration_problems",
+    "qp_weights",
+    "rounding",
+]
+
 MAX_SECONDS = 1e9
 """The built-in solvers' bound on |d_des|, |d_prev| and d_max; strategies draw up to it."""
 WEIGHT_MIN, WEIGHT_MAX = 1e-6, 1e6
-"""The built-in solvers' weight range: alpha in [WEIGHT_MIN, WEIGHT_MAX], beta 0 or in it."""
+"""The built-in solvers' weights: alpha in [WEIGHT_MIN, WEIGHT_MAX], beta in [0, WEIGHT_MAX]."""
 MIN_SPAN = 1e-6
 """Seconds added to answer_span's width in tolerances, so a one-point span has one."""
 FIELDS = tuple(f.name for f in fields(DurationProblem))
@@ -87,7 +110,8 @@ def qp_weights(
 
 @st.composite
 def _box(draw: st.DrawFn, max_seconds: float) -> tuple[float, float]:
-    low = draw(st.one_of(st.sampled_from([0.0, PAPER_BOX[0]]), st.floats(0.0, 100.0)))
+    far = st.floats(-6.0, math.log10(max_seconds)).map(lambda e: 10.0**e)
+    low = draw(st.one_of(st.sampled_from([0.0, PAPER_BOX[0]]), st.floats(0.0, 100.0), far))
     width = draw(
         st.one_of(
             st.sampled_from([0.0, PAPER_BOX[1] - PAPER_BOX[0]]),  # d_min = d_max; the paper's

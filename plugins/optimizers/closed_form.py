@@ -148,7 +148,8 @@ class ScaledProblem(NamedTuple):
         center = 0.5 * low + 0.5 * high
         weight = alpha + beta
         wa, wb = alpha / weight, beta / weight
-        scale = max(0.5 * high - 0.5 * low, abs(wa * d_des + wb * d_prev - center), MIN_SCALE)
+        off = wa * (d_des - center) + wb * (d_prev - center)  # as c is computed, so |c| <= 1
+        scale = max(0.5 * high - 0.5 * low, abs(off), MIN_SCALE)
         noise = 1e-15 * (abs(d_des) + abs(d_prev) + d_min + d_max)  # ~4 ulps of the inputs
         return cls(
             wa,
