@@ -13,7 +13,7 @@ The invariants are checked at the robot backend:
 - after any fault the arm is in STOP within the bound;
 - `run()` never raises.
 
-Budget: 25 examples of up to 30 steps by default (about 20-40 s on a loaded 2-core
+Budget: 40 examples of up to 40 steps by default (about 10-30 s on a loaded 2-core
 machine). For a longer search set FENCEKIT_STATEFUL_EXAMPLES, e.g.
 `FENCEKIT_STATEFUL_EXAMPLES=2000 pytest tests/test_failsafe_stateful.py`.
 """
@@ -34,7 +34,13 @@ from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
 from fencekit_plugins.zoners.vertical_three import VerticalThreeSettings, VerticalThreeZoner
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
-from hypothesis.stateful import RuleBasedStateMachine, invariant, precondition, rule
+from hypothesis.stateful import (
+    RuleBasedStateMachine,
+    initialize,
+    invariant,
+    precondition,
+    rule,
+)
 from scene_model import write_scene
 
 from fencekit.audit import read_audit
@@ -50,13 +56,14 @@ BOUND = 0.1
 STOP_RELEASE = 0.2
 WAIT_S = 5.0
 """Real time to wait for the pipeline to act (generous: the machine is loaded)."""
-EXAMPLES = int(os.environ.get("FENCEKIT_STATEFUL_EXAMPLES", "25"))
+EXAMPLES = int(os.environ.get("FENCEKIT_STATEFUL_EXAMPLES", "40"))
 
 NOBODY: list[Detection] = []
 ATTENTION = [Detection(10.0, 50.0, 60.0, 300.0, 0.9)]
 CRITICAL = [Detection(300.0, 50.0, 340.0, 300.0, 0.9)]
-GOOD_ANSWERS = st.sampled_from([NOBODY, ATTENTION, CRITICAL, ATTENTION + CRITICAL])
+GOOD_ANSWERS = st.sampled_from([NOBODY, NOBODY, ATTENTION, NOBODY, CRITICAL, ATTENTION + CRITICAL])
 
+CLEAN_RUNS = st.lists(st.tuples(st.floats(0.02, BOUND * 0.8), GOOD_ANSWERS), min_size=1, max_size=8)
 BAD_NUMBERS = st.one_of(
     st.text(max_size=4),
     st.none(),
@@ -333,6 +340,17 @@ class FailSafe(RuleBasedStateMachine):
         self.clock.advance(dt)
         self._push(self.clock(), False, detector=answer)
 
+    @initialize(steps=CLEAN_RUNS)
+    def the_arm_is_moving(self, steps: list[tuple[float, list[Detection]]]) -> None:
+        self.fresh_frames(steps)
+
+    @precondition(lambda self: not self.stopped)
+    @rule(steps=CLEAN_RUNS)
+    def fresh_frames(self, steps: list[tuple[float, list[Detection]]]) -> None:
+        """A run of clean frames: the holds elapse and the arm is told to move again."""
+        for dt, answer in steps:
+            self.fresh_frame(dt, answer)
+
     @precondition(lambda self: not self.stopped)
     @rule(late=st.floats(BOUND * 1.1, 10.0))
     def late_frame(self, late: float) -> None:
@@ -464,13 +482,15 @@ class FailSafe(RuleBasedStateMachine):
         assert self.robot.stopped
 
     @precondition(lambda self: not self.stopped)
-    @rule()
-    def source_disconnects(self) -> None:
+    @rule(then=CLEAN_RUNS)
+    def source_disconnects(self, then: list[tuple[float, list[Detection]]]) -> None:
+        """The camera goes away and comes back: STOP, then the holds before any move."""
         opens = self.feed.opens
         self._fault_now()
         self.feed.items.put(ConnectionError("adversarial camera unplugged"))
         wait_for(lambda: self.feed.opens > opens)
         assert self.robot.stopped
+        self.fresh_frames(then)
 
     @precondition(lambda self: not self.stopped)
     @rule()
@@ -550,7 +570,7 @@ def _environment(tmp_path_factory, registry) -> None:
 
 FailSafe.TestCase.settings = settings(
     max_examples=EXAMPLES,
-    stateful_step_count=30,
+    stateful_step_count=40,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
 )
