@@ -5,8 +5,8 @@ Solvers under test: closed-form, cvxpy-osqp (fast path), cvxpy-osqp-plain
 (use_fast_path: false), slsqp and direct. `direct` solves the alpha = 1, beta = 0
 problem (the paper's no-SQP baseline), so its KKT conditions are checked for those weights.
 
-Budget: FENCEKIT_HYPOTHESIS_EXAMPLES examples per property (default 40, the file runs in
-well under a minute); e.g. FENCEKIT_HYPOTHESIS_EXAMPLES=5000 for a thorough run.
+Budget: FENCEKIT_MAX_EXAMPLES examples per property (the kit's variable; default 40, the file
+runs in well under a minute); e.g. FENCEKIT_MAX_EXAMPLES=2000 for a thorough run.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ from fencekit.testing.duration import (
 )
 from fencekit.types import DurationProblem, DurationSolver, FencekitError, Solution
 
-EXAMPLES = int(os.environ.get("FENCEKIT_HYPOTHESIS_EXAMPLES", "40"))
+EXAMPLES = int(os.environ.get("FENCEKIT_MAX_EXAMPLES", "").strip() or 40)
 PROPERTY = settings(max_examples=EXAMPLES, deadline=None)
 
 QP_SOLVERS = ("closed-form", "cvxpy-osqp", "cvxpy-osqp-plain", "slsqp")

@@ -21,6 +21,7 @@ Call the checks from a plain test, not from inside another `@given` test.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Iterable
 from dataclasses import fields, replace
 
@@ -296,10 +297,11 @@ def check_duration_solver(
     duration_problems(max_seconds). EDGE_PROBLEMS x EDGE_WEIGHTS run first, as explicit
     examples (pass `edge_weights=[]` for a solver built for fixed weights). Sequences of
     moves, each answer the next d_prev as in the pipeline, check a stateful solver (warm
-    starts, rate limits). `max_examples` (default: the active hypothesis profile's) sets the
-    budget. `domain_edges=False` skips the refusal of finite inputs beyond `max_seconds`.
-    `accepts(p, alpha, beta)` is a QP solver's documented domain when it is narrower than
-    the drawn one: outside it the solver must refuse, inside it answer.
+    starts, rate limits). `max_examples` (default: $FENCEKIT_MAX_EXAMPLES, the kit's budget
+    variable, else 40) sets the budget of each of the two properties. `domain_edges=False`
+    skips the refusal of finite inputs beyond `max_seconds`. `accepts(p, alpha, beta)` is a
+    QP solver's documented domain when it is narrower than the drawn one: outside it the
+    solver must refuse, inside it answer.
     """
     built: dict[tuple[float, float], DurationSolver] = {}
 
@@ -337,7 +339,7 @@ def check_duration_solver(
             answer = solved(pair, DurationProblem(d_des, d_prev, *box)).d
             d_prev = d_prev if answer is None else answer
 
-    budget = settings().max_examples if max_examples is None else max_examples
+    budget = max_examples or int(os.environ.get("FENCEKIT_MAX_EXAMPLES", "").strip() or 40)
     config = settings(
         max_examples=budget,
         deadline=None,
