@@ -42,12 +42,15 @@ from fencekit.types import (
     Decision,
     Detection,
     Detector,
+    DurationProblem,
+    DurationSolver,
     FencekitError,
     Frame,
     Mode,
     Policy,
     RobotBackend,
     RobotState,
+    Solution,
     Source,
     ZoneHit,
     Zoner,
@@ -59,6 +62,8 @@ log = logging.getLogger("fencekit")
 T = TypeVar("T")
 SEND_WAIT_S = 0.05
 """A halt from another thread waits at most this long for a command being sent."""
+SOLVER_GRACE_S = 0.2
+"""A solve still running this long after a stop request is abandoned."""
 STOP_POLL_S = 0.01
 """How often the stop thread looks for a stop request (a signal)."""
 FUTURE_TOLERANCE_S = 0.01
@@ -152,6 +157,8 @@ class Pipeline:
         self.capture: CaptureThread | None = None
         self.dropped_frames = 0
         self.workers = {name: StageWorker(name, clock) for name in ("detector", "zoner", "policy")}
+        self._solver_worker = StageWorker("optimizer", clock)
+        self._stop_at: float | None = None
         self._labels = {name: f"{name} {c.plugin.name!r}" for name, c in config.stages.items()}
         self._send_lock = threading.Lock()
         self._latch: str | None = None
@@ -166,6 +173,7 @@ class Pipeline:
         """End the run: the robot is halted at once (by the stop thread) and the loop ends
         without waiting for a hung stage. Safe in a signal handler: it takes no lock."""
         if self.stop_requested is None:
+            self._stop_at = time.monotonic()
             self.stop_requested = reason
 
     def run(self) -> dict[str, Any]:
@@ -246,6 +254,20 @@ class Pipeline:
         """Called while the loop waits on a stage: a stop request ends the wait."""
         if self.stop_requested:
             raise RunEnded(self.stop_requested)
+
+    def _solver_wait(self) -> None:
+        """A solve still running SOLVER_GRACE_S after a stop request is abandoned (a fault:
+        the controller stops the arm), so a hung optimizer cannot keep the process alive."""
+        if self._stop_at is not None and time.monotonic() - self._stop_at > SOLVER_GRACE_S:
+            raise StageHung(f"abandoned after the stop request ({self.stop_requested})")
+
+    def _guard_solver(self) -> None:
+        """Put the optimizer on its worker (also when a caller swapped the controller)."""
+        controller = self.stages.controller
+        if not isinstance(controller.solver, SolverOnWorker):
+            controller.solver = SolverOnWorker(
+                controller.solver, self._solver_worker, self._solver_wait
+            )
 
     def watchdog_timeout(self) -> float | None:
         """The configured limit, else 3 frame periods (at most 0.2 s) when time is real."""
@@ -358,6 +380,7 @@ class Pipeline:
             faults.append(problem)
         elif faults == ([latched] if latched else []):  # any other fault means STOP anyway
             detections, hits = self._perceive(frame, deadline, faults, timings)
+        self._guard_solver()
         decision, command = self._decide(index, now, hits, faults, timings, deadline, bound)
         self.fault_records.note(faults, now, index)
         if command is not None:
@@ -731,3 +754,22 @@ def _pace(frame: Frame, wall_start: float | None, t_first: float | None) -> tupl
     if delay > 0:
         time.sleep(delay)
     return wall_start, t_first
+
+
+class SolverOnWorker:
+    """The optimizer plugin on a worker thread the loop can abandon.
+
+    No deadline: a slow solve is caught at the door (its decision is too old when sent)
+    while the watchdog holds the arm; a stop request abandons a solve that hangs, so a
+    signal ends the run within a second whatever the plugin does.
+    """
+
+    def __init__(
+        self, solver: DurationSolver, worker: StageWorker, keep_waiting: Callable[[], None]
+    ):
+        self.solver = solver
+        self.worker = worker
+        self.keep_waiting = keep_waiting
+
+    def solve(self, problem: DurationProblem) -> Solution:
+        return self.worker.call(lambda: self.solver.solve(problem), None, self.keep_waiting)

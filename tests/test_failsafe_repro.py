@@ -13,6 +13,7 @@ import math
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -431,3 +432,25 @@ def robot_halts(path: Path) -> list[dict[str, Any]]:
         return []
     lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
     return [r for r in lines if "halt" in r]
+
+
+def test_a_stop_request_while_the_optimizer_hangs_ends_the_run_at_once(tmp_path, registry):
+    """The optimizer runs on a worker too: a solve that never returns cannot keep the
+    process alive after a signal (it is abandoned SOLVER_GRACE_S after the request)."""
+    source = Replay(30)
+    run, robot, results = pipeline(tmp_path, registry, Detector(), source)
+    solver = SlowSolver(30.0, {SLOW_FRAME}, source)
+    run.stages.controller = MotionController(solver, run.config.motion)
+    robot.awaiting = True
+    threading.Timer(0.5, run.request_stop, ("signal SIGTERM",)).start()
+    started = time.monotonic()
+    summary = run.run()
+    took = time.monotonic() - started
+    assert summary["end"] == "signal SIGTERM"
+    assert took < 5.0, f"run() took {took:.2f} s with a 30 s solve pending"
+    hung = results[-1]
+    assert hung.frame.index == SLOW_FRAME
+    assert any("abandoned after the stop request" in f for f in hung.faults), hung.faults
+    moves_after = [c for _, c in robot.received if c.frame_index >= SLOW_FRAME]
+    assert all(c.mode == Mode.STOP for c in moves_after), moves_after
+    assert robot.received[-1][1].frame_index == -1 and robot.received[-1][1].mode == Mode.STOP
