@@ -43,14 +43,20 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+MAX_DURATION_S = 1e9
+"""The duration solvers' documented domain (plugins/optimizers/closed_form.py)."""
+
+
 class MotionConfig(Section):
     """Move durations in seconds; [d_min, d_max] is the safety bound on every command."""
 
-    d_normal: float = Field(5.0, gt=0, allow_inf_nan=False)
-    d_slow: float = Field(10.0, gt=0, allow_inf_nan=False)
-    d_min: float = Field(4.0, gt=0, allow_inf_nan=False)
-    d_max: float = Field(11.0, gt=0, allow_inf_nan=False)
-    d_initial: float = Field(5.0, gt=0, allow_inf_nan=False, description="d_prev before any move")
+    d_normal: float = Field(5.0, gt=0, le=MAX_DURATION_S, allow_inf_nan=False)
+    d_slow: float = Field(10.0, gt=0, le=MAX_DURATION_S, allow_inf_nan=False)
+    d_min: float = Field(4.0, gt=0, le=MAX_DURATION_S, allow_inf_nan=False)
+    d_max: float = Field(11.0, gt=0, le=MAX_DURATION_S, allow_inf_nan=False)
+    d_initial: float = Field(
+        5.0, gt=0, le=MAX_DURATION_S, allow_inf_nan=False, description="d_prev before any move"
+    )
     d_prev_update: Literal["per_move", "per_frame"] = Field(
         "per_move",
         description="per_move: d_prev is the last issued move's d (the paper's code); "
@@ -199,7 +205,8 @@ class SafetyConfig(Section):
         None,
         gt=0,
         allow_inf_nan=False,
-        description="a frame older than this at detection is a fault; default = watchdog_s",
+        description="a frame older than this at detection, or when its command is sent, "
+        "is a fault; default = watchdog_s",
     )
 
 

@@ -19,14 +19,13 @@ and a status that names the offending field.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import NamedTuple
 
 from pydantic import Field
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import DurationProblem, Solution
+from fencekit.types import DurationProblem, DurationSolver, Register, Solution
 
 MAX_SECONDS = 1e9
 """Largest |d_des|, |d_prev|, d_max accepted (~31 years): beyond it no input is a duration."""
@@ -226,5 +225,5 @@ class ClosedFormSolver:
 
 
 @hookimpl
-def register_optimizers(register: Callable[..., None]) -> None:
+def register_optimizers(register: Register[DurationSolver]) -> None:
     register("closed-form", ClosedFormSolver, QPWeights)

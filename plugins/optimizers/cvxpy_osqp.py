@@ -16,7 +16,6 @@ registry imports every plugin module at start-up.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -25,7 +24,7 @@ import numpy.typing as npt
 from pydantic import Field
 
 from fencekit import hookimpl
-from fencekit.types import DurationProblem, FencekitError, Solution
+from fencekit.types import DurationProblem, DurationSolver, FencekitError, Register, Solution
 
 from .closed_form import QPWeights, ScaledProblem, pinned, problem_fault
 
@@ -422,5 +421,5 @@ class CvxpyOsqpSolver:
 
 
 @hookimpl
-def register_optimizers(register: Callable[..., None]) -> None:
+def register_optimizers(register: Register[DurationSolver]) -> None:
     register("cvxpy-osqp", CvxpyOsqpSolver, CvxpyOsqpSettings)

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import DurationProblem, Solution
+from fencekit.types import DurationProblem, DurationSolver, Register, Solution
 
 from .closed_form import problem_fault, stationarity_multipliers
 
@@ -38,5 +36,5 @@ class DirectSolver:
 
 
 @hookimpl
-def register_optimizers(register: Callable[..., None]) -> None:
+def register_optimizers(register: Register[DurationSolver]) -> None:
     register("direct", DirectSolver, DirectSettings)

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 import numpy.typing as npt
 from pydantic import Field
 
 from fencekit import hookimpl
-from fencekit.types import DurationProblem, Solution
+from fencekit.types import DurationProblem, DurationSolver, Register, Solution
 
 from .closed_form import (
     QPWeights,
@@ -113,5 +111,5 @@ class SlsqpSolver:
 
 
 @hookimpl
-def register_optimizers(register: Callable[..., None]) -> None:
+def register_optimizers(register: Register[DurationSolver]) -> None:
     register("slsqp", SlsqpSolver, SlsqpSettings)
