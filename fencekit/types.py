@@ -241,6 +241,7 @@ class Detector(Protocol):
       `0 <= score <= 1`; `class_id` is an int and `label` a str.
     - it may raise: that is a fault too. It may be slow: the watchdog stops the arm meanwhile,
       and a result that arrives after its frame is too old is discarded.
+    - `detect` runs on a worker thread of its own (always the same one, never two at once).
     """
 
     def detect(self, frame: Frame) -> list[Detection]: ...
@@ -260,7 +261,7 @@ class Zoner(Protocol):
       zoner's zones: `{zone name: {"level": "normal" | "slow" | "stop", "polygon": [[x, y],
       ...]}}`, one entry for every zone `zones()` can name, each polygon at least 3 points
       (it may reach past the frame). JSON-serialisable and the same on every call.
-    - pure: the same input gives the same hits.
+    - pure: the same input gives the same hits. `zones` runs on a worker thread of its own.
     """
 
     def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]: ...
@@ -280,7 +281,8 @@ class Policy(Protocol):
       answer must then be STOP; anything else is itself treated as a fault.
     - escalation is immediate: a hit demanding SLOW or STOP gives at least that mode on the
       same call. Only de-escalation may wait (the paper's `t_buffer_s`, `stop_release_s`).
-    - `now` never goes backwards within a run (seconds on the pipeline clock).
+    - `now` never goes backwards within a run (seconds on the pipeline clock, always finite).
+    - `decide` runs on a worker thread of its own, abandoned if it does not answer in time.
     """
 
     def decide(self, hits: list[ZoneHit], now: float, fault: str | None) -> Decision: ...
@@ -301,7 +303,10 @@ class DurationSolver(Protocol):
     - `mult_lower`, `mult_upper` are the KKT multipliers of the two bounds (>= 0, zero for an
       inactive bound): grad - mult_lower + mult_upper = 0 at d. A solver of another objective
       (e.g. rate limits) may leave them 0; it must still respect the bounds.
-    - called on the control thread once per issued move (or per frame): keep it fast.
+    - called once per issued move (or per frame), on a worker thread of its own: keep it fast.
+      A slow answer is refused at sending (its decision is then too old).
+    - refuse what it cannot solve with a status that names the field; `fencekit.testing`'s
+      `check_duration_solver` proves all of this for a plugin.
     """
 
     def solve(self, problem: DurationProblem) -> Solution: ...
@@ -319,7 +324,7 @@ class RobotBackend(Protocol):
       command is in the audit log before `execute` is called. The last command of every run
       is a STOP with `frame_index` -1.
     - `halt(reason)` stops the arm and must be safe to call from another thread at any time
-      (the watchdog and the signal handler call it), also during `execute` or `poll`.
+      (the watchdog and the stop thread call it), also while `execute` or `poll` is running.
     - `poll(now)` returns the current `RobotState` (simulated arms advance to `now`); a
       backend that cannot be trusted (disconnected, protective stop) sets `fault`.
     """
