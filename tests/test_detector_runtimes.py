@@ -253,14 +253,16 @@ def test_a_precision_the_cpu_lacks_is_refused(
         detector(models(), runtime="openvino", precision=precision)
 
 
-def test_auto_precision_follows_native_bf16(models: Any, monkeypatch: pytest.MonkeyPatch) -> None:
-    _cpu_with(monkeypatch, ["FP32", "BF16", "INT8"])
-    det = detector(models(), runtime="openvino")
-    assert det.runtime.precision == "bf16"  # type: ignore[attr-defined]
-    _cpu_with(monkeypatch, ["FP32", "FP16", "INT8"])
+def test_auto_precision_is_f32_even_with_native_bf16(
+    models: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """bf16 lost people on the shared footage (docs/DETECTOR.md): auto never picks it."""
+    _cpu_with(monkeypatch, ["FP32", "BF16", "FP16", "INT8"])
     det = detector(models(), runtime="openvino")
     assert det.runtime.precision == "f32"  # type: ignore[attr-defined]
-    assert "no native BF16" in det.runtime.describe()
+    hint = det.runtime.compiled.get_property("INFERENCE_PRECISION_HINT")  # type: ignore[attr-defined]
+    assert str(hint.get_type_name()) == "f32"
+    assert "precision f32 (auto: bf16 lost people" in det.runtime.describe()
 
 
 @pytest.mark.parametrize("precision", ["bf16", "f16"])
@@ -389,4 +391,4 @@ def test_auto_on_the_shared_models() -> None:
     int8 = detector(SHARED / "models" / "yolov8n_int8.onnx")
     assert isinstance(f32.runtime, OpenVinoRuntime) and isinstance(int8.runtime, OnnxRuntime)
     assert "ConvInteger" in int8.runtime_reason
-    assert _runtimes.AUTO_BF16_NEEDS == "BF16"
+    assert f32.runtime.precision == _runtimes.AUTO_PRECISION == "f32"  # type: ignore[attr-defined]

@@ -46,10 +46,14 @@ QUANTIZED_OPS = frozenset(
 onnxruntime does (82-101 ms against 70 ms, issue 11), so `auto` keeps such graphs on
 onnxruntime; QDQ graphs were not measured and stay there too."""
 
-AUTO_BF16_NEEDS = "BF16"
-"""`precision: auto` uses bf16 only where OpenVINO reports native BF16 for the CPU; it found
-the same people as onnxruntime f32 on every shared frame (docs/DETECTOR.md). f16 is never
-chosen automatically: on this CPU it is slower than f32."""
+AUTO_PRECISION: Precision = "f32"
+AUTO_PRECISION_WHY = (
+    "auto: bf16 lost people on the shared footage and f16 is slower here (docs/DETECTOR.md)"
+)
+"""`precision: auto` is f32. bf16 is 2.4x faster on this CPU (AMX) but missed a person the
+float reference found in 3 frames of one-by-one at tau 0.65 (scores 0.66 -> 0.61); f16 lost
+no one but runs slower than f32 here. A precision is only acceptable if it finds the same
+people, so auto never lowers it."""
 
 _CAPABILITY = {"f32": "FP32", "bf16": "BF16", "f16": "FP16"}
 _OV_TYPES = {"f32": "f32", "bf16": "bf16", "f16": "f16"}
@@ -250,9 +254,7 @@ class OpenVinoRuntime:
 
     def _precision(self, wanted: str) -> tuple[Precision, str]:
         if wanted == "auto":
-            if AUTO_BF16_NEEDS in self.capabilities:
-                return "bf16", "auto: the CPU has native BF16 and bf16 found the same people"
-            return "f32", f"auto: the CPU has no native BF16 (capabilities {self.capabilities})"
+            return AUTO_PRECISION, AUTO_PRECISION_WHY
         precision: Precision = wanted  # type: ignore[assignment]
         if _CAPABILITY[precision] not in self.capabilities:
             raise FencekitError(

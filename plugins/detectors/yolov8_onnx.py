@@ -78,8 +78,8 @@ class YoloV8Settings(PluginSettings):
     )
     precision: Literal["auto", "f32", "bf16", "f16"] = Field(
         default="auto",
-        description="openvino inference precision; auto: bf16 where the CPU has it natively, "
-        "else f32 (docs/DETECTOR.md); onnxruntime runs the graph as it is (auto or f32)",
+        description="openvino inference precision; auto = f32, because bf16 lost people on the "
+        "shared footage (docs/DETECTOR.md); onnxruntime runs the graph as it is (auto or f32)",
     )
     providers: list[str] = Field(
         default_factory=lambda: ["CPUExecutionProvider"],
