@@ -56,7 +56,6 @@ no one but runs slower than f32 here. A precision is only acceptable if it finds
 people, so auto never lowers it."""
 
 _CAPABILITY = {"f32": "FP32", "bf16": "BF16", "f16": "FP16"}
-_OV_TYPES = {"f32": "f32", "bf16": "bf16", "f16": "f16"}
 
 
 @dataclass(frozen=True)
@@ -234,7 +233,7 @@ class OpenVinoRuntime:
         self.metadata = _ov_metadata(model)
         self.threads = s.intra_op_threads
         config: dict[str, Any] = {
-            "INFERENCE_PRECISION_HINT": _OV_TYPES[self.precision],
+            "INFERENCE_PRECISION_HINT": self.precision,
             "PERFORMANCE_HINT": "LATENCY",
             "NUM_STREAMS": 1,
         }
