@@ -43,7 +43,7 @@ def emu() -> Iterator[EmulatorProcess]:
 def test_pipeline_slows_stops_and_resumes_the_emulated_arm(emu: EmulatorProcess, registry):
     config = parse_config(
         {
-            "source": {"plugin": "scenario", "people": [PERSON], "fps": 20, "duration": 11.0},
+            "source": {"plugin": "scenario", "people": [PERSON], "fps": 20, "duration": 12.5},
             "detector": "simulated",
             "optimizer": "closed-form",
             "policy": {"plugin": "paper", "t_buffer_s": 1.0, "stop_release_s": 0.5},
@@ -82,12 +82,12 @@ def test_pipeline_slows_stops_and_resumes_the_emulated_arm(emu: EmulatorProcess,
     assert modes(3.0, 4.9) == {Mode.SLOW}
     assert modes(5.0, 7.45) == {Mode.STOP}, "critical, then held for stop_release_s"
     assert modes(7.55, 9.0) == {Mode.SLOW}, "back in attention, then held for t_buffer"
-    assert modes(9.05, 11.0) == {Mode.NORMAL}
+    assert modes(9.05, 12.5) == {Mode.NORMAL}
     normal, slow = speed(0.5, 3.0), speed(3.6, 5.0)
     assert normal > 0.2 and slow < 0.75 * normal, (normal, slow)
     assert speed(5.4, 7.4) < 1e-3, "the arm is at standstill while the person is in critical"
     assert speed(7.6, 9.0) > 0.05, "it resumes toward the same target"
-    assert speed(9.5, 11.0) > slow, "and returns to normal speed"
+    assert speed(9.5, 12.5) > slow, "and returns to normal speed"
     programs = emu.history()["programs"]
     texts = " ".join(str(p) for p in programs)
     assert "stopj(3.000000)" in texts, "STOP is a real halt with the configured deceleration"
