@@ -72,11 +72,17 @@ def _protocols() -> Iterator[str]:
         yield f"### `{proto.__name__}` ({kind.name})\n"
         yield _doc(proto) + "\n"
         yield "```python"
+        yield f"class {proto.__name__}(Protocol):"
         for attr, hint in getattr(proto, "__annotations__", {}).items():
-            yield f"{attr}: {hint}"
-        for name, member in vars(proto).items():
-            if inspect.isfunction(member) and not name.startswith("_"):
-                yield f"def {name}{_signature(member)}: ..."
+            yield f"    {attr}: {hint}"
+        methods = [
+            f"    def {name}{_signature(member)}: ..."
+            for name, member in vars(proto).items()
+            if inspect.isfunction(member) and not name.startswith("_")
+        ]
+        if getattr(proto, "__annotations__", {}) and methods:
+            yield ""
+        yield from methods
         yield "```\n"
 
 
