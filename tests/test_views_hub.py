@@ -95,7 +95,7 @@ def test_a_renderer_that_raises_or_hangs_never_reaches_the_loop(tmp_path, monkey
     status = request(views.url + "status")[0]
     views.close()
     assert decisions(results) == plain_decisions(tmp_path, duration=2.5)
-    assert summary["faults"] == {} and pipeline._trips == 0
+    assert summary["faults"] == {} and pipeline.watchdog_trips == 0
     assert "render" in views.disabled and status == 200, "the rest of the web view still serves"
 
 
