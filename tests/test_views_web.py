@@ -306,7 +306,7 @@ def test_twenty_browsers_and_a_stalled_one_do_not_touch_the_control_loop(tmp_pat
         reader.join(10)
 
     assert decisions(results) == decisions(expected), "the same frames, in order, same decisions"
-    assert summary["faults"] == {} and pipeline.watchdog_trips == 0, "no watchdog trip, no late frame"
+    assert summary["faults"] == {} and pipeline.watchdog_trips == 0, "no trip, no late frame"
     assert all(r.status == 200 and r.parts >= 2 for r in streams), [r.parts for r in streams]
     assert all(r.status == 200 and r.parts >= 2 for r in events)
     assert served["clients"] == 25 and served["stream_dropped"] > 0, served
