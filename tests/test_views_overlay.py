@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +16,7 @@ from fencekit.types import Mode
 from fencekit.views import overlay
 from fencekit.views.overlay import COLOURS, Person, Scene, ZoneLayer, parse_layout
 
+ROOT = Path(__file__).resolve().parents[1]
 W, H = 640, 360
 
 
@@ -111,3 +115,18 @@ def test_a_frame_without_pixels_still_shows_the_banner_and_the_fault():
 def test_text_a_font_cannot_draw_is_replaced_not_fatal():
     image = overlay.render(scene(mode=Mode.SLOW, reason="holding SLOW — ünïcode\nline two" * 20))
     assert image.shape == (H, W, 3)
+
+
+def test_the_polygon_example_plugins_zones_are_drawn(monkeypatch):
+    """The example third-party package (examples/), loaded from its source as a user has it."""
+    path = ROOT / "examples" / "fencekit-polygon-zoner" / "fencekit_polygon_zoner.py"
+    spec = importlib.util.spec_from_file_location("polygon_example", path)
+    assert spec is not None and spec.loader is not None
+    example = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, example)  # pydantic resolves its names there
+    spec.loader.exec_module(example)
+    cell = {"name": "cell", "level": "stop", "points": [[0.5, 0], [1, 0], [1, 1], [0.5, 1]]}
+    zoner = example.PolygonZoner(example.PolygonSettings.model_validate({"zones": [cell]}))
+    image = overlay.render(scene(ZoneLayer(parse_layout(zoner.layout(W, H)), W, H)))
+    assert near(image[H // 2, W - 20], np.array(COLOURS[Mode.STOP]) * 0.28)
+    assert not image[H // 2, 20].any(), "outside the cell: untouched"

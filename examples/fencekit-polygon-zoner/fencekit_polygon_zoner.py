@@ -46,7 +46,11 @@ class PolygonZoner:
         return np.array([(x * width, y * height) for x, y in zone.points], dtype=np.float32)
 
     def layout(self, width: int, height: int) -> dict[str, object]:
-        return {z.name: self._polygon(z, width, height).tolist() for z in self.settings.zones}
+        """The zones in fencekit's layout format, so its views draw them."""
+        return {
+            z.name: {"level": z.level, "polygon": self._polygon(z, width, height).tolist()}
+            for z in self.settings.zones
+        }
 
     def _anchor(self, det: Detection, width: int, height: int) -> tuple[float, float]:
         """The anchor point, kept inside the frame: a box may reach past an edge (a person
