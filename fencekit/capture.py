@@ -3,13 +3,15 @@
 Live sources use the latest-frame policy: only the newest frame is kept and the
 ones the loop had no time for are dropped (and counted), never queued, so the
 latency is inference + overhead. Replays prefetch a few frames ahead without
-dropping any, so a replay stays deterministic.
+dropping any, so a replay stays deterministic. Each frame can be prepared here
+(`prepare`, e.g. the detector's letterboxing) while the loop is busy with the last.
 """
 
 from __future__ import annotations
 
 import threading
 from collections import deque
+from collections.abc import Callable
 
 from fencekit.types import Frame, Source
 
@@ -19,8 +21,12 @@ JOIN_S = 0.3
 
 
 class CaptureThread:
-    def __init__(self, source: Source, prefetch: int = 4):
+    def __init__(
+        self, source: Source, prefetch: int = 4, prepare: Callable[[Frame], Frame] | None = None
+    ):
         self.source = source
+        self.prepare = prepare
+        """Applied to every frame before it is queued; must not raise."""
         self.latest_only = bool(source.live)
         self.capacity = 1 if self.latest_only else max(1, prefetch)
         self.dropped = 0
@@ -68,6 +74,8 @@ class CaptureThread:
                 item = exc
             if item is None:
                 item = _END
+            elif self.prepare is not None and isinstance(item, Frame):
+                item = self.prepare(item)
             with self._cond:
                 if not self.latest_only:
                     self._cond.wait_for(lambda: len(self._items) < self.capacity or self._closed)

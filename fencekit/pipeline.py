@@ -17,7 +17,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, TypeVar
 
 import numpy as np
@@ -231,8 +231,25 @@ class Pipeline:
     def _start_capture(self) -> None:
         wanted = self.config.runtime.capture_thread
         if wanted or (wanted is None and self.stages.source.live):
-            self.capture = CaptureThread(self.stages.source, self.config.runtime.prefetch_frames)
+            self.capture = CaptureThread(
+                self.stages.source, self.config.runtime.prefetch_frames, self._preparer()
+            )
             self.capture.start()
+
+    def _preparer(self) -> Callable[[Frame], Frame] | None:
+        """The detector's optional prepare step, for the capture thread; what it raises is
+        carried with the frame, and its detection is then a fault."""
+        prepare = getattr(self.stages.detector, "prepare", None)
+        if not callable(prepare):
+            return None
+
+        def prepared(frame: Frame) -> Frame:
+            try:
+                return replace(frame, prepared=prepare(frame.pixels))
+            except Exception as exc:
+                return replace(frame, prepared=exc)
+
+        return prepared
 
     def _stop_capture(self) -> None:
         if self.capture is not None:
@@ -432,7 +449,7 @@ class Pipeline:
         w, h = frame.width, frame.height
         detections = self._call(
             "detector",
-            lambda: check_detections(s.detector.detect(frame), w, h),
+            lambda: check_detections(_detect(s.detector, frame), w, h),
             deadline,
             faults,
             timings,
@@ -727,6 +744,13 @@ def _what(exc: BaseException) -> str:
     except Exception:
         text = show(exc.args)
     return f"{type(exc).__name__}: {text if len(text) <= 200 else text[:197] + '...'}"
+
+
+def _detect(detector: Detector, frame: Frame) -> list[Detection]:
+    """The detector's answer; a failure of its prepare step is raised as its own."""
+    if isinstance(frame.prepared, Exception):
+        raise frame.prepared
+    return detector.detect(frame)
 
 
 def _capture_time(frame: object) -> float | None:

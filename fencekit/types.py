@@ -60,12 +60,16 @@ class Frame:
     `t_capture` is on the pipeline's clock (wall-monotonic for live sources, the
     file's timeline for replays). `truth` carries ground-truth boxes when the
     source knows them (a scenario), for simulated detectors and metrics.
+    `prepared` is what the detector's optional `prepare(pixels)` made of the pixels
+    in the capture thread (e.g. its input tensor), or the exception it raised; None
+    when it did not run.
     """
 
     pixels: np.ndarray
     index: int
     t_capture: float
     truth: tuple[Detection, ...] | None = None
+    prepared: object | None = None
 
     @property
     def width(self) -> int:
@@ -242,6 +246,10 @@ class Detector(Protocol):
     - it may raise: that is a fault too. It may be slow: the watchdog stops the arm meanwhile,
       and a result that arrives after its frame is too old is discarded.
     - `detect` runs on a worker thread of its own (always the same one, never two at once).
+    - optional `prepare(pixels)`: work that needs only the pixels (resizing, the input
+      tensor), which the capture thread runs for the next frame while `detect` works on
+      this one; its result arrives as `frame.prepared`. `detect` must still work when it is
+      None. If `prepare` raises, the frame's detection is a fault with that error.
     """
 
     def detect(self, frame: Frame) -> list[Detection]: ...

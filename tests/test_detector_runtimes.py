@@ -10,6 +10,7 @@ import logging
 import os
 import subprocess
 import sys
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -20,12 +21,17 @@ import onnx
 import pytest
 from fencekit_plugins.detectors import _runtimes
 from fencekit_plugins.detectors._runtimes import OnnxRuntime, OpenVinoRuntime, choose_runtime
-from fencekit_plugins.detectors.yolov8_onnx import MODEL_ENV, YoloV8Detector, YoloV8Settings
+from fencekit_plugins.detectors.yolov8_onnx import (
+    MODEL_ENV,
+    PreparedInput,
+    YoloV8Detector,
+    YoloV8Settings,
+)
 from fencekit_tools.bench.runtimes import REFERENCE, SETTINGS, iou
 from onnx import TensorProto, helper, numpy_helper
 from onnx_fixture import FakeBox, build_model
 
-from fencekit.types import FencekitError, Frame, StageFault
+from fencekit.types import FencekitError, Frame, Mode, StageFault
 
 openvino = pytest.importorskip("openvino", reason="needs the openvino extra (CI installs it)")
 
@@ -392,3 +398,95 @@ def test_auto_on_the_shared_models() -> None:
     assert isinstance(f32.runtime, OpenVinoRuntime) and isinstance(int8.runtime, OnnxRuntime)
     assert "ConvInteger" in int8.runtime_reason
     assert f32.runtime.precision == _runtimes.AUTO_PRECISION == "f32"  # type: ignore[attr-defined]
+
+
+# --- the capture thread prepares the next frame ------------------------------------------
+
+
+def _pipeline(models: Any, tmp_path: Path, capture_thread: bool) -> tuple[Any, list[Any]]:
+    """Six gray 640x360 frames through the whole pipeline, and every frame's result."""
+    from fencekit.config import parse_config
+    from fencekit.pipeline import Pipeline
+    from fencekit.registry import load_registry
+
+    for i in range(6):
+        cv2.imwrite(str(tmp_path / f"f{i}.png"), np.full((360, 640, 3), 40 + i, np.uint8))
+    data = {
+        "source": {"plugin": "images", "path": str(tmp_path / "*.png"), "fps": 10},
+        "detector": {"plugin": "yolov8-onnx", "model": str(models()), "runtime": "openvino"},
+        "robot": {"plugin": "log", "output": str(tmp_path / "robot.jsonl")},
+        "telemetry": {"events": str(tmp_path / "events.jsonl"), "summary": False},
+        "runtime": {"capture_thread": capture_thread},
+    }
+    results: list[Any] = []
+    return Pipeline(parse_config(data, load_registry()), on_frame=results.append), results
+
+
+def _spy(det: Any) -> dict[str, list[Any]]:
+    """Record the thread prepare ran on, what detect was handed and every own letterbox."""
+    seen: dict[str, list[Any]] = {"prepare": [], "detect": [], "preprocess": []}
+    prepare, detect, preprocess = det.prepare, det.detect, det.preprocess
+
+    def spy_prepare(pixels: Any) -> Any:
+        seen["prepare"].append(threading.current_thread().name)
+        return prepare(pixels)
+
+    def spy_detect(frame: Frame) -> Any:
+        seen["detect"].append(frame.prepared)
+        return detect(frame)
+
+    def spy_preprocess(pixels: Any) -> Any:
+        seen["preprocess"].append(1)
+        return preprocess(pixels)
+
+    det.prepare, det.detect, det.preprocess = spy_prepare, spy_detect, spy_preprocess
+    return seen
+
+
+def test_the_capture_thread_prepares_each_frame(models: Any, tmp_path: Path) -> None:
+    pipeline, results = _pipeline(models, tmp_path, capture_thread=True)
+    seen = _spy(pipeline.stages.detector)
+    pipeline.run()
+    assert seen["prepare"] == ["fencekit-capture"] * 6
+    assert all(isinstance(p, PreparedInput) for p in seen["detect"]) and len(seen["detect"]) == 6
+    assert seen["preprocess"] == []  # detect used the prepared tensors
+    assert [len(r.detections) for r in results] == [1] * 6
+    assert not any(r.faults for r in results)
+
+
+def test_without_the_capture_thread_detect_letterboxes_itself(models: Any, tmp_path: Path) -> None:
+    pipeline, results = _pipeline(models, tmp_path, capture_thread=False)
+    seen = _spy(pipeline.stages.detector)
+    pipeline.run()
+    assert seen["prepare"] == [] and seen["detect"] == [None] * 6
+    assert len(seen["preprocess"]) == 6
+    assert [len(r.detections) for r in results] == [1] * 6
+
+
+def test_a_failing_prepare_is_a_fault_of_its_frame(models: Any, tmp_path: Path) -> None:
+    pipeline, results = _pipeline(models, tmp_path, capture_thread=True)
+    det = pipeline.stages.detector
+    prepare, calls = det.prepare, []
+
+    def flaky(pixels: Any) -> Any:
+        calls.append(1)
+        if len(calls) == 3:
+            raise StageFault("yolov8-onnx: injected prepare failure")
+        return prepare(pixels)
+
+    det.prepare = flaky
+    pipeline.run()
+    faults = [r.faults for r in results]
+    cause = "detector 'yolov8-onnx' raised StageFault: yolov8-onnx: injected prepare failure"
+    assert faults[2] == [cause] and results[2].decision.mode == Mode.STOP
+    assert not any(faults[:2]) and results[2].detections == []
+
+
+def test_detect_ignores_a_prepared_input_that_is_not_its_own(models: Any) -> None:
+    det, other = detector(models()), detector(models(), runtime="onnxruntime")
+    seen = _spy(det)
+    pixels = np.full((720, 1280, 3), 60, np.uint8)
+    for prepared in (other.prepare(pixels), det.prepare(pixels.copy()), det.prepare(pixels)):
+        (d,) = det.detect(Frame(pixels, 0, 0.0, prepared=prepared))
+        assert d.score == pytest.approx(0.9, abs=2e-3)
+    assert len(seen["preprocess"]) == 2  # the third was its own, for these very pixels

@@ -657,7 +657,7 @@ class YoloV8Detector:
 
     def detect(self, frame: Frame) -> list[Detection]:
         """Uses the frame's prepared tensor when it is this detector's for these pixels."""
-        prepared = getattr(frame, "prepared", None)
+        prepared = frame.prepared
         if (
             isinstance(prepared, PreparedInput)
             and prepared.detector is self

@@ -20,6 +20,8 @@ import json
 import os
 import statistics
 import sys
+import tempfile
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +30,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from fencekit.types import FencekitError
+from fencekit.types import FencekitError, Frame
 
 from .common import build_plugin, cpu_name
 
@@ -38,6 +40,8 @@ FLOOR = 0.25
 THRESHOLDS = (0.65, 0.5)
 MATCH_IOU = 0.5
 REFERENCE = "onnxruntime f32"
+ACCURATE = (REFERENCE, "openvino f32", "openvino f16")
+"""Settings that lost no person on any shared frame (docs/DETECTOR.md, 2026-12-16)."""
 
 
 @dataclass(frozen=True)
@@ -194,26 +198,294 @@ def accuracy(shared: Path) -> dict[str, Any]:
     return {"table": table, "raw": raw}
 
 
+def lossless(path: Path) -> set[str]:
+    """Settings that lost no person at any threshold on any clip of an --accuracy JSON."""
+    table = json.loads(path.read_text())["accuracy"]["table"]
+    names = {name for clips_ in table.values() for rows in clips_.values() for name in rows}
+    return {
+        n
+        for n in names
+        if all(rows[n]["lost"] == 0 for clips_ in table.values() for rows in clips_.values())
+    }
+
+
 def accuracy_markdown(result: dict[str, Any]) -> str:
+    """Per threshold: a row per setting, a cell per clip: recall (agreement, lost / extra)."""
     lines = []
-    for tau, clips_ in result["table"].items():
+    for tau, by_clip in result["table"].items():
+        clip_names = list(by_clip)
         lines += [
-            f"person score > {tau}; agreement, lost/extra and IoU against {REFERENCE}:",
+            f"person score > {tau}; each cell: recall (frames with a person) — agreement of the "
+            f"decision with {REFERENCE}, frames lost / extra:",
             "",
-            "| clip | setting | frames with a person (recall) | agreement | lost / extra "
-            "| boxes matched (IoU >= 0.5) | IoU mean / min | max best-score diff |",
-            "|---|---|---|---|---|---|---|---|",
+            "| setting | "
+            + " | ".join(c.split(" ")[0] for c in clip_names)
+            + " | box IoU mean / min |",
+            "|---|" + "---|" * (len(clip_names) + 1),
         ]
-        for clip, rows in clips_.items():
-            for name, r in rows.items():
-                matched = r["boxes_ref"] - r["boxes_unmatched"]
-                iou_text = "—" if r["iou_mean"] is None else f"{r['iou_mean']} / {r['iou_min']}"
-                lines.append(
-                    f"| {clip} | {name} | {r['with_person']}/{r['frames']} ({r['recall']:.1%}) | "
-                    f"{r['agreement']:.1%} | {r['lost']} / {r['extra']} | "
-                    f"{matched}/{r['boxes_ref']} | {iou_text} | {r['best_score_diff_max']} |"
+        for name in by_clip[clip_names[0]]:
+            cells, ious, low = [], [], []
+            for clip in clip_names:
+                r = by_clip[clip][name]
+                cells.append(
+                    f"{r['recall']:.1%} — {r['agreement']:.1%}, {r['lost']} / {r['extra']}"
                 )
+                matched = r["boxes_ref"] - r["boxes_unmatched"]
+                if r["iou_mean"] is not None:
+                    ious.append((r["iou_mean"], matched))
+                    low.append(r["iou_min"])
+            total = sum(n for _, n in ious)
+            mean = sum(m * n for m, n in ious) / total if total else float("nan")
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {mean:.3f} / {min(low):.3f} |")
         lines.append("")
+    return "\n".join(lines)
+
+
+# --- speed ---
+
+VIDEO = "one-by-one-person-detection.mp4"
+HD = (720, 1280)
+
+
+def read_frames(
+    shared: Path, count: int, size: tuple[int, int] | None = None, start: int = 300
+) -> list[Any]:
+    """`count` frames of the shared office video from `start` on (at 300 a person is in view)."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(shared / "video" / VIDEO))
+    cap.set(cv2.CAP_PROP_POS_FRAMES, start)
+    frames: list[Any] = []
+    while len(frames) < count:
+        ok, px = cap.read()
+        if not ok:
+            cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+            continue
+        frames.append(cv2.resize(px, (size[1], size[0])) if size else px)
+    cap.release()
+    return frames
+
+
+def _median_ms(seconds: list[float]) -> float:
+    return round(statistics.median(seconds) * 1e3, 2)
+
+
+def inference(shared: Path, rounds: int, per_round: int) -> dict[str, Any]:
+    """ms per inference for every setting: the same letterboxed tensors, the same threads,
+    settings in a rotating order every round after a warm-up; median of the round medians."""
+    dets = build(SETTINGS, shared)
+    ref = dets[REFERENCE]
+    tensors = [ref.preprocess(px).copy() for px in read_frames(shared, per_round)]
+    names = list(dets)
+    for det in dets.values():
+        for tensor in tensors[:3]:
+            det.run(tensor)
+    per_setting: dict[str, list[float]] = {name: [] for name in names}
+    for r in range(rounds):
+        for name in names[r % len(names) :] + names[: r % len(names)]:
+            det, times = dets[name], []
+            for tensor in tensors:
+                t0 = time.perf_counter()
+                det.run(tensor)
+                times.append(time.perf_counter() - t0)
+            per_setting[name].append(statistics.median(times))
+    rows = {}
+    for name, medians in per_setting.items():
+        rows[name] = {
+            "ms": _median_ms(medians),
+            "round_min_ms": round(min(medians) * 1e3, 2),
+            "round_max_ms": round(max(medians) * 1e3, 2),
+            "rounds": len(medians),
+            "runtime": dets[name].runtime.describe(),
+        }
+    return {
+        "rows": rows,
+        "frames_per_round": per_round,
+        "skipped": sorted(set(s.name for s in SETTINGS) - set(dets)),
+    }
+
+
+def _timed_runs(det: Any) -> list[float]:
+    """Record every inference the detector makes, in ms."""
+    inner, runs = det.run, []
+
+    def timed(tensor: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return inner(tensor)
+        finally:
+            runs.append((time.perf_counter() - t0) * 1e3)
+
+    det.run = timed
+    return runs
+
+
+class EndToEnd:
+    """One setting through `fencekit run` against a bare loop of the same runtime."""
+
+    def __init__(self, setting: Setting, shared: Path, workdir: Path):
+        self.setting, self.shared, self.workdir = setting, shared, workdir
+
+    def config(self, capture_thread: bool = False) -> Any:
+        from fencekit.config import parse_config
+        from fencekit.registry import load_registry
+
+        detector = {"plugin": "yolov8-onnx", **self.setting.options(self.shared)}
+        detector["model"] = str(detector["model"])
+        data = {
+            "source": {"plugin": "video", "path": str(self.shared / "video" / VIDEO), "loop": True},
+            "detector": detector,
+            "robot": {"plugin": "log", "output": str(self.workdir / "robot.jsonl")},
+            "telemetry": {"events": str(self.workdir / "events.jsonl"), "summary": False},
+            "runtime": {"capture_thread": capture_thread},
+        }
+        return parse_config(data, load_registry())
+
+    def bare(self, frames: int) -> float:
+        """Frames per second of the runtime alone on pre-made tensors of the frames the
+        pipeline replays (the video from its start)."""
+        from fencekit.pipeline import build_stages
+
+        det: Any = build_stages(self.config()).detector
+        pixels = read_frames(self.shared, frames, start=0)
+        tensors = [det.preprocess(px).copy() for px in pixels]
+        for tensor in tensors[:3]:  # warmed up, as the pipeline is
+            det.run(tensor)
+        t0 = time.perf_counter()
+        for tensor in tensors:
+            det.run(tensor)
+        return len(tensors) / (time.perf_counter() - t0)
+
+    def pipeline(self, frames: int, capture_thread: bool) -> float:
+        """Frames per second of the whole pipeline on the same video, decoding inline or in
+        the capture thread (which then also runs the detector's prepare step); timed from
+        the first frame's result to the last, so start-up is not counted."""
+        from fencekit.pipeline import Pipeline
+
+        done: list[float] = []
+        pipeline = Pipeline(
+            self.config(capture_thread),
+            max_frames=frames + 1,
+            on_frame=lambda _: done.append(time.perf_counter()),
+        )
+        pipeline.stages.detector.detect(Frame(read_frames(self.shared, 1)[0], 0, 0.0))
+        pipeline.run()
+        return (len(done) - 1) / (done[-1] - done[0])
+
+    def throughput(self, rounds: int, frames: int) -> dict[str, Any]:
+        """Bare loop, pipeline decoding inline, pipeline with the capture thread: in turn,
+        in short rounds, because the shared machine's speed drifts within seconds."""
+        rows = []
+        for _ in range(rounds):
+            rows.append(
+                {
+                    "bare_fps": round(self.bare(frames), 2),
+                    "inline_fps": round(self.pipeline(frames, capture_thread=False), 2),
+                    "thread_fps": round(self.pipeline(frames, capture_thread=True), 2),
+                }
+            )
+        out: dict[str, Any] = {"rounds": rows, "frames_per_round": frames}
+        for mode in ("inline", "thread"):
+            ratios = [r[f"{mode}_fps"] / r["bare_fps"] for r in rows]
+            out[mode] = {
+                "ratio_median": round(statistics.median(ratios), 3),
+                "ratio_min": round(min(ratios), 3),
+                "ratio_max": round(max(ratios), 3),
+            }
+        out["bare_fps_median"] = round(statistics.median(r["bare_fps"] for r in rows), 2)
+        return out
+
+    def latency(self, frames: int) -> dict[str, Any]:
+        """Per 1280x720 frame, stepped one at a time: framework overhead (everything on the
+        critical path but the inference) and capture-to-command (prepare + the whole step)."""
+        from fencekit.pipeline import Pipeline
+
+        pipeline = Pipeline(self.config(), max_frames=frames)
+        det = pipeline.stages.detector
+        runs = _timed_runs(det)
+        prepare = getattr(det, "prepare", None)
+        stages = pipeline.stages
+        stages.robot.connect()
+        overhead, latency, prepared_ms = [], [], []
+        try:
+            for i, px in enumerate(read_frames(self.shared, frames, HD)):
+                t0 = time.perf_counter()
+                frame = Frame(px, i, i / 30.0, prepared=prepare(px) if prepare else None)
+                t1 = time.perf_counter()
+                before = len(runs)
+                pipeline.step(frame)
+                t2 = time.perf_counter()
+                overhead.append((t2 - t1) * 1e3 - sum(runs[before:]))
+                latency.append((t2 - t0) * 1e3)
+                prepared_ms.append((t1 - t0) * 1e3)
+        finally:
+            stages.robot.close()
+            pipeline.events.close()
+        warm = slice(5, None)
+        return {
+            "overhead_ms": _stats(overhead[warm]),
+            "capture_to_command_ms": _stats(latency[warm]),
+            "prepare_ms": _stats(prepared_ms[warm]),
+            "inference_ms": _stats(runs[warm]),
+        }
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    arr = np.asarray(values, float)
+    return {
+        "p50": round(float(np.percentile(arr, 50)), 3),
+        "p99": round(float(np.percentile(arr, 99)), 3),
+        "n": int(arr.size),
+    }
+
+
+def fastest_accurate(speed: dict[str, Any], accurate: set[str]) -> str:
+    rows = speed["rows"]
+    return min((n for n in rows if n in accurate), key=lambda n: rows[n]["ms"])
+
+
+def speed(
+    shared: Path, rounds: int, accurate: set[str], pipeline_frames: int, pipeline_rounds: int = 10
+) -> dict[str, Any]:
+    """Every setting side by side, then the pipeline on the fastest accurate one and on the
+    fastest of all."""
+    result: dict[str, Any] = {"inference": inference(shared, rounds, per_round=5)}
+    best = fastest_accurate(result["inference"], accurate)
+    fastest = fastest_accurate(result["inference"], set(result["inference"]["rows"]))
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in dict.fromkeys([best, fastest]):
+            e2e = EndToEnd(next(s for s in SETTINGS if s.name == name), shared, Path(tmp))
+            result.setdefault("end_to_end", {})[name] = {
+                "throughput": e2e.throughput(pipeline_rounds, pipeline_frames),
+                **e2e.latency(pipeline_frames),
+            }
+    result["fastest_accurate"], result["fastest"] = best, fastest
+    return result
+
+
+def speed_markdown(result: dict[str, Any]) -> str:
+    rows = result["inference"]["rows"]
+    lines = [
+        "| setting | ms per inference (median of round medians) | round medians min–max |",
+        "|---|---|---|",
+    ]
+    for name, r in sorted(rows.items(), key=lambda kv: kv[1]["ms"]):
+        lines.append(f"| {name} | {r['ms']} | {r['round_min_ms']}–{r['round_max_ms']} |")
+    lines += [
+        "",
+        "| setting | bare loop fps | pipeline / bare: capture thread + prepare | "
+        "decode inline | overhead p50 / p99 | capture-to-command p50 / p99 | prepare p50 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, e in result.get("end_to_end", {}).items():
+        t, o, c = e["throughput"], e["overhead_ms"], e["capture_to_command_ms"]
+        th, il = t["thread"], t["inline"]
+        lines.append(
+            f"| {name} | {t['bare_fps_median']} | {th['ratio_median']} "
+            f"({th['ratio_min']}–{th['ratio_max']}) | {il['ratio_median']} "
+            f"({il['ratio_min']}–{il['ratio_max']}) | {o['p50']} / {o['p99']} ms | "
+            f"{c['p50']} / {c['p99']} ms | {e['prepare_ms']['p50']} ms |"
+        )
     return "\n".join(lines)
 
 
@@ -243,6 +515,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--shared", type=Path, default=default_shared())
     parser.add_argument("--accuracy", action="store_true", help="compare every frame instead")
     parser.add_argument("--json", type=Path, help="also write the results here")
+    parser.add_argument("--rounds", type=int, default=15, help="speed rounds per setting")
+    parser.add_argument("--frames", type=int, default=60, help="pipeline frames per round")
+    parser.add_argument(
+        "--accurate-from",
+        type=Path,
+        help="an --accuracy JSON: settings that lost no person anywhere may be the fastest "
+        f"accurate one (default: {', '.join(ACCURATE)})",
+    )
     args = parser.parse_args(argv)
     for model in {s.model for s in SETTINGS}:
         if not (args.shared / "models" / model).is_file():
@@ -252,7 +532,9 @@ def main(argv: list[str] | None = None) -> None:
         result["accuracy"] = accuracy(args.shared)
         text = accuracy_markdown(result["accuracy"])
     else:
-        raise SystemExit("speed: not yet")
+        accurate = lossless(args.accurate_from) if args.accurate_from else set(ACCURATE)
+        result["speed"] = speed(args.shared, args.rounds, accurate, args.frames)
+        text = speed_markdown(result["speed"])
     result["machine"]["load_average_end"] = [round(v, 2) for v in os.getloadavg()]
     if args.json:
         args.json.write_text(json.dumps(result) + "\n")
