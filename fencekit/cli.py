@@ -9,6 +9,7 @@ import signal
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import replace
 from typing import Any
 
 import click
@@ -72,24 +73,53 @@ def load(config_path: str) -> tuple[Registry, Config]:
 @click.option(
     "--every", type=click.Choice(["frame", "change"]), help="Events per frame or per change."
 )
+@click.option("--web", is_flag=True, help="Serve the live view (telemetry.web, or its defaults).")
 @user_errors
 def run(
-    config_path: str, realtime: bool, max_frames: int | None, events: str | None, every: str | None
+    config_path: str,
+    realtime: bool,
+    max_frames: int | None,
+    events: str | None,
+    every: str | None,
+    web: bool,
 ) -> None:
     """Run the pipeline described by CONFIG until the source ends or Ctrl-C.
 
     The config is validated and every plugin is built (the model is loaded) before
-    any camera or robot is opened. Prints a JSON summary at the end.
+    any camera or robot is opened. Prints a JSON summary at the end. A replay on a
+    terminal shows a progress line (frames, fps, mode, ETA); -q turns it off.
     """
     from fencekit.pipeline import Pipeline
+    from fencekit.views.progress import for_run
 
     _, config = load(config_path)
     config = config.with_telemetry(events=events, every=every)
+    if web and config.telemetry.web is None:
+        from fencekit.config import WebConfig
+
+        config = replace(config, telemetry=config.telemetry.model_copy(update={"web": WebConfig()}))
     pipeline = Pipeline(config, realtime=realtime, max_frames=max_frames)
-    with stop_on_signals(pipeline):
+    if pipeline.views is not None and pipeline.views.url:
+        click.echo(f"live view: {pipeline.views.url}", err=True)
+    quiet = bool(click.get_current_context().find_root().params.get("quiet"))
+    with stop_on_signals(pipeline), for_run(pipeline, quiet, max_frames):
         summary = pipeline.run()
     if config.telemetry.summary:
         click.echo(json.dumps({"summary": summary}, indent=2), err=config.telemetry.events == "-")
+
+
+@cli.command()
+@click.argument("config_path", metavar="CONFIG", type=click.Path(dir_okay=False))
+@click.option("--max-frames", type=click.IntRange(min=1), help="Stop after this many frames.")
+@click.pass_context
+def view(ctx: click.Context, config_path: str, max_frames: int | None) -> None:
+    """Run CONFIG with the live web view on (default http://127.0.0.1:8080/).
+
+    A replay is paced at its frame rate, so it can be watched. The page shows the
+    annotated stream, the mode and d*, a chart of d* and latency and the recent events;
+    /status and /metrics beside it. Read-only: nothing there can move the robot.
+    """
+    ctx.invoke(run, config_path=config_path, realtime=True, max_frames=max_frames, web=True)
 
 
 @cli.command()

@@ -18,7 +18,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -57,6 +57,9 @@ from fencekit.types import (
 )
 from fencekit.watchdog import Watchdog
 from fencekit.worker import StageHung, StageWorker
+
+if TYPE_CHECKING:
+    from fencekit.views.hub import Views
 
 log = logging.getLogger("fencekit")
 T = TypeVar("T")
@@ -138,6 +141,13 @@ class Pipeline:
     ):
         self.config = config
         self.stages = stages or build_stages(config)
+        self.views: Views | None = None
+        """The video file and the web view when telemetry asks for them; fed the newest
+        result after each frame, off this thread (fencekit.views)."""
+        if config.telemetry.video or config.telemetry.web is not None:
+            from fencekit.views.hub import Views
+
+            self.views = Views(config.telemetry, self.stages.zoner, self.stages.source, self.counts)
         self.realtime = realtime
         self.max_frames = max_frames
         self.on_frame = on_frame
@@ -168,6 +178,11 @@ class Pipeline:
         self._unheard: dict[str, str] = {}
         """Faults the policy has not been told of yet (it must, for its holds to start)."""
         self._ended = False
+
+    def counts(self) -> tuple[int, int]:
+        """Frames the live capture has dropped so far, and watchdog trips (for the views)."""
+        capture = self.capture
+        return self.dropped_frames + (capture.dropped if capture else 0), self.watchdog_trips
 
     def request_stop(self, reason: str) -> None:
         """End the run: the robot is halted at once (by the stop thread) and the loop ends
@@ -209,6 +224,8 @@ class Pipeline:
             self.events.close()
             self._end_records(end_reason)
             self.audit.close()
+            if self.views is not None:
+                self.views.close()
         summary = self.stats.summary(time.perf_counter() - wall0)
         summary["end"] = end_reason
         summary["dropped_frames"] = self.dropped_frames
@@ -338,6 +355,8 @@ class Pipeline:
             if self.realtime and not s.source.live and isinstance(frame, Frame):
                 wall_start, t_first = _pace(frame, wall_start, t_first)
             result = self.step(frame, read_ms=(time.perf_counter() - t0) * 1e3)
+            if self.views is not None:
+                self.views.publish(result)  # stores it and returns: never blocks, never raises
             if self.on_frame is not None:
                 self.on_frame(result)
         return f"max_frames {self.max_frames} reached"
@@ -713,6 +732,7 @@ def frame_event(r: FrameResult) -> dict[str, Any]:
     index = {id(d): i for i, d in enumerate(r.detections)}
     return {
         "frame": r.frame.index,
+        "item": r.frame.item,
         "t": round(r.now, 6),
         "mode": str(r.decision.mode),
         "reason": r.decision.reason,

@@ -62,7 +62,8 @@ class Frame:
     source knows them (a scenario), for simulated detectors and metrics.
     `prepared` is what the detector's optional `prepare(pixels)` made of the pixels
     in the capture thread (e.g. its input tensor), or the exception it raised; None
-    when it did not run.
+    when it did not run. `item` names where the frame came from (an image's file name,
+    a video's), for events and views.
     """
 
     pixels: np.ndarray
@@ -70,6 +71,7 @@ class Frame:
     t_capture: float
     truth: tuple[Detection, ...] | None = None
     prepared: object | None = None
+    item: str | None = None
 
     @property
     def width(self) -> int:

@@ -130,3 +130,18 @@ def test_the_loops_own_counts_reach_the_metrics(tmp_path):
     views.close()
     assert 'fencekit_dropped_frames_total{where="capture"} 7.0' in metrics
     assert "fencekit_watchdog_trips_total 3.0" in metrics
+
+
+def test_the_pipeline_feeds_its_own_views_and_closes_them_at_the_end(tmp_path):
+    import urllib.error
+
+    video = tmp_path / "view.avi"
+    pipeline = Pipeline(scenario(tmp_path, duration=1.0, video=str(video), web={"port": 0}))
+    assert pipeline.views is not None
+    url = pipeline.views.url
+    assert request(url + "status")[0] == 200, "up before the first frame"
+    summary = pipeline.run()
+    assert pipeline.views.published == summary["frames"] == 20
+    assert video.stat().st_size > 0 and pipeline.views.disabled == {}
+    with pytest.raises(urllib.error.URLError):
+        urllib.request.urlopen(url + "status", timeout=2)

@@ -71,7 +71,7 @@ def watched(config: Config, realtime: bool = False) -> tuple[Pipeline, Views]:
         config.telemetry,
         pipeline.stages.zoner,
         pipeline.stages.source,
-        lambda: (pipeline.dropped_frames, pipeline.watchdog_trips),
+        pipeline.counts,
     )
     pipeline.on_frame = views.publish
     return pipeline, views

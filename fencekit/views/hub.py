@@ -230,8 +230,9 @@ class Views:
                 self._history = (*self._history[1 - HISTORY :], event)
                 if self.web is not None:
                     self._guard("web", self.web.send_event, "change", event)
-        if self._last is not None:
-            self._status = self._make_status(self._last)
+        if self._last is None:
+            return  # no frame yet: the pipeline may still be being built
+        self._status = self._make_status(self._last)
         if self.metrics is not None:
             dropped, trips = self.counts() if self.counts is not None else (0, 0)
             clients = self.web.clients() if self.web is not None else 0

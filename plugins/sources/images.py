@@ -58,7 +58,7 @@ class ImagesSource:
         pixels = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if pixels is None:
             raise StageFault(f"source: cannot decode image {path}")
-        frame = Frame(pixels, self.index, self.index / self.fps)
+        frame = Frame(pixels, self.index, self.index / self.fps, item=path.name)
         self.index += 1
         return frame
 

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from pydantic import Field, ValidationInfo, field_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import Register, Source
+from fencekit.types import Frame, Register, Source
 
 from ._capture import CaptureSource
 from ._probe import MAX_FPS, check_video
@@ -37,6 +38,12 @@ class VideoSource(CaptureSource):
         super().__init__(
             str(settings.path), f"video file {settings.path}", settings.fps, settings.loop
         )
+        self.item = settings.path.name
+
+    def read(self) -> Frame | None:
+        """The next frame, named by the file it came from."""
+        frame = super().read()
+        return None if frame is None else dataclasses.replace(frame, item=self.item)
 
 
 @hookimpl
