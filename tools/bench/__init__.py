@@ -64,7 +64,16 @@ def machine() -> dict[str, str]:
         "onnxruntime": ort.__version__,
         "numpy": np.__version__,
         "opencv": cv2.__version__,
+        "openvino": _openvino_version(),
     }
+
+
+def _openvino_version() -> str:
+    try:
+        import openvino
+    except ImportError:
+        return "not installed"
+    return str(openvino.__version__)
 
 
 def read_frames(video: Path, count: int, size: tuple[int, int] | None = None) -> list[np.ndarray]:
@@ -104,7 +113,7 @@ class Bench:
         return parse_config(data, load_registry())
 
     def ceiling(self, frames: int) -> dict[str, Any]:
-        """The raw onnxruntime loop on pre-made tensors of the same frames."""
+        """The raw runtime loop on pre-made tensors of the same frames."""
         from fencekit.pipeline import build_stages
 
         det: Any = build_stages(self.config()).detector
@@ -114,7 +123,7 @@ class Bench:
         t0 = time.perf_counter()
         for tensor in tensors:
             t1 = time.perf_counter()
-            det.session.run([det.output_name], {det.input_name: tensor})
+            det.run(tensor)
             runs.append((time.perf_counter() - t1) * 1e3)
         wall = time.perf_counter() - t0
         return {"fps": len(tensors) / wall, "session_run_ms": runs}
@@ -337,6 +346,17 @@ def _day_bench(progress: Callable[[int], None]) -> dict[str, Any]:
     return day.run(progress=progress)
 
 
+def _runtimes_bench() -> dict[str, Any]:
+    import os as _os
+
+    from . import runtimes
+
+    start = [round(v, 2) for v in _os.getloadavg()]
+    result = runtimes.speed(runtimes.default_shared(), 15, set(runtimes.ACCURATE), 60)
+    result["load_average"] = {"start": start, "end": [round(v, 2) for v in _os.getloadavg()]}
+    return result
+
+
 def _sections(
     b: Bench, quick: bool, memory_minutes: float, simulated_day: bool
 ) -> Iterator[tuple[str, Any]]:
@@ -346,6 +366,7 @@ def _sections(
     if not quick:
         yield "ort_sweep", b.sweep()
         yield "ur", _optional("ur", _ur_bench)
+        yield "runtimes", _optional("runtimes", _runtimes_bench)
     if memory_minutes > 0:
         with click.progressbar(
             length=int(memory_minutes * 60 * 10), label="memory soak", file=sys.stderr
@@ -383,7 +404,15 @@ def _sections(
     is_flag=True,
     help="Also run 864,000 frames (24 h at 10 fps) of a simulated scene for flat RSS.",
 )
-@click.option("--quick", is_flag=True, help="Skip the settings sweep and the UR emulator.")
+@click.option(
+    "--quick", is_flag=True, help="Skip the settings sweep, the UR emulator and the runtimes."
+)
+@click.option(
+    "--runtimes-only",
+    is_flag=True,
+    help="Only compare the detector runtimes (section 9; ../shared models) and keep the rest "
+    "of the report.",
+)
 @click.option(
     "--out",
     type=click.Path(dir_okay=False, path_type=Path),
@@ -402,6 +431,7 @@ def bench_command(
     memory_minutes: float,
     simulated_day: bool,
     quick: bool,
+    runtimes_only: bool,
     out: Path,
     json_out: Path | None,
 ) -> None:
@@ -418,6 +448,9 @@ def bench_command(
             raise click.UsageError(f"--{what}: {path} not found")
     args = sys.argv[sys.argv.index("bench") + 1 :] if "bench" in sys.argv else []
     command = " ".join(["fencekit bench", *args])
+    if runtimes_only:
+        _runtimes_only(command, out, json_out)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         b = Bench(model, video, frames, Path(tmp))
         results: dict[str, Any] = {
@@ -435,13 +468,34 @@ def bench_command(
     click.echo(f"wrote {out}")
 
 
+def _runtimes_only(command: str, out: Path, json_out: Path | None) -> None:
+    """Section 9 alone, spliced into the existing report with its own date and command."""
+    from .report import SECTION_RUNTIMES, runtimes_section, with_section
+
+    result = _runtimes_bench()
+    if "skipped" in result:
+        raise click.ClickException(result["skipped"])
+    if json_out:
+        json_out.write_text(json.dumps({"runtimes": result}, indent=2))
+    when = dt.datetime.now().strftime("%Y-%m-%d %H:%M")
+    provenance = f"Measured {when} with `{command}` (this section only; the rest is kept)."
+    section = "\n".join(runtimes_section(result, provenance))
+    previous = out.read_text() if out.exists() else "# Performance\n"
+    out.write_text(with_section(previous, SECTION_RUNTIMES, section))
+    click.echo(f"wrote {out}")
+
+
 def render(r: dict[str, Any], model: Path, video: Path, previous: str = "") -> str:
-    """The report; a simulated-day section of the previous report is kept unless re-run."""
-    from .report import day_section_of, render_report, with_day_section
+    """The report; the simulated-day and runtimes sections of the previous one are kept
+    unless re-run."""
+    from .report import KEPT_SECTIONS, render_report, section_of, with_section
 
     text = render_report(r, model, video)
-    kept = None if "day" in r else day_section_of(previous)
-    return with_day_section(text, kept) if kept else text
+    for key, heading in KEPT_SECTIONS.items():
+        kept = None if key in r else section_of(previous, heading)
+        if kept:
+            text = with_section(text, heading, kept)
+    return text
 
 
 @hookimpl

@@ -7,7 +7,9 @@ from pathlib import Path
 from typing import Any
 
 SECTION_DAY = "## 8. Memory over a simulated day"
-_DAY = re.compile(rf"^{re.escape(SECTION_DAY)}\n.*?(?=^## |\Z)", re.M | re.S)
+SECTION_RUNTIMES = "## 9. Runtimes side by side: onnxruntime and OpenVINO"
+KEPT_SECTIONS = {"day": SECTION_DAY, "runtimes": SECTION_RUNTIMES}
+"""Sections a run without them keeps from the previous report (key in the results: heading)."""
 PAPER_SL_MS = {"immediate stop": 31.4, "zone-based": 32.7, "zone-based + SQP": 33.2}
 
 
@@ -275,6 +277,7 @@ def render_report(r: dict[str, Any], model: Path, video: Path) -> str:
         *_ur(r),
         *_memory(r),
         *(day_section(r["day"]) if "day" in r else []),
+        *(runtimes_section(r["runtimes"]) if "runtimes" in r else []),
     ]
     return "\n".join(parts).rstrip() + "\n"
 
@@ -340,15 +343,66 @@ def _day_control(c: dict[str, Any] | None) -> list[str]:
     ]
 
 
+def runtimes_section(r: dict[str, Any], provenance: str = "") -> list[str]:
+    """Section 9: every detector runtime and precision on the same frames, then the pipeline
+    on the fastest accurate one against a bare loop of that runtime (issue 11)."""
+    if "skipped" in r:
+        return [SECTION_RUNTIMES, "", f"Skipped: {r['skipped']}", ""]
+    from .runtimes import speed_markdown
+
+    load, best = r["load_average"], r["fastest_accurate"]
+    e2e = r["end_to_end"][best]
+    c50 = e2e["capture_to_command_ms"]["p50"]
+    paper = PAPER_SL_MS["immediate stop"]
+    goal = "below" if c50 < paper else "ABOVE"
+    return [
+        SECTION_RUNTIMES,
+        "",
+        *([provenance, ""] if provenance else []),
+        "`python -m fencekit_tools.bench.runtimes`: yolov8n from ../shared on every runtime and",
+        "precision, the same five letterboxed frames, `intra_op_threads` 2 for all, settings in",
+        f"a rotating order for {r['inference']['rows'][best]['rounds']} rounds after a warm-up;",
+        "ms per inference is the median of the per-round medians. Accuracy of each setting",
+        "against onnxruntime f32 (all shared footage) is in docs/DETECTOR.md; *accurate* = lost",
+        "no person on any shared frame. Then, for the fastest accurate setting and the fastest",
+        "of all: `fencekit run` on the office video against a bare loop of the same runtime on",
+        "pre-made tensors of the same frames (alternating rounds; with the capture thread, which",
+        "also runs the detector's `prepare`, and decoding inline), framework overhead per",
+        "1280x720 frame (the step minus inference) and capture-to-command (prepare + step).",
+        f"Load average {load['start']} at the start, {load['end']} at the end (1 / 5 / 15 min).",
+        "",
+        speed_markdown(r),
+        "",
+        f"Fastest accurate setting: **{best}**, capture-to-command p50 **{c50} ms**, {goal} the",
+        f"paper's {paper} ms (Jetson Orin Nano GPU) with recall equal to the float reference.",
+        f"Fastest of all: {r['fastest']}, which loses people (docs/DETECTOR.md).",
+        "",
+    ]
+
+
+def _section_pattern(heading: str) -> re.Pattern[str]:
+    return re.compile(rf"^{re.escape(heading)}\n.*?(?=^## |\Z)", re.M | re.S)
+
+
+def section_of(text: str, heading: str) -> str | None:
+    """A section of a report, which a `fencekit bench` run that skips it keeps."""
+    found = _section_pattern(heading).search(text)
+    return found.group(0) if found else None
+
+
+def with_section(text: str, heading: str, section: str) -> str:
+    """The report with that section replaced (or appended), the others kept."""
+    pattern, section = _section_pattern(heading), section.rstrip() + "\n"
+    if pattern.search(text):
+        return pattern.sub(lambda _: section + "\n", text).rstrip() + "\n"
+    return text.rstrip() + "\n\n" + section
+
+
 def day_section_of(text: str) -> str | None:
     """The simulated-day section of a report, which `fencekit bench` without --day keeps."""
-    found = _DAY.search(text)
-    return found.group(0) if found else None
+    return section_of(text, SECTION_DAY)
 
 
 def with_day_section(text: str, section: str) -> str:
     """The report with its simulated-day section replaced (or appended), the others kept."""
-    section = section.rstrip() + "\n"
-    if _DAY.search(text):
-        return _DAY.sub(lambda _: section + "\n", text).rstrip() + "\n"
-    return text.rstrip() + "\n\n" + section
+    return with_section(text, SECTION_DAY, section)

@@ -32,6 +32,7 @@ import numpy.typing as npt
 
 from fencekit.types import FencekitError, Frame
 
+from . import _time_detector
 from .common import build_plugin, cpu_name
 
 FLOOR = 0.25
@@ -305,21 +306,6 @@ def inference(shared: Path, rounds: int, per_round: int) -> dict[str, Any]:
     }
 
 
-def _timed_runs(det: Any) -> list[float]:
-    """Record every inference the detector makes, in ms."""
-    inner, runs = det.run, []
-
-    def timed(tensor: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return inner(tensor)
-        finally:
-            runs.append((time.perf_counter() - t0) * 1e3)
-
-    det.run = timed
-    return runs
-
-
 class EndToEnd:
     """One setting through `fencekit run` against a bare loop of the same runtime."""
 
@@ -402,7 +388,7 @@ class EndToEnd:
 
         pipeline = Pipeline(self.config(), max_frames=frames)
         det = pipeline.stages.detector
-        runs = _timed_runs(det)
+        runs = _time_detector(det)
         prepare = getattr(det, "prepare", None)
         stages = pipeline.stages
         stages.robot.connect()
