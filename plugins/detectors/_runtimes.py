@@ -43,8 +43,8 @@ QUANTIZED_OPS = frozenset(
     }
 )
 """Ops of an int8 graph. On this CPU OpenVINO runs the ConvInteger graph slower than
-onnxruntime does (82-101 ms against 70 ms, issue 11), so `auto` keeps such graphs on
-onnxruntime; QDQ graphs were not measured and stay there too."""
+onnxruntime does (80 ms at f32 and bf16 against 70 ms, docs/PERFORMANCE.md section 9), so
+`auto` keeps such graphs on onnxruntime; QDQ graphs were not measured and stay there too."""
 
 AUTO_PRECISION: Precision = "f32"
 AUTO_PRECISION_WHY = (
