@@ -1,23 +1,21 @@
 """Every built-in plugin, and the polygon example, against the conformance kit.
 
 Plugins are built through the registry from their settings, as a config builds them: a
-factory where the check needs fresh instances, one instance for a stateless detector. A
-built-in that breaks a rule is a strict xfail that accepts only that rule's failure: it turns
-red if the plugin is fixed (remove the mark) or if it breaks another rule.
+factory where the check needs fresh instances, one instance for a stateless detector. The
+kit's first run found four rule breaks in built-ins (a NaN time released the paper policy's
+holds, the log and sim robots took commands after close, a 3840x1 frame crashed the letterbox);
+all are fixed, so every test here is a plain pass.
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 from fencekit.testing import (
-    DetectorRules,
     build_plugin,
     check_detector,
     check_policy,
@@ -29,17 +27,6 @@ from fencekit.types import Mode
 
 SHARED = Path(os.environ.get("FENCEKIT_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 REAL_MODEL = SHARED / "models" / "yolov8n_int8.onnx"
-
-
-@contextlib.contextmanager
-def only_broken(rule: str) -> Iterator[None]:
-    """Let an AssertionError through only when it is about `rule` (for the strict xfails)."""
-    try:
-        yield
-    except AssertionError as exc:
-        if rule not in str(exc):
-            pytest.fail(f"a different rule broke:\n{exc}")
-        raise
 
 
 # ---------------------------------------------------------------------------------- zoners
@@ -115,12 +102,6 @@ def test_simulated_detector() -> None:
     check_detector(plugin_factory("detector", "simulated", noisy), truth=True)
 
 
-WIDE_FRAME = (
-    "finding: a frame over 1280 times wider than high (e.g. 3840x1) letterboxes to height "
-    "round(h * r) = 0 and cv2.resize raises cv2.error (letterbox_geometry needs max(1, ...))"
-)
-
-
 @pytest.fixture(scope="module")
 def fixture_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     pytest.importorskip("onnx", reason="the fixture model is built with onnx (the test extra)")
@@ -136,26 +117,17 @@ def fixture_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.mark.parametrize(
     "resize",
-    [
-        pytest.param(
-            "letterbox",
-            marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=WIDE_FRAME),
-        ),
-        "stretch",
-    ],
+    ["letterbox", "stretch"],
 )
 def test_yolov8_onnx_with_the_fixture_model(fixture_model: Path, resize: str) -> None:
-    with only_broken(DetectorRules.EXTREME):
-        check_detector(build_plugin("detector", "yolov8-onnx", _model(fixture_model, resize)))
+    check_detector(build_plugin("detector", "yolov8-onnx", _model(fixture_model, resize)))
 
 
 @pytest.mark.shared
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=WIDE_FRAME)
 def test_yolov8_onnx_with_the_real_model() -> None:
     if not REAL_MODEL.is_file():
         pytest.skip(f"needs {REAL_MODEL} (the shared test data; set FENCEKIT_SHARED)")
-    with only_broken(DetectorRules.EXTREME):
-        check_detector(build_plugin("detector", "yolov8-onnx", _model(REAL_MODEL)), max_examples=4)
+    check_detector(build_plugin("detector", "yolov8-onnx", _model(REAL_MODEL)), max_examples=4)
 
 
 def _model(path: Path, resize: str = "letterbox") -> dict[str, Any]:

@@ -342,7 +342,8 @@ def test_listing_and_validating_import_no_heavy_library():
         "    parse_config({'source': 'scenario', 'detector': {'tau': 7}}, r)\n"
         "except Exception:\n"
         "    pass\n"
-        "heavy = ('cvxpy', 'osqp', 'scipy', 'onnxruntime', 'cv2', 'matplotlib', 'rtde_receive')\n"
+        "heavy = ('cvxpy', 'osqp', 'scipy', 'onnxruntime', 'openvino', 'cv2', 'matplotlib',"
+        " 'rtde_receive')\n"
         "print(sorted({m.split('.')[0] for m in sys.modules} & set(heavy)))\n"
     )
     out = subprocess.run(

@@ -253,7 +253,7 @@ class Geometry:
 def letterbox_geometry(h: int, w: int, in_h: int, in_w: int) -> Geometry:
     """Ultralytics LetterBox(auto=False, center=True): one gain, centred pad."""
     r = min(in_h / h, in_w / w)
-    new_w, new_h = round(w * r), round(h * r)
+    new_w, new_h = max(1, round(w * r)), max(1, round(h * r))  # a 3840x1 frame stays 1 row
     left = round((in_w - new_w) / 2 - 0.1)
     top = round((in_h - new_h) / 2 - 0.1)
     return Geometry(r, r, left, top, new_w, new_h)
