@@ -27,3 +27,20 @@ def registry():
     from fencekit.registry import load_registry
 
     return load_registry()
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    """Build (and cache) a tiny YOLOv8-shaped ONNX model by its keyword arguments."""
+    from onnx_fixture import PERSON, build_model
+
+    root = tmp_path_factory.mktemp("onnx")
+    cache = {}
+
+    def make(boxes=(PERSON,), **kw):
+        key = repr((boxes, sorted(kw.items())))
+        if key not in cache:
+            cache[key] = build_model(root / f"m{len(cache)}.onnx", boxes, **kw)
+        return cache[key]
+
+    return make

@@ -33,6 +33,10 @@ class FakeBox:
     others: dict[int, float] = field(default_factory=dict)
 
 
+PERSON = FakeBox(320, 320, 100, 200, 0, 0.9)
+"""A person in the middle of a 640x640 input."""
+
+
 def coco_names(num_classes: int = 80) -> dict[int, str]:
     return {i: COCO_HEAD.get(i, f"name{i}") for i in range(num_classes)}
 

@@ -29,33 +29,18 @@ from fencekit_plugins.detectors.yolov8_onnx import (
 )
 from fencekit_tools.bench.runtimes import REFERENCE, SETTINGS, iou
 from onnx import TensorProto, helper, numpy_helper
-from onnx_fixture import FakeBox, build_model
+from onnx_fixture import PERSON, FakeBox
 
 from fencekit.types import FencekitError, Frame, Mode, StageFault
 
 openvino = pytest.importorskip("openvino", reason="needs the openvino extra (CI installs it)")
 
-PERSON = FakeBox(320, 320, 100, 200, 0, 0.9)
 INSTALL_LINE = "runtime openvino needs pip install 'fencekit[openvino]'"
 
 
 @pytest.fixture(autouse=True)
 def _no_model_env(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv(MODEL_ENV, raising=False)
-
-
-@pytest.fixture(scope="module")
-def models(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
-    root = tmp_path_factory.mktemp("onnx")
-    cache: dict[str, Path] = {}
-
-    def make(boxes: tuple[FakeBox, ...] = (PERSON,), **kw: Any) -> Path:
-        key = repr((boxes, sorted(kw.items())))
-        if key not in cache:
-            cache[key] = build_model(root / f"m{len(cache)}.onnx", boxes, **kw)
-        return cache[key]
-
-    return make
 
 
 @pytest.fixture(scope="module")

@@ -31,7 +31,7 @@ from fencekit_plugins.detectors.yolov8_onnx import (
 )
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from onnx_fixture import FakeBox, build_model, output_array
+from onnx_fixture import PERSON, FakeBox, output_array
 from pydantic import ValidationError
 
 from fencekit.registry import load_registry
@@ -41,7 +41,6 @@ HERE = Path(__file__).resolve().parent
 REFERENCE = HERE / "data" / "reference_boxes.json"
 PAD = 114 / 255
 
-PERSON = FakeBox(320, 320, 100, 200, 0, 0.9)
 """In a 640x640 input: corners (270, 220, 370, 420)."""
 
 
@@ -52,21 +51,6 @@ def _frame(h: int = 720, w: int = 1280, value: int = 60) -> Frame:
 @pytest.fixture(autouse=True)
 def _no_model_env(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv(MODEL_ENV, raising=False)
-
-
-@pytest.fixture(scope="module")
-def models(tmp_path_factory: pytest.TempPathFactory) -> Callable[..., Path]:
-    """Build (and cache) a tiny model by its keyword arguments."""
-    root = tmp_path_factory.mktemp("onnx")
-    cache: dict[str, Path] = {}
-
-    def make(boxes: tuple[FakeBox, ...] = (PERSON,), **kw: Any) -> Path:
-        key = repr((boxes, sorted(kw.items())))
-        if key not in cache:
-            cache[key] = build_model(root / f"m{len(cache)}.onnx", boxes, **kw)
-        return cache[key]
-
-    return make
 
 
 def detector(path: Path, **kw: Any) -> YoloV8Detector:

@@ -114,14 +114,19 @@ def run(model: Path, empty_frame: Path) -> list[dict[str, Any]]:
     for fault, safety in DRILLS:
         with tempfile.TemporaryDirectory() as tmp:
             work = Path(tmp)
-            (work / "scene").mkdir()
-            pixels = cv2.imread(str(empty_frame))
-            if pixels is None:
-                raise FileNotFoundError(f"cannot read {empty_frame}")
-            for i in range(80):
-                cv2.imwrite(str(work / "scene" / f"{i:03d}.png"), pixels)
+            write_scene(work, empty_frame, 80)
             rows.append(drill(model, empty_frame, fault, safety, work))
     return rows
+
+
+def write_scene(work: Path, empty_frame: Path, frames: int) -> None:
+    """work/scene/: `frames` copies of the empty-room frame, the replay every drill runs."""
+    (work / "scene").mkdir()
+    pixels = cv2.imread(str(empty_frame))
+    if pixels is None:
+        raise FileNotFoundError(f"cannot read {empty_frame}")
+    for i in range(frames):
+        cv2.imwrite(str(work / "scene" / f"{i:03d}.png"), pixels)
 
 
 # --- adversity drills: plugins that misbehave in ways `faults:` cannot inject -------------
@@ -302,12 +307,7 @@ def main() -> None:
     model, empty_frame = Path(sys.argv[1]), Path(sys.argv[2])
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        (work / "scene").mkdir()
-        pixels = cv2.imread(str(empty_frame))
-        if pixels is None:
-            raise FileNotFoundError(f"cannot read {empty_frame}")
-        for i in range(200):
-            cv2.imwrite(str(work / "scene" / f"{i:03d}.png"), pixels)
+        write_scene(work, empty_frame, 200)
         for name, stage, method, act, safety in ADVERSITY:
             print(f"{name}: {adversity_drill(work, model, stage, method, act, safety)}", flush=True)
         signals = [signal_drill(work, model) for _ in range(2)]
