@@ -36,7 +36,8 @@ if TYPE_CHECKING:  # the CLI imports this module at every start: cv2 and the pip
     from fencekit.config import Config
     from fencekit.pipeline import Pipeline
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+SHARED = Path(os.environ.get("FENCEKIT_SHARED") or Path(__file__).resolve().parents[3] / "shared")
+"""../shared beside the checkout (tools/bench/ is three levels down), or $FENCEKIT_SHARED."""
 HD = (720, 1280)
 
 
