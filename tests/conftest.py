@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -12,6 +14,20 @@ SHARED = Path(os.environ.get("FENCEKIT_SHARED", ROOT.parent / "shared")).resolve
 
 # Third-party plugins installed on the machine must not change what the tests see.
 os.environ.setdefault("FENCEKIT_LOAD_PLUGINS", "")
+
+
+def modules_loaded_by(code: str) -> set[str]:
+    """Every module a fresh interpreter holds after running `code`: the import-cost guards
+    (what start-up, a plugin module or the pytest plugin may not pull in) ask this."""
+    program = f"{code}\nimport sys\nprint('\\n'.join(sys.modules))"
+    out = subprocess.run(
+        [sys.executable, "-c", program], capture_output=True, text=True, check=True, timeout=120
+    )
+    return set(out.stdout.split())
+
+
+def top_level(modules: set[str]) -> set[str]:
+    return {m.split(".")[0] for m in modules}
 
 
 def shared_path(*parts: str) -> Path:

@@ -8,6 +8,7 @@ import sys
 
 import cv2
 import numpy as np
+from conftest import modules_loaded_by
 from scene_model import build_scene_model
 
 
@@ -82,12 +83,8 @@ def test_bench_names_a_missing_model(tmp_path):
 
 def test_importing_the_bench_hook_loads_no_cv2_and_no_pipeline():
     """The CLI imports it at every start (`register_commands`)."""
-    code = "import sys, fencekit_tools.bench; print(' '.join(sorted(sys.modules)))"
-    loaded = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True
-    ).stdout.split()
     heavy = {"cv2", "onnxruntime", "cvxpy", "fencekit.pipeline", "matplotlib"}
-    assert not heavy & set(loaded)
+    assert not heavy & modules_loaded_by("import fencekit_tools.bench")
 
 
 def test_simulated_day_writes_its_section_and_keeps_the_others(tmp_path):

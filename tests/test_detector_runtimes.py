@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import logging
 import os
-import subprocess
 import sys
 import threading
 from collections.abc import Callable, Iterator
@@ -19,6 +18,7 @@ import cv2
 import numpy as np
 import onnx
 import pytest
+from conftest import modules_loaded_by, top_level
 from fencekit_plugins.detectors import _runtimes
 from fencekit_plugins.detectors._runtimes import OnnxRuntime, OpenVinoRuntime, choose_runtime
 from fencekit_plugins.detectors.yolov8_onnx import (
@@ -208,16 +208,11 @@ def test_missing_openvino_is_one_clear_line(
 
 def test_building_the_plugin_imports_no_runtime() -> None:
     code = (
-        "import sys\n"
         "import fencekit_plugins.detectors.yolov8_onnx\n"
         "from fencekit.registry import load_registry\n"
         "load_registry()\n"
-        "print(sorted({m.split('.')[0] for m in sys.modules} & {'openvino', 'onnxruntime'}))\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
-    )
-    assert out.stdout.strip() == "[]", out.stdout
+    assert top_level(modules_loaded_by(code)) & {"openvino", "onnxruntime"} == set()
 
 
 # --- precision ---------------------------------------------------------------------------

@@ -7,14 +7,13 @@ as a plugin author's tests would, and each failure must name the plugin and the 
 from __future__ import annotations
 
 import functools
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import modules_loaded_by
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -365,13 +364,8 @@ def test_the_polygon_example_passes_its_own_conformance_test(pytester: pytest.Py
 
 
 def test_the_pytest_plugin_imports_nothing_heavy() -> None:
-    code = (
-        "import sys, fencekit._pytest_plugin\n"
-        "heavy = ('hypothesis', 'numpy', 'pydantic', 'fencekit.testing', 'fencekit.registry')\n"
-        "print(sorted(m for m in heavy if m in sys.modules))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    heavy = {"hypothesis", "numpy", "pydantic", "fencekit.testing", "fencekit.registry"}
+    assert not heavy & modules_loaded_by("import fencekit._pytest_plugin")
 
 
 def test_the_pytest_plugin_can_be_turned_off(pytester: pytest.Pytester) -> None:

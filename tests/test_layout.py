@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from importlib import metadata
 from pathlib import Path
+
+from conftest import modules_loaded_by, top_level
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE_DIRS = {"fencekit_plugins": ROOT / "plugins", "fencekit_tools": ROOT / "tools"}
@@ -17,20 +17,9 @@ def _declared_modules() -> set[str]:
     }
 
 
-def _loaded_after(statement: str) -> set[str]:
-    code = f"import sys; {statement}; print('\\n'.join(sorted(sys.modules)))"
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT / "tests"
-    )
-    return set(out.stdout.split())
-
-
 def test_the_core_loads_no_plugin_no_tool_and_no_plotting():
-    loaded = _loaded_after("import fencekit.pipeline, fencekit.config, fencekit.cli")
-    leaked = {
-        m for m in loaded if m.split(".")[0] in ("fencekit_plugins", "fencekit_tools", "matplotlib")
-    }
-    assert not leaked
+    loaded = modules_loaded_by("import fencekit.pipeline, fencekit.config, fencekit.cli")
+    assert not top_level(loaded) & {"fencekit_plugins", "fencekit_tools", "matplotlib"}
 
 
 def test_plugins_import_the_core_only_never_a_tool():

@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import math
 import os
-import subprocess
-import sys
 from dataclasses import replace
 from functools import lru_cache
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import modules_loaded_by, top_level
 from fencekit_plugins.optimizers.closed_form import (
     MAX_SECONDS,
     WEIGHT_MAX,
@@ -510,13 +509,10 @@ def test_plugin_modules_import_no_heavy_library() -> None:
     """The registry imports every plugin module at start-up; cvxpy, osqp and scipy wait for
     the solver to be built, so `fencekit validate` answers quickly."""
     code = (
-        "import sys\n"
         "import fencekit_plugins.optimizers.closed_form, fencekit_plugins.optimizers.cvxpy_osqp\n"
         "import fencekit_plugins.optimizers.slsqp, fencekit_plugins.optimizers.direct\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('cvxpy', 'osqp', 'scipy')))"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    assert top_level(modules_loaded_by(code)) & {"cvxpy", "osqp", "scipy"} == set()
 
 
 @pytest.mark.parametrize(

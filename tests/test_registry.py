@@ -9,6 +9,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from conftest import modules_loaded_by, top_level
 
 from fencekit.config import ConfigError, parse_config
 from fencekit.registry import KINDS, load_registry
@@ -333,7 +334,6 @@ def test_each_builtin_entry_point_is_named_as_the_plugin_it_registers(registry):
 def test_listing_and_validating_import_no_heavy_library():
     """`fencekit plugins`, `validate` and `schema` must start fast: no model runtime, no solver."""
     code = (
-        "import sys\n"
         "from fencekit.config import parse_config, json_schema\n"
         "from fencekit.registry import load_registry\n"
         "r = load_registry()\n"
@@ -342,11 +342,15 @@ def test_listing_and_validating_import_no_heavy_library():
         "    parse_config({'source': 'scenario', 'detector': {'tau': 7}}, r)\n"
         "except Exception:\n"
         "    pass\n"
-        "heavy = ('cvxpy', 'osqp', 'scipy', 'onnxruntime', 'openvino', 'cv2', 'matplotlib',"
-        " 'rtde_receive')\n"
-        "print(sorted({m.split('.')[0] for m in sys.modules} & set(heavy)))\n"
     )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
-    )
-    assert out.stdout.strip() == "[]", out.stdout
+    heavy = {
+        "cvxpy",
+        "osqp",
+        "scipy",
+        "onnxruntime",
+        "openvino",
+        "cv2",
+        "matplotlib",
+        "rtde_receive",
+    }
+    assert top_level(modules_loaded_by(code)) & heavy == set()

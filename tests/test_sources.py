@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import socket
-import subprocess
-import sys
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -13,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import shared_path
+from conftest import modules_loaded_by, shared_path
 from fencekit_plugins.sources import _probe
 from fencekit_plugins.sources.images import ImagesSettings, ImagesSource
 from fencekit_plugins.sources.stream import StreamSettings, StreamSource
@@ -240,9 +238,8 @@ def test_images_that_match_nothing_fail_at_validate_naming_source_path(tmp_path,
 
 def test_source_plugins_import_no_cv2_until_used():
     code = (
-        "import sys; import fencekit_plugins.sources.video, fencekit_plugins.sources.images, "
+        "import fencekit_plugins.sources.video, fencekit_plugins.sources.images, "
         "fencekit_plugins.sources.camera, fencekit_plugins.sources.stream, "
-        "fencekit_plugins.sources.scenario; print('cv2' in sys.modules)"
+        "fencekit_plugins.sources.scenario"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    assert "cv2" not in modules_loaded_by(code)
