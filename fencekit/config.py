@@ -255,7 +255,7 @@ class Config:
     path: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {name: self.stages[name].as_dict() for name in PLUGIN_SECTIONS}
+        out: dict[str, Any] = {n: c.as_dict() for n, c in self.stages.items()}
         out["motion"] = self.motion.model_dump(mode="json")
         out["telemetry"] = self.telemetry.model_dump(mode="json")
         out["safety"] = self.safety.model_dump(mode="json")

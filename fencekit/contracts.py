@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from fencekit.errors import StageFault
-from fencekit.types import Decision, Detection, Mode, RobotState, ZoneHit
+from fencekit.types import ORIGINS, Decision, Detection, Mode, RobotState, ZoneHit
 
 MAX_DETECTIONS = 10_000
 MAX_TEXT = 4_096
@@ -108,20 +108,59 @@ def _list(value: object, what: str, limit: int = MAX_DETECTIONS) -> list[object]
 def check_detections(value: object, width: int, height: int) -> list[Detection]:
     """A detector's answer: a list of Detection with finite, ordered boxes in the frame."""
     items = _list(value, "detections")
-    for i, d in enumerate(items):
-        if not isinstance(d, Detection):
-            raise _violation(f"detection {i} is {type(d).__name__}, not a Detection", d)
-        x1, y1, x2, y2 = (_number(getattr(d, k), f"detection {i} {k}") for k in _BOX)
-        score = _number(d.score, f"detection {i} score")
-        _integer(d.class_id, f"detection {i} class_id")
-        _text(d.label, f"detection {i} label")
-        if not 0.0 <= score <= 1.0:
-            raise _violation(f"detection {i} score outside [0, 1]", d)
-        if not (x1 <= x2 and y1 <= y2):
-            raise _violation(f"detection {i} box has x1 > x2 or y1 > y2", d)
-        if not (x1 <= width and x2 >= 0 and y1 <= height and y2 >= 0):
+    for i, item in enumerate(items):
+        d = _check_box(item, f"detection {i}")
+        if d.origin != "seen":
+            raise _violation(f"detection {i} origin is not 'seen'", d)
+        if not (d.x1 <= width and d.x2 >= 0 and d.y1 <= height and d.y2 >= 0):
             raise _violation(f"detection {i} box lies outside the {width}x{height} frame", d)
     return value  # type: ignore[return-value]
+
+
+def _check_box(d: object, what: str) -> Detection:
+    """Every field of one Detection."""
+    if not isinstance(d, Detection):
+        raise _violation(f"{what} is {type(d).__name__}, not a Detection", d)
+    x1, y1, x2, y2 = (_number(getattr(d, k), f"{what} {k}") for k in _BOX)
+    score = _number(d.score, f"{what} score")
+    _integer(d.class_id, f"{what} class_id")
+    _text(d.label, f"{what} label")
+    if d.track_id is not None:
+        _integer(d.track_id, f"{what} track_id")
+    if not isinstance(d.origin, str) or d.origin not in ORIGINS:
+        raise _violation(f"{what} origin is not one of {', '.join(ORIGINS)}", d.origin)
+    if not 0.0 <= score <= 1.0:
+        raise _violation(f"{what} score outside [0, 1]", d)
+    if not (x1 <= x2 and y1 <= y2):
+        raise _violation(f"{what} box has x1 > x2 or y1 > y2", d)
+    return d
+
+
+def check_tracks(value: object, detections: Sequence[Detection]) -> list[Detection]:
+    """A tracker's answer: every given detection, unmoved, then held or predicted extras."""
+    items = _list(value, "tracks", limit=MAX_DETECTIONS * 4)
+    boxes = [_check_box(d, f"track box {i}") for i, d in enumerate(items)]
+    seen = [d for d in boxes if d.origin == "seen"]
+    if len(seen) != len(detections):
+        raise ContractViolation(
+            f"tracks hold {len(seen)} seen boxes for {len(detections)} detections "
+            "(a tracker may add boxes, never drop one the detector saw)"
+        )
+    for i, (mine, given) in enumerate(zip(seen, detections, strict=True)):
+        if _identity(mine) != _identity(given):
+            raise _violation(f"seen box {i} differs from detection {i}", mine)
+    return value  # type: ignore[return-value]
+
+
+def _identity(d: Detection) -> tuple[object, ...]:
+    return (d.x1, d.y1, d.x2, d.y2, d.score, d.class_id, d.label)
+
+
+def _speed(value: object, what: str) -> float:
+    speed = _number(value, what)
+    if not 0.0 < speed <= 1.0:
+        raise _violation(f"{what} outside (0, 1]", value)
+    return speed
 
 
 _BOX = ("x1", "y1", "x2", "y2")
@@ -137,6 +176,7 @@ def check_zone_hits(value: object, detections: Sequence[Detection]) -> list[Zone
         if not isinstance(h.level, Mode):
             raise _violation(f"zone hit {i} level is not a Mode", h.level)
         _text(h.zone, f"zone hit {i} zone")
+        _speed(h.speed, f"zone hit {i} speed")
         if id(h.detection) not in given:
             raise _violation(f"zone hit {i} is about a detection it was not given", h.detection)
     return value  # type: ignore[return-value]
@@ -149,6 +189,7 @@ def check_decision(value: object) -> Decision:
     if not isinstance(value.mode, Mode):
         raise _violation("a decision whose mode is not a Mode", value.mode)
     _text(value.reason, "decision reason")
+    _speed(value.speed, "decision speed")
     return value
 
 

@@ -24,6 +24,9 @@ from fencekit.types import (
 
 REISSUE_TOLERANCE_S = 1e-3
 """per_frame: re-issue a running move only when its duration changed by more than this."""
+SPEED_STEP = 0.05
+"""A running move is re-issued when the decision's speed fraction falls by more than this
+(slowing down is immediate); a rise waits for the next move, like any de-escalation."""
 
 
 class MotionController:
@@ -34,9 +37,13 @@ class MotionController:
         self.last: Command | None = None
         self.last_solution: Solution | None = None
         self.seq = 0
+        self._speed = 1.0
+        """The speed fraction of the last solved move."""
 
-    def d_desired(self, mode: Mode) -> float:
-        return self.motion.d_slow if mode == Mode.SLOW else self.motion.d_normal
+    def d_desired(self, mode: Mode, speed: float = 1.0) -> float:
+        """The mode's duration, stretched by a speed fraction (then bounded by the solver)."""
+        d = self.motion.d_slow if mode == Mode.SLOW else self.motion.d_normal
+        return min(d / speed, self.motion.d_max) if 0.0 < speed < 1.0 else d
 
     def step(
         self, decision: Decision, robot: RobotState, frame_index: int, now: float
@@ -46,9 +53,13 @@ class MotionController:
             if self.last is not None and self.last.mode == Mode.STOP:
                 return None
             return self._issue(Mode.STOP, None, decision.reason, frame_index, now)
-        changed = self.last is None or self.last.mode != decision.mode
+        changed = (
+            self.last is None
+            or self.last.mode != decision.mode
+            or decision.speed < self._speed - SPEED_STEP
+        )
         if self.motion.d_prev_update == "per_frame":
-            d = self._solve(decision.mode)
+            d = self._solve(decision)
             self.d_prev = d
             drifted = (
                 self.last is not None
@@ -59,7 +70,7 @@ class MotionController:
                 return self._issue(decision.mode, d, decision.reason, frame_index, now)
             return None
         if changed or robot.awaiting_move:
-            d = self._solve(decision.mode)
+            d = self._solve(decision)
             self.d_prev = d
             return self._issue(decision.mode, d, decision.reason, frame_index, now)
         return None
@@ -68,9 +79,11 @@ class MotionController:
         """A STOP that is sent even if the last command was STOP (after a fault)."""
         return self._issue(Mode.STOP, None, reason, frame_index, now)
 
-    def _solve(self, mode: Mode) -> float:
+    def _solve(self, decision: Decision) -> float:
         m = self.motion
-        problem = DurationProblem(self.d_desired(mode), self.d_prev, m.d_min, m.d_max)
+        self._speed = decision.speed
+        d_des = self.d_desired(decision.mode, decision.speed)
+        problem = DurationProblem(d_des, self.d_prev, m.d_min, m.d_max)
         try:
             solution = self.solver.solve(problem)
         except Exception as exc:

@@ -27,6 +27,7 @@ if TYPE_CHECKING:
         Register,
         RobotBackend,
         Source,
+        Tracker,
         Zoner,
     )
 
@@ -51,6 +52,16 @@ def register_detectors(register: Register[Detector]) -> None:
         factory returns a `fencekit.types.Detector`. Load models in the factory (it runs
         before any camera or robot is opened), and import heavy libraries there too, so
         `fencekit validate` stays fast.
+    """
+
+
+@hookspec
+def register_trackers(register: Register[Tracker]) -> None:
+    """Register trackers, which follow people across frames and predict where they go.
+
+    :param register: call `register(name, factory, settings_model)` once per tracker; the
+        factory returns a `fencekit.types.Tracker`. The `tracker` section is optional:
+        without it detections go straight to the zoner.
     """
 
 

@@ -1,4 +1,4 @@
-"""The frame loop: source -> detector -> zoner -> policy -> controller -> robot.
+"""The frame loop: source -> detector -> (tracker) -> zoner -> policy -> controller -> robot.
 
 Every stage runs inside a guard: an exception, a value outside its contract
 (fencekit.contracts), a stage that does not answer in time or a robot fault
@@ -14,8 +14,10 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
+import statistics
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, TypeVar
@@ -31,6 +33,7 @@ from fencekit.contracts import (
     check_decision,
     check_detections,
     check_robot_state,
+    check_tracks,
     check_zone_hits,
     show,
 )
@@ -52,6 +55,7 @@ from fencekit.types import (
     RobotState,
     Solution,
     Source,
+    Tracker,
     ZoneHit,
     Zoner,
 )
@@ -72,7 +76,9 @@ STOP_POLL_S = 0.01
 FUTURE_TOLERANCE_S = 0.01
 """A live frame stamped later than now by more than this has an untrustworthy age."""
 _NO_PIXELS = np.zeros((0, 0, 3), np.uint8)
-_TIMING_KEYS = {"detector": "detect", "zoner": "zone", "policy": "policy"}
+_TIMING_KEYS = {"detector": "detect", "tracker": "track", "zoner": "zone", "policy": "policy"}
+LATENCY_WINDOW = 31
+"""Frames in the running median of capture-to-command latency handed to the tracker."""
 
 
 @dataclass
@@ -84,6 +90,7 @@ class Stages:
     controller: MotionController
     robot: RobotBackend
     frame_counter: faults.FrameCounter = field(default_factory=faults.FrameCounter)
+    tracker: Tracker | None = None
 
 
 def build_stages(config: Config) -> Stages:
@@ -109,6 +116,7 @@ def build_stages(config: Config) -> Stages:
         controller=MotionController(built["optimizer"], config.motion),
         robot=built["robot"],
         frame_counter=counter,
+        tracker=built.get("tracker"),
     )
 
 
@@ -166,7 +174,8 @@ class Pipeline:
         self._last_live_capture = -math.inf
         self.capture: CaptureThread | None = None
         self.dropped_frames = 0
-        self.workers = {name: StageWorker(name, clock) for name in ("detector", "zoner", "policy")}
+        self.workers = {name: StageWorker(name, clock) for name in _TIMING_KEYS}
+        self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._solver_worker = StageWorker("optimizer", clock)
         self._stop_at: float | None = None
         self._labels = {name: f"{name} {c.plugin.name!r}" for name, c in config.stages.items()}
@@ -392,6 +401,7 @@ class Pipeline:
 
     def step(self, frame: Frame, read_ms: float = 0.0) -> FrameResult:
         """Run one frame through every stage after the source."""
+        t_step = time.perf_counter() - read_ms / 1e3
         s = self.stages
         bound = self.decision_bound()
         live = bool(s.source.live)
@@ -435,9 +445,17 @@ class Pipeline:
             frame, now, detections, hits, decision, command, state, faults, timings
         )
         self._record(result)
+        self._latencies.append(self._latency(frame, t_step))
         if self.watchdog is not None:
             self.watchdog.beat()
         return result
+
+    def _latency(self, frame: Frame, t_step: float) -> float:
+        """Capture to command: from the capture stamp for a live source; for a replay, whose
+        stamps are the file's timeline, the frame's processing time (read and step)."""
+        if self.stages.source.live and (t := _capture_time(frame)) is not None:
+            return max(self.clock() - t, 0.0)
+        return time.perf_counter() - t_step
 
     def _poll(self, now: float, faults: list[str], timings: dict[str, float]) -> RobotState:
         t0 = time.perf_counter()
@@ -476,6 +494,19 @@ class Pipeline:
         if detections is None or len(faults) > before:
             return [], []
         found = detections
+        if s.tracker is not None:
+            tracker, seen = s.tracker, detections
+            latency = statistics.median(self._latencies) if self._latencies else 0.0
+            tracked = self._call(
+                "tracker",
+                lambda: check_tracks(tracker.track(seen, frame, latency), seen),
+                deadline,
+                faults,
+                timings,
+            )
+            if tracked is None:
+                return seen, []
+            found = tracked
         hits = self._call(
             "zoner",
             lambda: check_zone_hits(s.zoner.zones(found, w, h), found),

@@ -28,6 +28,7 @@ from fencekit.types import (
     Policy,
     RobotBackend,
     Source,
+    Tracker,
     Zoner,
 )
 
@@ -54,12 +55,14 @@ class Kind:
 STAGE_KINDS: tuple[Kind, ...] = (
     Kind("sources", "source", Source, None),
     Kind("detectors", "detector", Detector, "yolov8-onnx"),
+    Kind("trackers", "tracker", Tracker, None),
     Kind("zoners", "zoner", Zoner, "vertical-three"),
     Kind("policies", "policy", Policy, "paper"),
     Kind("optimizers", "optimizer", DurationSolver, "cvxpy-osqp"),
     Kind("robots", "robot", RobotBackend, "log"),
 )
-"""The one table of kinds, in data-flow order; `source` has no default (no guessed camera)."""
+"""The one table of kinds, in data-flow order; `source` has no default (no guessed camera),
+`tracker` none because it is optional (without one, detections go straight to the zoner)."""
 
 KINDS: tuple[str, ...] = tuple(k.name for k in STAGE_KINDS)
 

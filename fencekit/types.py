@@ -1,7 +1,8 @@
 """Every type that crosses a stage boundary, in one place.
 
-Data flows one way: Frame -> Detection -> ZoneHit -> Decision -> Command -> robot.
-The stage interfaces (Source, Detector, Zoner, Policy, DurationSolver, RobotBackend)
+Data flows one way: Frame -> Detection -> (tracked Detection) -> ZoneHit -> Decision ->
+Command -> robot. The stage interfaces (Source, Detector, Tracker, Zoner, Policy,
+DurationSolver, RobotBackend)
 are Protocols, so a plugin needs no base class from fencekit to satisfy them.
 """
 
@@ -32,9 +33,17 @@ class Mode(IntEnum):
         return self.name.lower()
 
 
+ORIGINS = ("seen", "held", "predicted")
+"""Where a box comes from: the detector saw it this frame; a tracker held a person it lost
+(the last box, for the track's max age); a tracker extrapolated where a person will be."""
+
+
 @dataclass(frozen=True, slots=True)
 class Detection:
-    """A person (or other class) box in frame pixels."""
+    """A person (or other class) box in frame pixels.
+
+    `track_id` is set by a tracker (None without one); `origin` is one of ORIGINS.
+    """
 
     x1: float
     y1: float
@@ -43,14 +52,21 @@ class Detection:
     score: float
     class_id: int = 0
     label: str = "person"
+    track_id: int | None = None
+    origin: str = "seen"
 
     def as_dict(self) -> dict[str, object]:
-        return {
+        out: dict[str, object] = {
             "box": [round(self.x1, 1), round(self.y1, 1), round(self.x2, 1), round(self.y2, 1)],
             "score": round(self.score, 4),
             "class_id": self.class_id,
             "label": self.label,
         }
+        if self.track_id is not None:
+            out["track"] = self.track_id
+        if self.origin != "seen":
+            out["origin"] = self.origin
+        return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,19 +100,30 @@ class Frame:
 
 @dataclass(frozen=True, slots=True)
 class ZoneHit:
-    """A detection that lies in a named zone, and the mode that zone demands."""
+    """A detection that lies in a named zone, and the mode that zone demands.
+
+    `speed` is the largest fraction of full speed the zone allows, in (0, 1]: a zoner that
+    scales speed continuously (speed and separation) says so here; 1.0 limits nothing
+    beyond `level`.
+    """
 
     detection: Detection
     zone: str
     level: Mode
+    speed: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
 class Decision:
-    """The policy's verdict for one frame, with the reason a person can read."""
+    """The policy's verdict for one frame, with the reason a person can read.
+
+    `speed` in (0, 1] scales a NORMAL/SLOW move: the controller asks the optimizer for
+    the mode's duration divided by it (then [d_min, d_max] bounds it as always).
+    """
 
     mode: Mode
     reason: str
+    speed: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -255,6 +282,29 @@ class Detector(Protocol):
     """
 
     def detect(self, frame: Frame) -> list[Detection]: ...
+
+
+@runtime_checkable
+class Tracker(Protocol):
+    """Follows people across frames: stable IDs, held tracks, predicted boxes.
+
+    Optional (the `tracker` section): without one, detections go straight to the zoner.
+
+    Contract (checked by `fencekit.contracts.check_tracks`; a breach is a fault):
+    - returns a `list` of `Detection`: every given detection once, in the given order, its
+      box, score, class and label unchanged (a tracker may add a `track_id`, never drop or
+      move a person the detector saw), then any extra boxes with `origin` "held" (a track
+      missed this frame, for at most its max age) or "predicted" (where a track will be
+      within the horizon).
+    - extra boxes are finite with x1 <= x2, y1 <= y2; they may reach past the frame.
+    - `frame.t_capture` is the time the boxes were seen; `latency_s` the pipeline's
+      measured capture-to-command latency (median of recent frames), for a horizon.
+    - `track` runs on a worker thread of its own; keep it fast.
+    """
+
+    def track(
+        self, detections: list[Detection], frame: Frame, latency_s: float
+    ) -> list[Detection]: ...
 
 
 @runtime_checkable
