@@ -1,1 +1,329 @@
-"""Under construction in this change."""
+"""A Kalman tracker: stable IDs, held boxes for people the detector lost, swept predictions.
+
+Why: the zoner judges one frame at a time, so a person the detector misses for a frame is
+"nobody", and a fast person is judged where they were ~latency ago, not where they will be
+when the arm has stopped. This tracker gives the zoner two kinds of extra boxes: the last
+seen box of a lost person (for `max_age_s`), and the box swept from where a person is to
+where their velocity takes them within the horizon (latency + the arm's stopping time).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING, Literal
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from fencekit import hookimpl
+from fencekit.registry import PluginSettings
+from fencekit.types import Detection, Frame, Register, Tracker
+
+if TYPE_CHECKING:
+    from filterpy.kalman import KalmanFilter
+
+MIN_SIDE_PX = 1.0
+"""Boxes thinner than this are widened to it (about their centre) for IoU only, so a line
+or a point still overlaps its own track."""
+
+
+class KalmanSettings(PluginSettings):
+    iou_min: float = Field(
+        0.1,
+        gt=0,
+        le=1,
+        description="a detection continues a track only if its IoU with the track's "
+        "predicted box is at least this",
+    )
+    max_age_s: float = Field(
+        1.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="a lost track's last box is held (origin held) this long after it was "
+        "last seen, then the track is deleted",
+    )
+    predict: bool = Field(
+        True, description="add the swept predicted box of each track (false: IDs and holds only)"
+    )
+    horizon_s: float | Literal["auto"] = Field(
+        "auto",
+        description="how far ahead to predict, s; auto = the pipeline's measured "
+        "capture-to-command latency (a replay's: its processing time) + stopping_time_s",
+    )
+    stopping_time_s: float = Field(
+        0.3,
+        ge=0,
+        allow_inf_nan=False,
+        description="the arm's stopping time, s (added to the latency when horizon_s is auto)",
+    )
+    max_speed_px_s: float = Field(
+        5000.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="a prediction never moves a box faster than this, px/s (a glitch cannot "
+        "throw a box to infinity)",
+    )
+    min_observations: int = Field(
+        2, ge=2, le=1000, description="detections a track needs before it is predicted"
+    )
+    max_tracks: int = Field(
+        256,
+        ge=1,
+        le=100_000,
+        description="tracks kept at most; past it the oldest held track is dropped first",
+    )
+    accel_noise_px_s2: float = Field(
+        1000.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="process noise: how much a centre's velocity may change in one second, "
+        "px/s per s (std)",
+    )
+    size_noise_px_s: float = Field(
+        100.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="process noise: how much a box's width or height may change in one "
+        "second, px (std)",
+    )
+    measurement_noise_px: float = Field(
+        5.0,
+        gt=0,
+        allow_inf_nan=False,
+        description="measurement noise: std of a detected box's centre, width and height, px",
+    )
+
+    @field_validator("horizon_s", mode="before")
+    @classmethod
+    def _horizon(cls, value: object) -> object:
+        """One clear error, not one per member of the union."""
+        if value == "auto":
+            return value
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if number and math.isfinite(value) and value >= 0:  # type: ignore[arg-type,operator]
+            return float(value)  # type: ignore[arg-type]
+        raise ValueError(f"must be 'auto' or a finite number of seconds >= 0, got {value!r}")
+
+    def horizon(self, latency_s: float) -> float:
+        """The prediction horizon, s, for the pipeline's measured latency."""
+        if self.horizon_s == "auto":
+            return latency_s + self.stopping_time_s
+        return float(self.horizon_s)
+
+
+@dataclass
+class _Track:
+    """One person: the filter (state cx, cy, vx, vy, w, h) and the last box the detector saw."""
+
+    track_id: int
+    kf: KalmanFilter
+    last: Detection
+    last_seen: float
+    t_filter: float
+    observations: int = 1
+
+
+class KalmanTracker:
+    """IoU association (Hungarian) and a constant-velocity Kalman filter per person.
+
+    Every detection comes back once, in order, unchanged but for its `track_id`; then a
+    held box (the last seen box, unmoved) for each track missed this frame and last seen at
+    most `max_age_s` ago; then, with `predict`, for each track with `min_observations`, the
+    hull of its box now and that box moved by its velocity over the horizon (for a held
+    track, over its time unseen plus the horizon), the speed capped at `max_speed_px_s`.
+    Time is `frame.t_capture`; a non-finite or backwards time raises (the pipeline STOPs).
+    Memory is bounded: at most `max_tracks` tracks; a new person past that evicts the
+    oldest held track; if every track was seen this frame the extra detections pass through
+    untracked (track_id None, no hold, no prediction) rather than raising.
+    """
+
+    def __init__(self, settings: KalmanSettings):
+        from filterpy.kalman import KalmanFilter  # ~0.8 s of scipy: not at fencekit start-up
+        from scipy.optimize import linear_sum_assignment
+
+        self.settings = settings
+        self._filter_class = KalmanFilter
+        self._assign = linear_sum_assignment
+        self.tracks: dict[int, _Track] = {}
+        self._next_id = 1
+        self._t: float | None = None
+
+    # ------------------------------------------------------------------------- the stage
+    def track(self, detections: list[Detection], frame: Frame, latency_s: float) -> list[Detection]:
+        s = self.settings
+        now = float(frame.t_capture)
+        if not math.isfinite(now):
+            raise ValueError(f"kalman tracker: frame {frame.index} time is {now!r}, not finite")
+        if self._t is not None and now < self._t:
+            raise ValueError(
+                f"kalman tracker: time went backwards, frame {frame.index} at {now!r} s "
+                f"after {self._t!r} s"
+            )
+        if not (math.isfinite(latency_s) and latency_s >= 0):
+            raise ValueError(f"kalman tracker: latency_s must be finite and >= 0, got {latency_s}")
+        horizon = s.horizon(latency_s)
+        self._t = now
+        self._expire(now)
+        for tr in self.tracks.values():
+            self._predict_to(tr, now)
+        matches = self._associate(detections)
+        ids: list[int | None] = [None] * len(detections)
+        seen_now: set[int] = set()
+        for det_index, track_id in matches.items():
+            tr = self.tracks[track_id]
+            self._update(tr, detections[det_index], now)
+            ids[det_index] = track_id
+            seen_now.add(track_id)
+        for i, det in enumerate(detections):
+            if ids[i] is None and (new := self._start(det, now, seen_now)) is not None:
+                ids[i] = new.track_id
+                seen_now.add(new.track_id)
+        out = [
+            d if t is None else replace(d, track_id=t) for d, t in zip(detections, ids, strict=True)
+        ]
+        held = [tr for tid, tr in sorted(self.tracks.items()) if tid not in seen_now]
+        out.extend(replace(tr.last, track_id=tr.track_id, origin="held") for tr in held)
+        if s.predict:
+            for _, tr in sorted(self.tracks.items()):
+                box = self._swept(tr, now, horizon)
+                if box is not None:
+                    out.append(box)
+        return out
+
+    # -------------------------------------------------------------------------- the parts
+    def _expire(self, now: float) -> None:
+        """Delete tracks last seen more than max_age_s ago (held up to and at the limit)."""
+        limit = self.settings.max_age_s
+        for tid in [tid for tid, tr in self.tracks.items() if now - tr.last_seen > limit]:
+            del self.tracks[tid]
+
+    def _associate(self, detections: list[Detection]) -> dict[int, int]:
+        """{detection index: track id}: the assignment maximising total IoU, gated by iou_min."""
+        if not detections or not self.tracks:
+            return {}
+        ids = list(self.tracks)
+        predicted = np.array([_box_of(self.tracks[t].kf.x) for t in ids])
+        measured = np.array([(d.x1, d.y1, d.x2, d.y2) for d in detections])
+        iou = _iou(predicted, measured)
+        same_class = np.array(
+            [[self.tracks[t].last.class_id == d.class_id for d in detections] for t in ids]
+        )
+        iou = np.where(same_class & np.isfinite(iou), iou, 0.0)
+        rows, cols = self._assign(-iou)
+        gate = self.settings.iou_min
+        return {int(c): ids[r] for r, c in zip(rows, cols, strict=True) if iou[r, c] >= gate}
+
+    def _start(self, det: Detection, now: float, seen_now: set[int]) -> _Track | None:
+        """A new track for an unmatched detection, evicting the oldest held track if full."""
+        if len(self.tracks) >= self.settings.max_tracks:
+            held = [tr for tid, tr in self.tracks.items() if tid not in seen_now]
+            if not held:
+                return None
+            oldest = min(held, key=lambda tr: (tr.last_seen, tr.track_id))
+            del self.tracks[oldest.track_id]
+        tr = _Track(self._next_id, self._new_filter(det), det, now, now)
+        self._next_id += 1
+        self.tracks[tr.track_id] = tr
+        return tr
+
+    def _new_filter(self, det: Detection) -> KalmanFilter:
+        s = self.settings
+        kf = self._filter_class(dim_x=6, dim_z=4)
+        kf.x = _state_of(det).reshape(6, 1)
+        kf.H = np.zeros((4, 6))
+        kf.H[0, 0] = kf.H[1, 1] = kf.H[2, 4] = kf.H[3, 5] = 1.0
+        kf.R = np.eye(4) * s.measurement_noise_px**2
+        r2, v2 = s.measurement_noise_px**2, (s.max_speed_px_s / 2) ** 2
+        kf.P = np.diag([r2, r2, v2, v2, r2, r2])  # speed unknown until the second box
+        return kf
+
+    def _predict_to(self, tr: _Track, now: float) -> None:
+        """Advance the filter to `now` (continuous white-noise acceleration: two short
+        steps give the same as one long one, so missed frames cost no accuracy)."""
+        dt = now - tr.t_filter
+        if dt <= 0:
+            return
+        s, kf = self.settings, tr.kf
+        kf.F = np.eye(6)
+        kf.F[0, 2] = kf.F[1, 3] = dt
+        q = s.accel_noise_px_s2**2
+        block = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        kf.Q = np.zeros((6, 6))
+        kf.Q[np.ix_([0, 2], [0, 2])] = block
+        kf.Q[np.ix_([1, 3], [1, 3])] = block
+        kf.Q[4, 4] = kf.Q[5, 5] = s.size_noise_px_s**2 * dt
+        kf.predict()
+        tr.t_filter = now
+        if not np.all(np.isfinite(kf.x)) or not np.all(np.isfinite(kf.P)):
+            tr.kf = self._new_filter(tr.last)  # never carry a broken state forward
+
+    def _update(self, tr: _Track, det: Detection, now: float) -> None:
+        tr.kf.update(_state_of(det)[[0, 1, 4, 5]].reshape(4, 1))
+        if not np.all(np.isfinite(tr.kf.x)) or not np.all(np.isfinite(tr.kf.P)):
+            tr.kf = self._new_filter(det)
+            tr.observations = 0
+        tr.last, tr.last_seen = det, now
+        tr.observations += 1
+
+    def _swept(self, tr: _Track, now: float, horizon: float) -> Detection | None:
+        """The hull of the last seen box and that box moved by v * (unseen time + horizon)."""
+        if tr.observations < self.settings.min_observations:
+            return None
+        ahead = (now - tr.last_seen) + horizon
+        v = np.asarray(tr.kf.x, dtype=float).ravel()[2:4]
+        speed = float(np.hypot(v[0], v[1]))
+        if not (math.isfinite(speed) and math.isfinite(ahead)):
+            return None
+        cap = self.settings.max_speed_px_s
+        if speed > cap:
+            v = v * (cap / speed)
+        dx, dy = float(v[0] * ahead), float(v[1] * ahead)
+        b = tr.last
+        x1, x2 = min(b.x1, b.x1 + dx), max(b.x2, b.x2 + dx)
+        y1, y2 = min(b.y1, b.y1 + dy), max(b.y2, b.y2 + dy)
+        if not all(math.isfinite(c) for c in (x1, y1, x2, y2)):
+            return None
+        return replace(b, x1=x1, y1=y1, x2=x2, y2=y2, track_id=tr.track_id, origin="predicted")
+
+
+def _state_of(det: Detection) -> np.ndarray:
+    """[cx, cy, vx, vy, w, h] of a box, at rest."""
+    w, h = det.x2 - det.x1, det.y2 - det.y1
+    return np.array([det.x1 + w / 2, det.y1 + h / 2, 0.0, 0.0, w, h], dtype=float)
+
+
+def _box_of(x: np.ndarray) -> tuple[float, float, float, float]:
+    """(x1, y1, x2, y2) of a filter state; a negative size counts as none."""
+    cx, cy, w, h = (float(v) for v in np.asarray(x, dtype=float).ravel()[[0, 1, 4, 5]])
+    w, h = max(w, 0.0), max(h, 0.0)
+    return cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of every box in `a` (n, 4) with every box in `b` (m, 4), sides at least
+    MIN_SIDE_PX so that degenerate boxes still overlap."""
+    a, b = _widened(a), _widened(b)
+    x1 = np.maximum(a[:, None, 0], b[None, :, 0])
+    y1 = np.maximum(a[:, None, 1], b[None, :, 1])
+    x2 = np.minimum(a[:, None, 2], b[None, :, 2])
+    y2 = np.minimum(a[:, None, 3], b[None, :, 3])
+    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        return inter / (area_a[:, None] + area_b[None, :] - inter)
+
+
+def _widened(boxes: np.ndarray) -> np.ndarray:
+    out = boxes.astype(float).copy()
+    for lo, hi in ((0, 2), (1, 3)):
+        short = out[:, hi] - out[:, lo] < MIN_SIDE_PX
+        mid = (out[short, lo] + out[short, hi]) / 2
+        out[short, lo], out[short, hi] = mid - MIN_SIDE_PX / 2, mid + MIN_SIDE_PX / 2
+    return out
+
+
+@hookimpl
+def register_trackers(register: Register[Tracker]) -> None:
+    register("kalman", KalmanTracker, KalmanSettings)
