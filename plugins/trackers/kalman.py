@@ -80,12 +80,12 @@ class KalmanSettings(PluginSettings):
         description="process noise: how much a centre's velocity may change in one second, "
         "px/s per s (std)",
     )
-    size_noise_px_s: float = Field(
-        100.0,
+    size_noise_px_s2: float = Field(
+        500.0,
         gt=0,
         allow_inf_nan=False,
-        description="process noise: how much a box's width or height may change in one "
-        "second, px (std)",
+        description="process noise: how much the growth rate of a box's width or height may "
+        "change in one second, px/s per s (std)",
     )
     measurement_noise_px: float = Field(
         5.0,
@@ -114,7 +114,7 @@ class KalmanSettings(PluginSettings):
 
 @dataclass
 class _Track:
-    """One person: the filter (state cx, cy, vx, vy, w, h) and the last box the detector saw."""
+    """One person: the filter (state cx, cy, w, h and their rates) and the last box seen."""
 
     track_id: int
     kf: KalmanFilter
@@ -130,8 +130,8 @@ class KalmanTracker:
     Every detection comes back once, in order, unchanged but for its `track_id`; then a
     held box (the last seen box, unmoved) for each track missed this frame and last seen at
     most `max_age_s` ago; then, with `predict`, for each track with `min_observations`, the
-    hull of its box now and that box moved by its velocity over the horizon (for a held
-    track, over its time unseen plus the horizon), the speed capped at `max_speed_px_s`.
+    hull of its box now and that box moved by its edges' velocities over the horizon (for a
+    held track, over its time unseen plus the horizon), each capped at `max_speed_px_s`.
     Time is `frame.t_capture`; a non-finite or backwards time raises (the pipeline STOPs).
     Memory is bounded: at most `max_tracks` tracks; a new person past that evicts the
     oldest held track; if every track was seen this frame the extra detections pass through
@@ -229,13 +229,12 @@ class KalmanTracker:
 
     def _new_filter(self, det: Detection) -> KalmanFilter:
         s = self.settings
-        kf = self._filter_class(dim_x=6, dim_z=4)
-        kf.x = _state_of(det).reshape(6, 1)
-        kf.H = np.zeros((4, 6))
-        kf.H[0, 0] = kf.H[1, 1] = kf.H[2, 4] = kf.H[3, 5] = 1.0
+        kf = self._filter_class(dim_x=8, dim_z=4)
+        kf.x = np.concatenate([_measured(det), np.zeros(4)]).reshape(8, 1)
+        kf.H = np.hstack([np.eye(4), np.zeros((4, 4))])
         kf.R = np.eye(4) * s.measurement_noise_px**2
         r2, v2 = s.measurement_noise_px**2, (s.max_speed_px_s / 2) ** 2
-        kf.P = np.diag([r2, r2, v2, v2, r2, r2])  # speed unknown until the second box
+        kf.P = np.diag([r2] * 4 + [v2] * 4)  # the rates are unknown until the second box
         return kf
 
     def _predict_to(self, tr: _Track, now: float) -> None:
@@ -245,21 +244,19 @@ class KalmanTracker:
         if dt <= 0:
             return
         s, kf = self.settings, tr.kf
-        kf.F = np.eye(6)
-        kf.F[0, 2] = kf.F[1, 3] = dt
-        q = s.accel_noise_px_s2**2
-        block = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
-        kf.Q = np.zeros((6, 6))
-        kf.Q[np.ix_([0, 2], [0, 2])] = block
-        kf.Q[np.ix_([1, 3], [1, 3])] = block
-        kf.Q[4, 4] = kf.Q[5, 5] = s.size_noise_px_s**2 * dt
+        kf.F = np.eye(8)
+        kf.F[:4, 4:] = np.eye(4) * dt
+        unit = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        kf.Q = np.zeros((8, 8))
+        for k, q in enumerate([s.accel_noise_px_s2] * 2 + [s.size_noise_px_s2] * 2):
+            kf.Q[np.ix_([k, k + 4], [k, k + 4])] = q**2 * unit
         kf.predict()
         tr.t_filter = now
         if not np.all(np.isfinite(kf.x)) or not np.all(np.isfinite(kf.P)):
             tr.kf = self._new_filter(tr.last)  # never carry a broken state forward
 
     def _update(self, tr: _Track, det: Detection, now: float) -> None:
-        tr.kf.update(_state_of(det)[[0, 1, 4, 5]].reshape(4, 1))
+        tr.kf.update(_measured(det).reshape(4, 1))
         if not np.all(np.isfinite(tr.kf.x)) or not np.all(np.isfinite(tr.kf.P)):
             tr.kf = self._new_filter(det)
             tr.observations = 0
@@ -267,35 +264,41 @@ class KalmanTracker:
         tr.observations += 1
 
     def _swept(self, tr: _Track, now: float, horizon: float) -> Detection | None:
-        """The hull of the last seen box and that box moved by v * (unseen time + horizon)."""
+        """The hull of the last seen box and that box moved by its edges' velocities over the
+        unseen time plus the horizon, each edge's speed capped at max_speed_px_s."""
         if tr.observations < self.settings.min_observations:
             return None
         ahead = (now - tr.last_seen) + horizon
-        v = np.asarray(tr.kf.x, dtype=float).ravel()[2:4]
-        speed = float(np.hypot(v[0], v[1]))
-        if not (math.isfinite(speed) and math.isfinite(ahead)):
+        vx, vy, vw, vh = (float(v) for v in np.asarray(tr.kf.x, dtype=float).ravel()[4:8])
+        edges = np.array([vx - vw / 2, vy - vh / 2, vx + vw / 2, vy + vh / 2])
+        if not (np.all(np.isfinite(edges)) and math.isfinite(ahead)):
             return None
         cap = self.settings.max_speed_px_s
-        if speed > cap:
-            v = v * (cap / speed)
-        dx, dy = float(v[0] * ahead), float(v[1] * ahead)
+        move = np.clip(edges, -cap, cap) * ahead
         b = tr.last
-        x1, x2 = min(b.x1, b.x1 + dx), max(b.x2, b.x2 + dx)
-        y1, y2 = min(b.y1, b.y1 + dy), max(b.y2, b.y2 + dy)
+        fx1, fy1, fx2, fy2 = (
+            c + float(m) for c, m in zip((b.x1, b.y1, b.x2, b.y2), move, strict=True)
+        )
+        if fx1 > fx2:  # the box would shrink past nothing: a point at its centre
+            fx1 = fx2 = (fx1 + fx2) / 2
+        if fy1 > fy2:
+            fy1 = fy2 = (fy1 + fy2) / 2
+        x1, y1 = min(b.x1, fx1), min(b.y1, fy1)
+        x2, y2 = max(b.x2, fx2), max(b.y2, fy2)
         if not all(math.isfinite(c) for c in (x1, y1, x2, y2)):
             return None
         return replace(b, x1=x1, y1=y1, x2=x2, y2=y2, track_id=tr.track_id, origin="predicted")
 
 
-def _state_of(det: Detection) -> np.ndarray:
-    """[cx, cy, vx, vy, w, h] of a box, at rest."""
+def _measured(det: Detection) -> np.ndarray:
+    """[cx, cy, w, h] of a box."""
     w, h = det.x2 - det.x1, det.y2 - det.y1
-    return np.array([det.x1 + w / 2, det.y1 + h / 2, 0.0, 0.0, w, h], dtype=float)
+    return np.array([det.x1 + w / 2, det.y1 + h / 2, w, h], dtype=float)
 
 
 def _box_of(x: np.ndarray) -> tuple[float, float, float, float]:
     """(x1, y1, x2, y2) of a filter state; a negative size counts as none."""
-    cx, cy, w, h = (float(v) for v in np.asarray(x, dtype=float).ravel()[[0, 1, 4, 5]])
+    cx, cy, w, h = (float(v) for v in np.asarray(x, dtype=float).ravel()[:4])
     w, h = max(w, 0.0), max(h, 0.0)
     return cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2
 
