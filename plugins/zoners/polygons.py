@@ -1,1 +1,377 @@
-"""Under construction in this change."""
+"""Named polygon zones, each demanding a mode; see docs/ZONES.md.
+
+The geometry is float64 numpy, vectorised over the people in a frame: cv2.pointPolygonTest
+rounds to float32 and takes one point per call, and OpenCV's overlap test is for convex
+polygons only. The boundary belongs to the zone (fail safe): a point on an edge is inside, a
+box that touches an edge overlaps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import InitErrorDetails, PydanticCustomError
+
+from fencekit import hookimpl
+from fencekit.errors import FencekitError
+from fencekit.registry import PluginSettings
+from fencekit.types import Detection, Mode, Register, ZoneHit, Zoner
+
+MAX_ZONES = 64
+MAX_POINTS = 256
+"""Caps so that a hostile config cannot make every frame slow (64 x 256 edges per person)."""
+MAX_INERTIA = 300
+"""Frames; also bounds the tracks remembered (those inside a zone in the last N frames)."""
+MAX_SIDE = 16384
+TOUCH_PX = 1e-6
+"""A point this close to an edge is on it (float rounding): on the boundary means inside."""
+
+Units = Literal["relative", "pixels"]
+Anchor = Literal["overlap", "center", "bottom-center"]
+Coordinate = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+ZoneName = Annotated[
+    str, StringConstraints(min_length=1, max_length=64, pattern=r"^[^\x00-\x1f]+$")
+]
+
+
+class PolygonZone(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    level: Literal["normal", "slow", "stop"] = Field(description="the mode a person in it demands")
+    polygon: list[tuple[Coordinate, Coordinate]] = Field(
+        min_length=3,
+        max_length=MAX_POINTS,
+        description="[[x, y], ...] in `units`, not closed (the last point joins the first)",
+    )
+    inertia: int = Field(
+        0,
+        ge=0,
+        le=MAX_INERTIA,
+        strict=True,
+        description="frames a tracked person still counts as inside after leaving (needs tracker:)",
+    )
+
+    @field_validator("polygon")
+    @classmethod
+    def _simple(cls, polygon: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        problem = polygon_problem(np.asarray(polygon, dtype=np.float64))
+        if problem:
+            raise PydanticCustomError("value_error", problem)
+        return polygon
+
+
+class FrameSize(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    width: int = Field(ge=1, le=MAX_SIDE, strict=True)
+    height: int = Field(ge=1, le=MAX_SIDE, strict=True)
+
+
+class PolygonsSettings(PluginSettings):
+    zones: dict[ZoneName, PolygonZone] = Field(
+        min_length=1, max_length=MAX_ZONES, description="{name: {level, polygon, inertia}}"
+    )
+    units: Units = Field(
+        "relative",
+        description="relative: fractions of W and H in [0, 1]; pixels: of the frame in `frame`",
+    )
+    frame: FrameSize | None = Field(
+        None, description="{width, height} the pixel zones are drawn on (units: pixels only)"
+    )
+    anchor: Anchor = Field(
+        "overlap",
+        description="overlap: any part of the box (conservative); center: the box centre; "
+        "bottom-center: the foot point (a floor zone)",
+    )
+
+    @model_validator(mode="after")
+    def _in_frame(self) -> PolygonsSettings:
+        """Every point inside the frame; errors carry their zone's path, not just `zoner`."""
+        errors: list[tuple[tuple[str, ...], str]] = []
+        frame = self.frame
+        if self.units == "pixels" and frame is None:
+            errors.append((("frame",), "required with units: pixels ({width, height})"))
+        elif self.units == "relative" and frame is not None:
+            errors.append((("frame",), "only with units: pixels (relative zones fit any frame)"))
+        elif frame is not None:
+            w, h, where = (
+                float(frame.width),
+                float(frame.height),
+                f"the {frame.width}x{frame.height} frame",
+            )
+        else:
+            w, h, where = 1.0, 1.0, "[0, 1] (relative: fractions of W and H)"
+        for name, zone in self.zones.items() if not errors else ():
+            out = [i for i, (x, y) in enumerate(zone.polygon) if not (0 <= x <= w and 0 <= y <= h)]
+            if out:
+                more = f" (and {len(out) - 1} more)" if len(out) > 1 else ""
+                first = f"point {out[0]} {_pt(zone.polygon[out[0]])}{more}"
+                errors.append((("zones", name, "polygon"), f"{first} is outside {where}"))
+        if errors:
+            raise ValidationError.from_exception_data(
+                type(self).__name__,
+                [
+                    InitErrorDetails(
+                        type=PydanticCustomError("value_error", m), loc=loc, input=None
+                    )
+                    for loc, m in errors
+                ],
+            )
+        return self
+
+
+def _pt(p: tuple[float, float] | np.ndarray) -> str:
+    return f"[{float(p[0]):.6g}, {float(p[1]):.6g}]"
+
+
+def polygon_problem(poly: np.ndarray) -> str | None:
+    """Why `poly` (n x 2) is not a simple polygon with an area, or None.
+
+    Every pair of edges is checked (n <= MAX_POINTS): non-adjacent edges must not meet at
+    all, adjacent ones only at their shared point.
+    """
+    n = len(poly)
+    a, b = poly, np.roll(poly, -1, axis=0)
+    for i in range(n):
+        if np.array_equal(a[i], b[i]):
+            which = "the last point repeats the first (leave it out: the polygon closes itself)"
+            return which if i == n - 1 else f"point {i + 1} repeats point {i}"
+    d = b - a
+    # adjacent edges i and i+1 fold back on each other at point i+1 (a spike of zero width)
+    nxt = np.roll(d, -1, axis=0)
+    turn = d[:, 0] * nxt[:, 1] - d[:, 1] * nxt[:, 0]
+    back = (turn == 0) & ((d * nxt).sum(axis=1) < 0)
+    if back.any():
+        i = int(np.flatnonzero(back)[0])
+        return f"it folds back on itself at point {(i + 1) % n} {_pt(poly[(i + 1) % n])}"
+    if n > 3:
+        first, second = np.triu_indices(n, k=2)
+        keep = ~((first == 0) & (second == n - 1))
+        first, second = first[keep], second[keep]
+        meet = _segments_meet(a[first], b[first], a[second], b[second])
+        if meet.any():
+            k = int(np.flatnonzero(meet)[0])
+            p, q = int(first[k]), int(second[k])
+            return (
+                f"it crosses itself: the edge from point {p} to {(p + 1) % n} meets the edge "
+                f"from point {q} to {(q + 1) % n}; a zone must be a simple polygon"
+            )
+    area = 0.5 * abs(float(np.sum(a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1])))
+    if not area > 0:
+        return "it has zero area"
+    return None
+
+
+def _segments_meet(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Closed segments p1-p2 and q1-q2 share a point (touching counts), row by row."""
+
+    def orient(o: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+        return np.sign(
+            (s[:, 0] - o[:, 0]) * (t[:, 1] - o[:, 1]) - (s[:, 1] - o[:, 1]) * (t[:, 0] - o[:, 0])
+        )
+
+    def on(
+        o: np.ndarray, s: np.ndarray, t: np.ndarray
+    ) -> np.ndarray:  # t on segment o-s, collinear
+        lo, hi = np.minimum(o, s), np.maximum(o, s)
+        return ((lo <= t) & (t <= hi)).all(axis=1)
+
+    o1, o2 = orient(p1, p2, q1), orient(p1, p2, q2)
+    o3, o4 = orient(q1, q2, p1), orient(q1, q2, p2)
+    proper = (o1 * o2 < 0) & (o3 * o4 < 0)
+    touch = (
+        ((o1 == 0) & on(p1, p2, q1))
+        | ((o2 == 0) & on(p1, p2, q2))
+        | ((o3 == 0) & on(q1, q2, p1))
+        | ((o4 == 0) & on(q1, q2, p2))
+    )
+    return np.asarray(proper | touch)
+
+
+@dataclass(frozen=True)
+class Shape:
+    """A zone's polygon in pixels, with what every test needs precomputed."""
+
+    points: np.ndarray  # n x 2
+    ax: np.ndarray  # edge i runs from (ax, ay) by (dx, dy)
+    ay: np.ndarray
+    dx: np.ndarray
+    dy: np.ndarray
+    tol: np.ndarray  # TOUCH_PX times the edge's length: |cross| below it is "on the line"
+    lo_x: np.ndarray
+    hi_x: np.ndarray
+    lo_y: np.ndarray
+    hi_y: np.ndarray
+    bounds: tuple[float, float, float, float]  # x_min, y_min, x_max, y_max
+
+    @classmethod
+    def of(cls, points: np.ndarray) -> Shape:
+        a, b = points, np.roll(points, -1, axis=0)
+        d = b - a
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        x0, y0 = points.min(axis=0)
+        x1, y1 = points.max(axis=0)
+        return cls(
+            points, a[:, 0], a[:, 1], d[:, 0], d[:, 1], TOUCH_PX * np.hypot(d[:, 0], d[:, 1]),
+            lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1], (float(x0), float(y0), float(x1), float(y1)),
+        )  # fmt: skip
+
+    def contains(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Each point (px[i], py[i]) inside or on the boundary: even-odd crossings, edges first."""
+        x, y = px[:, None], py[:, None]
+        cross = self.dx * (y - self.ay) - self.dy * (x - self.ax)
+        t = TOUCH_PX
+        near = (
+            (self.lo_x - t <= x)
+            & (x <= self.hi_x + t)
+            & (self.lo_y - t <= y)
+            & (y <= self.hi_y + t)
+        )
+        on_edge = ((np.abs(cross) <= self.tol) & near).any(axis=1)
+        # a ray to +x crosses edge i when the edge straddles y and the point is left of it
+        straddle = (self.ay > y) != (self.ay + self.dy > y)
+        left = (cross > 0) == (self.dy > 0)
+        inside = (straddle & left & (cross != 0)).sum(axis=1) % 2 == 1
+        return np.asarray(on_edge | inside)
+
+    def overlaps(self, boxes: np.ndarray) -> np.ndarray:
+        """Each box (x1, y1, x2, y2; closed, maybe zero-area) shares a point with the polygon.
+
+        True when an edge touches the box (separating axes: the box's two, the edge's
+        normal) or, with no edge near it, when the box lies inside (one corner decides).
+        """
+        t = TOUCH_PX
+        x1, y1, x2, y2 = (boxes[:, i : i + 1] for i in range(4))
+        near = (
+            (self.lo_x <= x2 + t)
+            & (self.hi_x >= x1 - t)
+            & (self.lo_y <= y2 + t)
+            & (self.hi_y >= y1 - t)
+        )
+        above = np.ones(near.shape, dtype=bool)
+        below = np.ones(near.shape, dtype=bool)
+        for cx, cy in ((x1, y1), (x2, y1), (x2, y2), (x1, y2)):
+            c = self.dx * (cy - self.ay) - self.dy * (cx - self.ax)
+            above &= c > self.tol
+            below &= c < -self.tol
+        touch = np.asarray((near & ~above & ~below).any(axis=1))
+        rest = np.flatnonzero(~touch)
+        if rest.size:
+            touch[rest] = self.contains(boxes[rest, 0], boxes[rest, 1])
+        return np.asarray(touch)
+
+
+class PolygonsZoner:
+    """Named polygon zones (relative or pixels); inertia holds a tracked person in a zone."""
+
+    def __init__(self, settings: PolygonsSettings):
+        self.settings = settings
+        zones = settings.zones
+        self.names = list(zones)
+        self.levels = [Mode[z.level.upper()] for z in zones.values()]
+        self.inertia = [z.inertia for z in zones.values()]
+        self.held = [k for k, n in enumerate(self.inertia) if n > 0]
+        self.polygons = [np.asarray(z.polygon, dtype=np.float64) for z in zones.values()]
+        self._shapes: dict[tuple[int, int], list[Shape]] = {}
+        self.frame = 0  # zones() calls so far: inertia counts them
+        self.inside_at: dict[tuple[object, int], int] = {}  # (track, zone) -> last frame inside
+
+    def shapes(self, width: int, height: int) -> list[Shape]:
+        """The zones in pixels for this frame size; pixel zones are never rescaled."""
+        if (width, height) not in self._shapes:
+            frame = self.settings.frame
+            if self.settings.units == "pixels":
+                assert frame is not None  # the settings model requires it
+                if (width, height) != (frame.width, frame.height):
+                    raise FencekitError(
+                        f"the zones are in pixels of a {frame.width}x{frame.height} frame "
+                        f"(zoner.frame) but this frame is {width}x{height}; pixel zones are "
+                        "never rescaled: fix zoner.frame or use units: relative"
+                    )
+                scale = np.array([1.0, 1.0])
+            else:
+                scale = np.array([float(width), float(height)])
+            if len(self._shapes) >= 8:
+                self._shapes.clear()
+            self._shapes[width, height] = [Shape.of(p * scale) for p in self.polygons]
+        return self._shapes[width, height]
+
+    def layout(self, width: int, height: int) -> dict[str, object]:
+        return {
+            name: {"level": str(level), "polygon": shape.points.tolist()}
+            for name, level, shape in zip(
+                self.names, self.levels, self.shapes(width, height), strict=True
+            )
+        }
+
+    def inside(self, boxes: np.ndarray, width: int, height: int) -> np.ndarray:
+        """(people x zones): who is in which zone this frame, by the anchor rule."""
+        shapes = self.shapes(width, height)
+        found = np.zeros((len(boxes), len(shapes)), dtype=bool)
+        anchor = self.settings.anchor
+        if anchor == "overlap":
+            lo_x, lo_y, hi_x, hi_y = boxes.T
+        else:
+            # the anchor point is kept in the frame: feet past the bottom edge still land there
+            px = np.clip((boxes[:, 0] + boxes[:, 2]) / 2, 0.0, float(width))
+            bottom = boxes[:, 3] if anchor == "bottom-center" else (boxes[:, 1] + boxes[:, 3]) / 2
+            py = np.clip(bottom, 0.0, float(height))
+            lo_x = hi_x = px
+            lo_y = hi_y = py
+        t = TOUCH_PX
+        for k, shape in enumerate(shapes):
+            x0, y0, x1, y1 = shape.bounds
+            near = np.flatnonzero(
+                (lo_x <= x1 + t) & (hi_x >= x0 - t) & (lo_y <= y1 + t) & (hi_y >= y0 - t)
+            )
+            if near.size:
+                if anchor == "overlap":
+                    found[near, k] = shape.overlaps(boxes[near])
+                else:
+                    found[near, k] = shape.contains(px[near], py[near])
+        return found
+
+    def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]:
+        self.frame += 1
+        now = self.frame
+        if self.inside_at:  # forget what inertia can no longer hold: state stays bounded
+            self.inside_at = {
+                key: at for key, at in self.inside_at.items() if now - at <= self.inertia[key[1]]
+            }
+        if not detections:
+            return []
+        boxes = np.array([(d.x1, d.y1, d.x2, d.y2) for d in detections], dtype=np.float64)
+        if not np.isfinite(boxes).all():
+            raise FencekitError("a box has a coordinate that is not finite")
+        found = self.inside(boxes, width, height)
+        hits: list[ZoneHit] = []
+        entered: list[tuple[object, int]] = []
+        for i, det in enumerate(detections):
+            row = found[i]
+            track = det.track_id
+            if track is not None:
+                for k in self.held:
+                    if row[k]:
+                        entered.append((track, k))
+                    elif (track, k) in self.inside_at:  # left less than `inertia` frames ago
+                        row[k] = True
+            hits.extend(ZoneHit(det, self.names[k], self.levels[k]) for k in np.flatnonzero(row))
+        for key in entered:  # after every hit: this frame's state never changes this frame
+            self.inside_at[key] = now
+        return hits
+
+
+@hookimpl
+def register_zoners(register: Register[Zoner]) -> None:
+    register("polygons", PolygonsZoner, PolygonsSettings)
