@@ -25,7 +25,7 @@ def _pair(text: str) -> tuple[float, float, float, float]:
         values = ()
     if len(values) != 4 or not all(math.isfinite(v) for v in values):
         raise FencekitError(f"--pair {text!r}: expected four finite numbers u,v,x,y")
-    return values  # type: ignore[return-value]
+    return values
 
 
 def _size(text: str | None) -> list[int] | None:
