@@ -7,12 +7,13 @@
     def test_my_zoner_keeps_the_rules():
         check_zoner(plugin_factory("zoner", "my-zoner", {"margin_px": 20}))
 
-One check per plugin kind (`check_detector`, `check_zoner`, `check_policy`, `check_robot`,
-`check_duration_solver`), each a plain function that runs hypothesis itself with a modest
-budget (`max_examples=`, or FENCEKIT_MAX_EXAMPLES / `pytest --fencekit-max-examples` for all)
-and fails with a message naming the plugin, the rule and the shrunk input. The strategies they
-draw from are public, for an author's own properties. The rules are the stage Protocols'
-contracts in fencekit/types.py; the output checks are the pipeline's (fencekit/contracts.py).
+One check per plugin kind (`check_detector`, `check_tracker`, `check_zoner`, `check_policy`,
+`check_robot`, `check_duration_solver`), each a plain function that runs hypothesis itself
+with a modest budget (`max_examples=`, or FENCEKIT_MAX_EXAMPLES / `pytest
+--fencekit-max-examples` for all) and fails with a message naming the plugin, the rule and the
+shrunk input. The strategies they draw from are public, for an author's own properties. The
+rules are the stage Protocols' contracts in fencekit/types.py; the output checks are the
+pipeline's (fencekit/contracts.py).
 """
 
 from fencekit.testing._checks import (
@@ -21,10 +22,12 @@ from fencekit.testing._checks import (
     DetectorRules,
     PolicyRules,
     RobotRules,
+    TrackerRules,
     ZonerRules,
     check_detector,
     check_policy,
     check_robot,
+    check_tracker,
     check_zoner,
 )
 from fencekit.testing._plugins import build_plugin, installed_registry, plugin_factory
@@ -33,6 +36,7 @@ from fencekit.testing._strategies import (
     EXTREME_SIZES,
     Instant,
     RobotStep,
+    TrackStep,
     command_scripts,
     detection_lists,
     detections,
@@ -41,6 +45,7 @@ from fencekit.testing._strategies import (
     mode_sequences,
     modes,
     timelines,
+    track_scripts,
     zone_hits,
     zone_layouts,
 )
@@ -56,12 +61,15 @@ __all__ = [
     "PolicyRules",
     "RobotRules",
     "RobotStep",
+    "TrackStep",
+    "TrackerRules",
     "ZonerRules",
     "build_plugin",
     "check_detector",
     "check_duration_solver",
     "check_policy",
     "check_robot",
+    "check_tracker",
     "check_zoner",
     "command_scripts",
     "detection_lists",
@@ -75,6 +83,7 @@ __all__ = [
     "plugin_factory",
     "qp_weights",
     "timelines",
+    "track_scripts",
     "zone_hits",
     "zone_layouts",
 ]

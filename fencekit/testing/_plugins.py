@@ -13,6 +13,7 @@ from fencekit.registry import LOAD_PLUGINS_ENV, Registry, load_registry
 KIND_OF = {
     "source": "sources",
     "detector": "detectors",
+    "tracker": "trackers",
     "zoner": "zoners",
     "policy": "policies",
     "optimizer": "optimizers",

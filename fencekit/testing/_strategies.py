@@ -295,3 +295,65 @@ def command_scripts(
 def finite_or_not() -> st.SearchStrategy[float]:
     """The odd `now` values a defensive policy must survive."""
     return st.sampled_from([math.nan, math.inf, -math.inf])
+
+
+@dataclass(frozen=True)
+class TrackStep:
+    """One call of `Tracker.track`: `dt` seconds after the previous frame, these boxes."""
+
+    dt: float
+    detections: tuple[Detection, ...]
+    latency_s: float
+    what: str
+    """how the boxes came about: "first", "moved", "missed" (some dropped), "new", "none"."""
+
+
+@st.composite
+def track_scripts(
+    draw: st.DrawFn,
+    width: int,
+    height: int,
+    gaps: Sequence[float] = (),
+    max_size: int = 25,
+    max_people: int = 4,
+) -> list[TrackStep]:
+    """Frame after frame of boxes, as a tracker sees them: people moving a little (any speed
+    up to a jump), people missed for a frame or more, new people, nobody, time steps of 0,
+    a frame, long ones and each of `gaps` exactly (a check passes a max age here). Every box
+    keeps the detector contract (finite, ordered, intersecting the frame)."""
+    w, h = float(width), float(height)
+    gap = st.one_of(
+        st.just(0.0),
+        st.just(1 / 30),
+        st.floats(0, 0.2),
+        st.floats(0, 3.0),
+        st.sampled_from([*gaps, 1 / 30]),
+    )
+    latency = st.sampled_from([0.0, 0.03, 0.25]) | st.floats(0, 1.0)
+    people = list(draw(detection_lists(width, height, max_size=max_people)))
+    steps = [TrackStep(0.0, tuple(people), draw(latency), "first")]
+    for _ in range(draw(st.integers(0, max_size - 1))):
+        what = draw(st.sampled_from(["moved", "moved", "moved", "missed", "new", "none"]))
+        if what == "new":
+            people = list(draw(detection_lists(width, height, max_size=max_people)))
+            shown = people
+        elif what == "none":
+            shown = []
+        else:
+            step_px = draw(st.sampled_from([0.0, 1.0, 20.0]) | st.floats(-0.5, 0.5))
+            people = [
+                _moved(d, step_px * w, draw(st.floats(-1, 1)) * step_px * h, w, h) for d in people
+            ]
+            shown = people
+            if what == "missed" and people:
+                keep = draw(st.lists(st.booleans(), min_size=len(people), max_size=len(people)))
+                shown = [d for d, k in zip(people, keep, strict=True) if k]
+        steps.append(TrackStep(draw(gap), tuple(shown), draw(latency), what))
+    return steps
+
+
+def _moved(d: Detection, dx: float, dy: float, w: float, h: float) -> Detection:
+    """`d` shifted by (dx, dy), then pulled back so it still intersects the w x h frame."""
+    dx = min(max(dx, -d.x2), w - d.x1)
+    dy = min(max(dy, -d.y2), h - d.y1)
+    return Detection(d.x1 + dx, d.y1 + dy, d.x2 + dx, d.y2 + dy, d.score, d.class_id, d.label)
