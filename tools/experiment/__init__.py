@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import click
 import numpy as np
@@ -55,6 +55,8 @@ from .metrics import (
     smoothness,
     truth_intervals,
 )
+from .prediction import WalkConfig, grid_size, sweep_prediction, walk_errors
+from .prediction import markdown as prediction_markdown
 
 PAPER_NOTE = "paper: UR16e + Jetson Orin Nano (GPU), real camera and person"
 
@@ -101,14 +103,43 @@ class MonteCarloConfig(_Model):
 
 
 class SweepConfig(_Model):
-    """`--sweep-miss`: collision avoidance as the miss rate grows, per stop_release_s."""
+    """`--sweep-miss`: collision avoidance as the miss rate grows, per stop_release_s;
+    `--sweep-prediction`: CAR and OE per walking speed x detector latency x miss rate."""
 
     miss_rates: list[float] = Field(
         default_factory=lambda: [0.0, 0.05, 0.1, 0.2, 0.3], min_length=1
     )
     stop_release_s: list[float] = Field(default_factory=lambda: [0.0, 1.0], min_length=1)
     methods: list[str] | None = Field(None, description="method ids; default every method")
-    runs: int = Field(4, ge=1, le=1000, description="random scenes per point (--runs overrides)")
+    runs: int = Field(
+        4,
+        ge=1,
+        le=1000,
+        description="random scenes per point (--sweep-miss); detector seeds per cell with misses "
+        "(--sweep-prediction); --runs overrides",
+    )
+    speeds_m_s: list[float] = Field(
+        default_factory=lambda: [0.5, 1.0, 1.6, 2.0],
+        min_length=1,
+        description="--sweep-prediction: walking speeds (ISO 13855 assumes 1.6 m/s)",
+    )
+    px_per_m: float = Field(320.0, description="image scale on the walking line, px per metre")
+    latencies_ms: list[float] = Field(
+        default_factory=lambda: [0.0, 50.0, 100.0, 200.0, 300.0],
+        min_length=1,
+        description="simulated detector latency, whole frames at walk.fps",
+    )
+    walk: WalkConfig = Field(default_factory=WalkConfig)
+    horizon: Literal["needed", "method"] = Field(
+        "needed",
+        description="needed: a predicting tracker's horizon_s is set per cell to the bound's "
+        "needed time + horizon_margin_frames; method: as the method says",
+    )
+    horizon_margin_frames: float = Field(1.0, ge=0, le=100, allow_inf_nan=False)
+    horizon_scale: dict[str, float] = Field(
+        default_factory=dict,
+        description="per method id: horizon_s = scale x needed + margin (default scale 1)",
+    )
 
     @model_validator(mode="after")
     def _valid(self) -> SweepConfig:
@@ -320,6 +351,11 @@ def _check_ids(spec: ExperimentConfig, methods: list[Method], errors: list[str])
     for k, ident in enumerate(spec.sweep.methods or []):
         if methods and ident not in ids:
             errors.append(f"sweep.methods[{k}]: unknown method id {ident!r}; ids: {', '.join(ids)}")
+    for ident, scale in spec.sweep.horizon_scale.items():
+        if methods and ident not in ids:
+            errors.append(f"sweep.horizon_scale.{ident}: unknown method id; ids: {', '.join(ids)}")
+        elif not (math.isfinite(scale) and scale > 0):
+            errors.append(f"sweep.horizon_scale.{ident}: must be > 0, got {scale:g}")
 
 
 def _slug(name: str) -> str:
@@ -458,14 +494,15 @@ def randomised(
     scene: dict[str, Any],
     detector: dict[str, Any],
     extra: dict[str, Any],
+    label: str = "monte-carlo",
 ) -> Config:
     tree = merge(method.tree, {"detector": detector, **extra}) | {"source": scene}
     if _as_section(tree.get("detector")).get("plugin") != "simulated":
-        raise FencekitError(f"monte-carlo: method {method.id!r} must use the simulated detector")
+        raise FencekitError(f"{label}: method {method.id!r} must use the simulated detector")
     try:
         return parse_config(tree, exp.registry)
     except ConfigError as exc:
-        raise ConfigError([f"monte-carlo, method {method.id}: {e}" for e in exc.errors]) from None
+        raise ConfigError([f"{label}, method {method.id}: {e}" for e in exc.errors]) from None
 
 
 def monte_carlo(
@@ -775,6 +812,12 @@ def experiment_command() -> click.Command:
     @click.option("--runs", type=click.IntRange(min=0), default=0, help="Monte-Carlo scenes.")
     @click.option("--seed", type=int, default=1, show_default=True, help="Monte-Carlo seed.")
     @click.option("--sweep-miss", is_flag=True, help="CAR vs detector miss rate (config: sweep).")
+    @click.option(
+        "--sweep-prediction",
+        is_flag=True,
+        help="CAR and OE vs walking speed x detector latency x miss rate, with the physical "
+        "bound per cell (config: sweep; writes prediction-sweep.md and .png).",
+    )
     @click.option("--time-limit", type=click.FloatRange(min=0, min_open=True), help="Sim seconds.")
     @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
     def experiment(
@@ -783,6 +826,7 @@ def experiment_command() -> click.Command:
         runs: int,
         seed: int,
         sweep_miss: bool,
+        sweep_prediction: bool,
         time_limit: float | None,
         no_figures: bool,
     ) -> None:
@@ -790,10 +834,13 @@ def experiment_command() -> click.Command:
 
         Prints OE, SL and CAR beside the paper's Table I, writes results.json and figures
         to --out (default runs/experiment-<timestamp>). --runs N adds N random scenes;
-        --sweep-miss adds collision avoidance vs detector miss rate.
+        --sweep-miss adds collision avoidance vs detector miss rate; --sweep-prediction adds
+        CAR and OE per walking speed, detector latency and miss rate for the `sweep.methods`
+        (e.g. examples/prediction-sweep.yaml: zone+QP, with tracking, with prediction),
+        with the physical bound per cell.
         """
         user_errors(_experiment)(
-            config_path, out_dir, runs, seed, sweep_miss, time_limit, no_figures
+            config_path, out_dir, runs, seed, sweep_miss, time_limit, no_figures, sweep_prediction
         )
 
     return experiment
@@ -807,6 +854,7 @@ def _experiment(
     sweep: bool,
     time_limit: float | None,
     no_figures: bool,
+    predict_sweep: bool = False,
 ) -> None:
     registry = load_registry()
     for problem in registry.errors:
@@ -814,6 +862,8 @@ def _experiment(
     exp = load_experiment(config_path, registry)
     if time_limit is not None:
         exp.spec = exp.spec.model_copy(update={"time_limit_s": time_limit})
+    if predict_sweep and (problems := walk_errors(exp)):
+        raise ConfigError(problems)
     out = Path(out_dir) if out_dir else _default_out()
     out.mkdir(parents=True, exist_ok=True)
     extra: dict[str, Any] = {}
@@ -846,6 +896,20 @@ def _experiment(
                 "miss-rate sweep", total, lambda tick: sweep_miss(exp, n, seed, tick)
             )
             click.echo("\n" + sweep_table(extra["sweep_miss"]))
+        if predict_sweep:
+            n = runs or exp.spec.sweep.runs
+            started = time.perf_counter()
+            result = _with_bar(
+                "prediction sweep",
+                grid_size(exp, n),
+                lambda tick: sweep_prediction(exp, n, tick),
+            )
+            result["wall_s"] = round(time.perf_counter() - started, 1)
+            extra["sweep_prediction"] = result
+            text = prediction_markdown(result)
+            (out / "prediction-sweep.md").write_text(text + "\n", encoding="utf-8")
+            click.echo(f"\nCAR and OE vs speed, latency, miss rate ({result['wall_s']:g} s):")
+            click.echo(text)
     if not no_figures:
         from . import plots
 

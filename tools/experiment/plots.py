@@ -43,6 +43,8 @@ def write_all(
         written.append(mc_figure(extra["monte_carlo"], out / "monte-carlo.png"))
     if "sweep_miss" in extra:
         written.append(sweep_figure(extra["sweep_miss"], out / "car-vs-miss.png"))
+    if "sweep_prediction" in extra:
+        written.append(prediction_figure(extra["sweep_prediction"], out / "prediction-sweep.png"))
     return written
 
 
@@ -180,5 +182,67 @@ def sweep_figure(sweep: dict[str, Any], path: Path) -> Path:
     ax_r.set_title("restarts per critical-zone encounter", loc="left", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def prediction_figure(sweep: dict[str, Any], path: Path) -> Path:
+    """CAR per miss rate and OE (no misses) vs walking speed, one column per detector latency.
+
+    Methods are lines; speeds where the physical bound makes CAR impossible are shaded.
+    """
+    plt = _pyplot()
+    latencies = sorted({b["latency_ms"] for b in sweep["bounds"]})
+    misses = sorted({p["miss_rate"] for p in sweep["points"]})
+    rows = [("car", m) for m in misses] + [("oe", misses[0])]
+    fig, axes = plt.subplots(
+        len(rows),
+        len(latencies),
+        figsize=(3.2 * len(latencies) + 0.8, 2.3 * len(rows) + 0.8),
+        sharex=True,
+        sharey="row",
+        squeeze=False,
+    )
+    at = {
+        (p["method"], p["speed_m_s"], p["latency_ms"], p["miss_rate"]): p for p in sweep["points"]
+    }
+    speeds = sorted({b["speed_m_s"] for b in sweep["bounds"]})
+    styles = ["o-", "s--", "^-", "d:", "v-."]
+    for c, latency in enumerate(latencies):
+        bounds = [b for b in sweep["bounds"] if b["latency_ms"] == latency]
+        # The fastest speed at which stopping in time is possible: v = D / needed.
+        needed = bounds[0]["needed_s"]
+        v_max = sweep["critical_edge_px"] / needed / sweep["px_per_m"]
+        for r, (metric, miss) in enumerate(rows):
+            ax = axes[r][c]
+            lo, hi = speeds[0] - 0.1, speeds[-1] + 0.1
+            if v_max < hi:
+                ax.axvspan(max(v_max, lo), hi, color="0.85", lw=0)
+                ax.axvline(v_max, color="0.4", lw=0.8, ls="--")
+            for k, (ident, name) in enumerate(sweep["methods"].items()):
+                y = []
+                for s in speeds:
+                    value = at[(ident, s, latency, miss)][metric]
+                    y.append(np.nan if value is None else 100 * value)
+                ax.plot(speeds, y, styles[k % len(styles)], label=name, ms=4, lw=1.2)
+            ax.set_xlim(lo, hi)
+            if metric == "car":
+                ax.set_ylim(-5, 105)
+            if r == 0:
+                ax.set_title(f"latency {latency:g} ms", fontsize=10)
+            if c == 0:
+                label = f"{metric.upper()} (%)\nmiss {100 * miss:g} %"
+                ax.set_ylabel(label)
+            if r == len(rows) - 1:
+                ax.set_xlabel("walking speed (m/s)")
+    axes[0][0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(
+        f"Prediction sweep: shaded = CAR impossible (available D/v < needed), "
+        f"D = {sweep['critical_edge_px']:g} px at {sweep['px_per_m']:g} px/m, "
+        f"reaction budget {sweep['reaction_budget_s']:g} s",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
