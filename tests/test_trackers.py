@@ -501,7 +501,7 @@ def walker(t0: float, t1: float, x0: float, x1: float, size: Sequence[float] = (
 
 
 def run_scene(
-    people: list[dict], tracker_section: dict | None, **policy: float
+    people: list[dict], tracker_section: dict | str | None, **policy: float
 ) -> list[FrameResult]:
     data: dict[str, Any] = {
         "source": {"plugin": "scenario", "people": people, "duration": 6.0, "fps": FPS},
