@@ -39,9 +39,10 @@ side squared (an angle of about 0.1 degrees)."""
 REPROJECTION_TOL = 1e-6
 """The homography must map each marked point back within this (metres on the floor, pixels
 in the image), times the extent of the points when it is above 1."""
-CONDITION_MAX = 1e4
+CONDITION_MAX = 1e3
 """Largest condition number of the homography between the two normalised point sets
-(Hartley normalisation: centroid 0, mean distance sqrt 2); a good quadrilateral gives 1-100."""
+(Hartley normalisation: centroid 0, mean distance sqrt 2); a good quadrilateral gives 1-100,
+skinny ones that pass the collinearity test up to several thousand."""
 AGREEMENT_TOL = 1e-6
 """A given `homography` must equal the one the points give within this, both scaled to unit
 norm."""
@@ -515,9 +516,11 @@ class SeparationZoner:
                 if distance_m >= threshold:
                     return level
             return 0.0
-        terms = self.terms(0.0)
-        per_speed = self.protective_distance(1.0) - sum(terms.values())
-        exact = (distance_m - sum(terms.values())) / (per_speed * self.v_max)
+        fixed = self.protective_distance(0.0)
+        per_speed = self.protective_distance(1.0) - fixed
+        if not per_speed > 0:  # T_r = T_s = 0: S_p is one distance, nothing in between
+            return 0.0
+        exact = (distance_m - fixed) / (per_speed * self.v_max)
         if distance_m >= self.stop_m:
             return min(max(exact, self.lowest), math.nextafter(1.0, 0.0))
         return min(max(exact, 0.0), math.nextafter(self.lowest, 0.0))
