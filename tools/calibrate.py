@@ -67,6 +67,8 @@ def calibrate(
         if image_size is not None:
             data = {**data, "image_size": _size(image_size)}
     else:
+        if len(pairs) != 4:
+            raise FencekitError(f"give exactly four --pair options, got {len(pairs)}")
         values = [_pair(p) for p in pairs]
         data = {"pixels": [list(v[:2]) for v in values], "floor_m": [list(v[2:]) for v in values]}
         if image_size is not None:
