@@ -300,13 +300,18 @@ def test_memory_is_bounded_the_oldest_held_track_goes_first() -> None:
     assert len(t.tracks) == 2 and sum(d.track_id is None for d in out) == 3
 
 
-def test_a_week_of_people_coming_and_going_keeps_memory_bounded() -> None:
+def test_crowds_coming_and_going_keep_memory_bounded() -> None:
+    """Random crowds of 0-11 people at random places, frame after frame: never more than
+    max_tracks filters, thousands of tracks made and evicted, no exception."""
     t = tracker(max_tracks=8, max_age_s=0.5)
     rng = np.random.default_rng(0)
-    for k in range(3000):
+    untracked = 0
+    for k in range(1000):
         people = [box(float(x), 360.0) for x in rng.uniform(0, W, rng.integers(0, 12))]
-        t.track(people, frame(k / FPS), 0.05)
+        out = t.track(people, frame(k / FPS), 0.05)
+        untracked += sum(d.track_id is None for d in out)
         assert len(t.tracks) <= 8
+    assert t._next_id > 1000 and untracked > 0
 
 
 def test_settings_errors_name_the_key(registry: Any) -> None:

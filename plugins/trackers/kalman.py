@@ -148,6 +148,7 @@ class KalmanTracker:
         self.tracks: dict[int, _Track] = {}
         self._next_id = 1
         self._t: float | None = None
+        self._motion_cache: tuple[float, np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------------- the stage
     def track(self, detections: list[Detection], frame: Frame, latency_s: float) -> list[Detection]:
@@ -243,17 +244,29 @@ class KalmanTracker:
         dt = now - tr.t_filter
         if dt <= 0:
             return
-        s, kf = self.settings, tr.kf
-        kf.F = np.eye(8)
-        kf.F[:4, 4:] = np.eye(4) * dt
-        unit = np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
-        kf.Q = np.zeros((8, 8))
-        for k, q in enumerate([s.accel_noise_px_s2] * 2 + [s.size_noise_px_s2] * 2):
-            kf.Q[np.ix_([k, k + 4], [k, k + 4])] = q**2 * unit
+        kf = tr.kf
+        kf.F, kf.Q = self._motion(dt)
         kf.predict()
         tr.t_filter = now
         if not np.all(np.isfinite(kf.x)) or not np.all(np.isfinite(kf.P)):
             tr.kf = self._new_filter(tr.last)  # never carry a broken state forward
+
+    def _motion(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """F and Q for a step of dt (shared, read-only: every track usually steps the same)."""
+        if self._motion_cache is not None and self._motion_cache[0] == dt:
+            return self._motion_cache[1], self._motion_cache[2]
+        s = self.settings
+        f = np.eye(8)
+        f[:4, 4:] = np.eye(4) * dt
+        q = np.array([s.accel_noise_px_s2] * 2 + [s.size_noise_px_s2] * 2) ** 2
+        k = np.arange(4)
+        noise = np.zeros((8, 8))
+        noise[k, k] = q * dt**3 / 3
+        noise[k, k + 4] = noise[k + 4, k] = q * dt**2 / 2
+        noise[k + 4, k + 4] = q * dt
+        f.flags.writeable = noise.flags.writeable = False
+        self._motion_cache = (dt, f, noise)
+        return f, noise
 
     def _update(self, tr: _Track, det: Detection, now: float) -> None:
         tr.kf.update(_measured(det).reshape(4, 1))
