@@ -320,13 +320,16 @@ class PolygonsZoner:
         shapes = self.shapes(width, height)
         found = np.zeros((len(boxes), len(shapes)), dtype=bool)
         anchor = self.settings.anchor
+        # what lies past the frame is pinned to its edge: a box wholly outside (a tracker's
+        # prediction) or feet below the image still land in a zone along the border
+        w, h = float(width), float(height)
         if anchor == "overlap":
+            boxes = np.clip(boxes, 0.0, [w, h, w, h])
             lo_x, lo_y, hi_x, hi_y = boxes.T
         else:
-            # the anchor point is kept in the frame: feet past the bottom edge still land there
-            px = np.clip((boxes[:, 0] + boxes[:, 2]) / 2, 0.0, float(width))
+            px = np.clip((boxes[:, 0] + boxes[:, 2]) / 2, 0.0, w)
             bottom = boxes[:, 3] if anchor == "bottom-center" else (boxes[:, 1] + boxes[:, 3]) / 2
-            py = np.clip(bottom, 0.0, float(height))
+            py = np.clip(bottom, 0.0, h)
             lo_x = hi_x = px
             lo_y = hi_y = py
         t = TOUCH_PX
@@ -349,6 +352,7 @@ class PolygonsZoner:
             self.inside_at = {
                 key: at for key, at in self.inside_at.items() if now - at <= self.inertia[key[1]]
             }
+        self.shapes(width, height)  # a frame of the wrong size is an error, nobody there or not
         if not detections:
             return []
         boxes = np.array([(d.x1, d.y1, d.x2, d.y2) for d in detections], dtype=np.float64)
