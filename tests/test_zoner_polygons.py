@@ -22,6 +22,7 @@ import yaml
 from conftest import shared_path
 from fencekit_plugins.zoners.polygons import (
     MAX_POINTS,
+    MAX_TOTAL_POINTS,
     MAX_ZONES,
     PolygonsSettings,
     PolygonsZoner,
@@ -388,6 +389,9 @@ def critical(polygon: Any, **extra: Any) -> dict[str, Any]:
 
 
 BOW_TIE = [[0, 0], [1, 1], [1, 0], [0, 1]]
+CIRCLE_200 = [
+    [0.5 + 0.4 * math.cos(a), 0.5 + 0.4 * math.sin(a)] for a in np.arange(200) * math.pi / 100
+]
 SIXTEEN_BY_NINE = {"units": "pixels", "frame": {"width": 1280, "height": 720}}
 INVALID = {
     "crosses itself": (
@@ -473,6 +477,10 @@ INVALID = {
             ]
         ),
         f"zoner.zones.critical.polygon: list should have at most {MAX_POINTS} items",
+    ),
+    "too many points in all": (
+        {"zones": {f"z{i}": {"level": "stop", "polygon": CIRCLE_200} for i in range(21)}},
+        f"zoner.zones: 4200 points in all, at most {MAX_TOTAL_POINTS}",
     ),
     "a level that is not one": (
         {"zones": {"critical": {"level": "halt", "polygon": SQUARE}}},

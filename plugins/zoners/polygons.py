@@ -30,7 +30,9 @@ from fencekit.types import Detection, Mode, Register, ZoneHit, Zoner
 
 MAX_ZONES = 64
 MAX_POINTS = 256
-"""Caps so that a hostile config cannot make every frame slow (64 x 256 edges per person)."""
+MAX_TOTAL_POINTS = 4096
+"""Caps so that a hostile config cannot make every frame slow: every edge is tested for every
+person on every frame (docs/ZONES.md has the time at the caps)."""
 MAX_INERTIA = 300
 """Frames; also bounds the tracks remembered (those inside a zone in the last N frames)."""
 MAX_SIDE = 16384
@@ -112,6 +114,15 @@ class PolygonsSettings(PluginSettings):
             )
         else:
             w, h, where = 1.0, 1.0, "[0, 1] (relative: fractions of W and H)"
+        total = sum(len(zone.polygon) for zone in self.zones.values())
+        if total > MAX_TOTAL_POINTS:
+            errors.append(
+                (
+                    ("zones",),
+                    f"{total} points in all, at most {MAX_TOTAL_POINTS} (each costs time "
+                    "on every frame)",
+                )
+            )
         for name, zone in self.zones.items() if not errors else ():
             out = [i for i, (x, y) in enumerate(zone.polygon) if not (0 <= x <= w and 0 <= y <= h)]
             if out:
@@ -199,12 +210,20 @@ def _segments_meet(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarra
     return np.asarray(proper | touch)
 
 
-@dataclass(frozen=True)
-class Shape:
-    """A zone's polygon in pixels, with what every test needs precomputed."""
+CHUNK = 1 << 18
+"""People x edges per numpy pass: bounds the memory of a crowd in the largest config."""
 
-    points: np.ndarray  # n x 2
-    ax: np.ndarray  # edge i runs from (ax, ay) by (dx, dy)
+
+@dataclass(frozen=True)
+class Atlas:
+    """Every zone's edges in pixels, end to end, so one numpy pass tests all zones at once.
+
+    Edge e runs from (ax, ay) by (dx, dy) and belongs to the zone whose run of edges starts at
+    `starts[k]`; `bounds` is each zone's (x_min, y_min, x_max, y_max).
+    """
+
+    polygons: list[np.ndarray]
+    ax: np.ndarray
     ay: np.ndarray
     dx: np.ndarray
     dy: np.ndarray
@@ -213,22 +232,29 @@ class Shape:
     hi_x: np.ndarray
     lo_y: np.ndarray
     hi_y: np.ndarray
-    bounds: tuple[float, float, float, float]  # x_min, y_min, x_max, y_max
+    starts: np.ndarray
+    bounds: np.ndarray
 
     @classmethod
-    def of(cls, points: np.ndarray) -> Shape:
-        a, b = points, np.roll(points, -1, axis=0)
+    def of(cls, polygons: list[np.ndarray]) -> Atlas:
+        a = np.concatenate(polygons)
+        b = np.concatenate([np.roll(p, -1, axis=0) for p in polygons])
         d = b - a
         lo, hi = np.minimum(a, b), np.maximum(a, b)
-        x0, y0 = points.min(axis=0)
-        x1, y1 = points.max(axis=0)
+        starts = np.cumsum([0] + [len(p) for p in polygons[:-1]])
+        bounds = np.array([[*p.min(axis=0), *p.max(axis=0)] for p in polygons])
         return cls(
-            points, a[:, 0], a[:, 1], d[:, 0], d[:, 1], TOUCH_PX * np.hypot(d[:, 0], d[:, 1]),
-            lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1], (float(x0), float(y0), float(x1), float(y1)),
+            polygons, a[:, 0], a[:, 1], d[:, 0], d[:, 1], TOUCH_PX * np.hypot(d[:, 0], d[:, 1]),
+            lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1], starts, bounds,
         )  # fmt: skip
 
+    def _per_zone(self, edges: np.ndarray) -> np.ndarray:
+        """(rows x edges) -> (rows x zones): does any edge of the zone say yes."""
+        return np.logical_or.reduceat(edges, self.starts, axis=1)
+
     def contains(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-        """Each point (px[i], py[i]) inside or on the boundary: even-odd crossings, edges first."""
+        """(points x zones): inside or on the boundary. Even-odd crossings of a ray to +x;
+        a point on an edge (within TOUCH_PX) is inside whatever the crossings say."""
         x, y = px[:, None], py[:, None]
         cross = self.dx * (y - self.ay) - self.dy * (x - self.ax)
         t = TOUCH_PX
@@ -238,15 +264,14 @@ class Shape:
             & (self.lo_y - t <= y)
             & (y <= self.hi_y + t)
         )
-        on_edge = ((np.abs(cross) <= self.tol) & near).any(axis=1)
-        # a ray to +x crosses edge i when the edge straddles y and the point is left of it
+        on_edge = self._per_zone((np.abs(cross) <= self.tol) & near)
         straddle = (self.ay > y) != (self.ay + self.dy > y)
-        left = (cross > 0) == (self.dy > 0)
-        inside = (straddle & left & (cross != 0)).sum(axis=1) % 2 == 1
-        return np.asarray(on_edge | inside)
+        left = (cross > 0) == (self.dy > 0)  # the edge is right of the point
+        crossings = np.add.reduceat(straddle & left & (cross != 0), self.starts, axis=1)
+        return np.asarray(on_edge | (crossings % 2 == 1))
 
     def overlaps(self, boxes: np.ndarray) -> np.ndarray:
-        """Each box (x1, y1, x2, y2; closed, maybe zero-area) shares a point with the polygon.
+        """(boxes x zones): the closed box (maybe zero-area) shares a point with the polygon.
 
         True when an edge touches the box (separating axes: the box's two, the edge's
         normal) or, with no edge near it, when the box lies inside (one corner decides).
@@ -265,11 +290,8 @@ class Shape:
             c = self.dx * (cy - self.ay) - self.dy * (cx - self.ax)
             above &= c > self.tol
             below &= c < -self.tol
-        touch = np.asarray((near & ~above & ~below).any(axis=1))
-        rest = np.flatnonzero(~touch)
-        if rest.size:
-            touch[rest] = self.contains(boxes[rest, 0], boxes[rest, 1])
-        return np.asarray(touch)
+        touch = self._per_zone(near & ~above & ~below)
+        return np.asarray(touch | self.contains(boxes[:, 0], boxes[:, 1]))
 
 
 class PolygonsZoner:
@@ -283,13 +305,14 @@ class PolygonsZoner:
         self.inertia = [z.inertia for z in zones.values()]
         self.held = [k for k, n in enumerate(self.inertia) if n > 0]
         self.polygons = [np.asarray(z.polygon, dtype=np.float64) for z in zones.values()]
-        self._shapes: dict[tuple[int, int], list[Shape]] = {}
+        self._atlases: dict[tuple[int, int], Atlas] = {}
         self.frame = 0  # zones() calls so far: inertia counts them
         self.inside_at: dict[tuple[object, int], int] = {}  # (track, zone) -> last frame inside
 
-    def shapes(self, width: int, height: int) -> list[Shape]:
+    def atlas(self, width: int, height: int) -> Atlas:
         """The zones in pixels for this frame size; pixel zones are never rescaled."""
-        if (width, height) not in self._shapes:
+        atlas = self._atlases.get((width, height))
+        if atlas is None:
             frame = self.settings.frame
             if self.settings.units == "pixels":
                 assert frame is not None  # the settings model requires it
@@ -302,48 +325,50 @@ class PolygonsZoner:
                 scale = np.array([1.0, 1.0])
             else:
                 scale = np.array([float(width), float(height)])
-            if len(self._shapes) >= 8:
-                self._shapes.clear()
-            self._shapes[width, height] = [Shape.of(p * scale) for p in self.polygons]
-        return self._shapes[width, height]
+            atlas = Atlas.of([p * scale for p in self.polygons])
+            if len(self._atlases) >= 8:  # layout() asks from a view thread: never re-read
+                self._atlases.clear()
+            self._atlases[width, height] = atlas
+        return atlas
 
     def layout(self, width: int, height: int) -> dict[str, object]:
+        atlas = self.atlas(width, height)
         return {
-            name: {"level": str(level), "polygon": shape.points.tolist()}
-            for name, level, shape in zip(
-                self.names, self.levels, self.shapes(width, height), strict=True
-            )
+            name: {"level": str(level), "polygon": points.tolist()}
+            for name, level, points in zip(self.names, self.levels, atlas.polygons, strict=True)
         }
 
     def inside(self, boxes: np.ndarray, width: int, height: int) -> np.ndarray:
         """(people x zones): who is in which zone this frame, by the anchor rule."""
-        shapes = self.shapes(width, height)
-        found = np.zeros((len(boxes), len(shapes)), dtype=bool)
+        atlas = self.atlas(width, height)
+        found = np.zeros((len(boxes), len(self.names)), dtype=bool)
         anchor = self.settings.anchor
         # what lies past the frame is pinned to its edge: a box wholly outside (a tracker's
         # prediction) or feet below the image still land in a zone along the border
         w, h = float(width), float(height)
         if anchor == "overlap":
             boxes = np.clip(boxes, 0.0, [w, h, w, h])
-            lo_x, lo_y, hi_x, hi_y = boxes.T
         else:
             px = np.clip((boxes[:, 0] + boxes[:, 2]) / 2, 0.0, w)
             bottom = boxes[:, 3] if anchor == "bottom-center" else (boxes[:, 1] + boxes[:, 3]) / 2
-            py = np.clip(bottom, 0.0, h)
-            lo_x = hi_x = px
-            lo_y = hi_y = py
+            boxes = np.stack([px, np.clip(bottom, 0.0, h)] * 2, axis=1)  # a point: x, y, x, y
         t = TOUCH_PX
-        for k, shape in enumerate(shapes):
-            x0, y0, x1, y1 = shape.bounds
-            near = np.flatnonzero(
-                (lo_x <= x1 + t) & (hi_x >= x0 - t) & (lo_y <= y1 + t) & (hi_y >= y0 - t)
-            )
-            if near.size:
-                if anchor == "overlap":
-                    found[near, k] = shape.overlaps(boxes[near])
-                else:
-                    found[near, k] = shape.contains(px[near], py[near])
-        return found
+        b = atlas.bounds
+        near = (
+            (boxes[:, 0:1] <= b[:, 2] + t)
+            & (boxes[:, 2:3] >= b[:, 0] - t)
+            & (boxes[:, 1:2] <= b[:, 3] + t)
+            & (boxes[:, 3:4] >= b[:, 1] - t)
+        )
+        rows = np.flatnonzero(near.any(axis=1))  # people near no zone cost nothing more
+        step = max(1, CHUNK // len(atlas.ax))
+        for i in range(0, len(rows), step):
+            r = rows[i : i + step]
+            if anchor == "overlap":
+                found[r] = atlas.overlaps(boxes[r])
+            else:
+                found[r] = atlas.contains(boxes[r, 0], boxes[r, 1])
+        return found & near
 
     def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]:
         self.frame += 1
@@ -352,7 +377,7 @@ class PolygonsZoner:
             self.inside_at = {
                 key: at for key, at in self.inside_at.items() if now - at <= self.inertia[key[1]]
             }
-        self.shapes(width, height)  # a frame of the wrong size is an error, nobody there or not
+        self.atlas(width, height)  # a frame of the wrong size is an error, nobody there or not
         if not detections:
             return []
         boxes = np.array([(d.x1, d.y1, d.x2, d.y2) for d in detections], dtype=np.float64)
