@@ -13,7 +13,10 @@ base:
   zoner: {plugin: vertical-three, rule: overlap}
   policy: {plugin: paper, t_buffer_s: 3.0, stop_release_s: 1.0}
   optimizer: {plugin: cvxpy-osqp, alpha: 1.0, beta: 0.85}
-  robot: {plugin: sim}             # stop_decel 2 rad/s^2; d_normal cruise 0.393 rad/s => 0.196 s to stop
+  # stop_decel 2 rad/s^2; a d_normal leg cruises at 0.393 rad/s => 0.196 s to stop.
+  # reissue: scaled (d as a speed): with the contract's full re-issue, one scene's OE depends on
+  # where in a leg the last re-issue lands, which hides the time a stop costs (EXPERIMENT.md).
+  robot: {plugin: sim, reissue: scaled}
   motion: {d_normal: 5, d_slow: 10, d_min: 4, d_max: 11, d_initial: 5, d_prev_update: per_move}
   telemetry: {summary: false}
   runtime: {capture_thread: false}
@@ -40,6 +43,7 @@ sweep:                             # --sweep-prediction (miss_rates, methods, ru
   miss_rates: [0.0, 0.1, 0.2]
   runs: 3                          # detector seeds per cell with misses (one at miss rate 0)
   stop_release_s: [1.0]
-  walk: {width: 1280, height: 720, fps: 60, size: [160, 440], y: 420, entry_s: 3.0, dwell_s: 2.0}
+  walk: {width: 1280, height: 720, fps: 60, size: [160, 440], y: 420, entry_s: 3.0, dwell_s: 2.0,
+         near_miss_px: 100}        # + a near miss per speed and latency: stops 100 px short
   horizon: needed                  # horizon_s = frame + latency + arm delay + stop time + margin
   horizon_margin_frames: 1

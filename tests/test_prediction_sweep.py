@@ -125,6 +125,9 @@ def test_prediction_stops_in_time_where_zone_qp_cannot(registry, tmp_path):
     needs_kalman(registry)
     exp = tiny(registry, tmp_path)
     result = sweep_prediction(exp, 1, lambda _: None)
+    near = {p["method"]: p for p in result["near_miss"]}  # stops 100 px short: a false STOP
+    assert near["zone-qp"]["stop_s"] == 0 and near["prediction"]["stop_s"] > 0.5
+    assert near["zone-qp"]["encounters"] == near["prediction"]["encounters"] == 0
     (bound,) = result["bounds"]
     assert bound["possible"] and bound["needed_s"] < bound["available_s"] == pytest.approx(0.5)
     at = {p["method"]: p for p in result["points"]}
@@ -137,7 +140,9 @@ def test_prediction_stops_in_time_where_zone_qp_cannot(registry, tmp_path):
 
 def test_the_grid_is_deterministic_for_a_seed(registry, tmp_path):
     needs_kalman(registry)
-    exp = tiny(registry, tmp_path, miss_rates=[0.2], methods=["prediction"])
+    exp = tiny(
+        registry, tmp_path, miss_rates=[0.2], methods=["prediction"], walk={"near_miss_px": None}
+    )
     ticks: list[int] = []
     first = sweep_prediction(exp, 2, ticks.append)
     again = sweep_prediction(exp, 2, lambda _: None)
@@ -158,6 +163,7 @@ def test_the_command_writes_the_table_and_the_figure(registry, tmp_path):
     assert "| 2 (640) | 300 | 500 / 517 | impossible |" in table
     assert "| 1 (320) | 300 | 1000 / 517 | possible |" in table
     assert table in result.stdout
+    assert "Near miss (the person stops 100 px short" in table
     assert (out / "prediction-sweep.png").read_bytes().startswith(PNG)
     sweep = json.loads((out / "results.json").read_text())["sweep_prediction"]
     assert len(sweep["points"]) == 4 and len(sweep["bounds"]) == 4
@@ -179,6 +185,7 @@ def test_the_command_writes_the_table_and_the_figure(registry, tmp_path):
         ({"walk": {"stand_x": 100}}, "sweep.walk.stand_x: the truth zoner does not put"),
         ({"horizon_scale": {"nope": 2}}, "sweep.horizon_scale.nope: unknown method id"),
         ({"horizon": "sometimes"}, "sweep.horizon:"),
+        ({"walk": {"near_miss_px": 320}}, "sweep.walk.near_miss_px: must be less than"),
         ({"walk": {"fps": 0}}, "sweep.walk.fps: must be > 0"),
     ],
 )

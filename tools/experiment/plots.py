@@ -194,7 +194,10 @@ def prediction_figure(sweep: dict[str, Any], path: Path) -> Path:
     plt = _pyplot()
     latencies = sorted({b["latency_ms"] for b in sweep["bounds"]})
     misses = sorted({p["miss_rate"] for p in sweep["points"]})
-    rows = [("car", m) for m in misses] + [("oe", misses[0])]
+    rows: list[tuple[str, float]] = [("car", m) for m in misses] + [("oe", misses[0])]
+    if sweep.get("near_miss"):
+        rows.append(("near", 0.0))
+    near = {(p["method"], p["speed_m_s"], p["latency_ms"]): p for p in sweep.get("near_miss", [])}
     fig, axes = plt.subplots(
         len(rows),
         len(latencies),
@@ -216,13 +219,16 @@ def prediction_figure(sweep: dict[str, Any], path: Path) -> Path:
         for r, (metric, miss) in enumerate(rows):
             ax = axes[r][c]
             lo, hi = speeds[0] - 0.1, speeds[-1] + 0.1
-            if v_max < hi:
+            if v_max < hi and metric != "near":
                 ax.axvspan(max(v_max, lo), hi, color="0.85", lw=0)
                 ax.axvline(v_max, color="0.4", lw=0.8, ls="--")
             for k, (ident, name) in enumerate(sweep["methods"].items()):
                 y = []
                 for s in speeds:
-                    value = at[(ident, s, latency, miss)][metric]
+                    if metric == "near":
+                        value = near[(ident, s, latency)]["oe"]
+                    else:
+                        value = at[(ident, s, latency, miss)][metric]
                     y.append(np.nan if value is None else 100 * value)
                 ax.plot(speeds, y, styles[k % len(styles)], label=name, ms=4, lw=1.2)
             ax.set_xlim(lo, hi)
@@ -232,6 +238,8 @@ def prediction_figure(sweep: dict[str, Any], path: Path) -> Path:
                 ax.set_title(f"latency {latency:g} ms", fontsize=10)
             if c == 0:
                 label = f"{metric.upper()} (%)\nmiss {100 * miss:g} %"
+                if metric == "near":
+                    label = f"OE (%), near miss\n({sweep['near_miss_px']:g} px short)"
                 ax.set_ylabel(label)
             if r == len(rows) - 1:
                 ax.set_xlabel("walking speed (m/s)")

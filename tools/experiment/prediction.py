@@ -51,6 +51,14 @@ class WalkConfig(_Model):
         None, allow_inf_nan=False, description="box centre x where the person stands; W/2"
     )
     dwell_s: float = Field(2.0, ge=0, allow_inf_nan=False, description="standing time, s")
+    near_miss_px: float | None = Field(
+        100.0,
+        ge=0,
+        allow_inf_nan=False,
+        description="also a near miss per speed and latency (miss rate 0): the person stops "
+        "this far short of the critical zone at entry_s, stands dwell_s and walks back out; "
+        "no encounter, so it measures what false stops cost (OE); null: none",
+    )
 
 
 @dataclass(frozen=True)
@@ -117,6 +125,28 @@ def critical_edge_px(zoner: Zoner, walk: WalkConfig) -> float:
     return hi
 
 
+def near_miss_people(walk: WalkConfig, speed_px_s: float, edge_px: float) -> list[dict[str, Any]]:
+    """In from the left edge, stopping near_miss_px short of the critical zone at entry_s,
+    standing dwell_s, then back out through the left edge at the same speed."""
+    w, _ = walk.size
+    short = walk.near_miss_px or 0.0
+    stop = edge_px - short - w / 2  # the box centre where it stands
+    t1 = walk.entry_s
+    t0 = t1 - (edge_px - short) / speed_px_s
+    t2 = t1 + walk.dwell_s
+    t3 = t2 + (edge_px - short) / speed_px_s
+    path = [[t0, -w / 2, walk.y], [t1, stop, walk.y], [t2, stop, walk.y], [t3, -w / 2, walk.y]]
+    return [_person(walk, path)]
+
+
+def _person(walk: WalkConfig, path: list[list[float]]) -> dict[str, Any]:
+    return {
+        "name": "walker",
+        "size": list(walk.size),
+        "path": [[round(v, 6) for v in p] for p in path],
+    }
+
+
 def walk_people(walk: WalkConfig, speed_px_s: float, edge_px: float) -> list[dict[str, Any]]:
     """The scene's one person: in from the left edge, critical at entry_s, stands, walks out."""
     w, _ = walk.size
@@ -131,13 +161,7 @@ def walk_people(walk: WalkConfig, speed_px_s: float, edge_px: float) -> list[dic
         [t2, stand, walk.y],
         [t3, walk.width + w / 2, walk.y],
     ]
-    return [
-        {
-            "name": "walker",
-            "size": list(walk.size),
-            "path": [[round(v, 6) for v in p] for p in path],
-        }
-    ]
+    return [_person(walk, path)]
 
 
 def walk_errors(exp: Experiment) -> list[str]:
@@ -165,6 +189,11 @@ def walk_errors(exp: Experiment) -> list[str]:
         edge = critical_edge_px(exp.truth_zoner, walk)
     except FencekitError as exc:
         return [str(exc)]
+    if walk.near_miss_px is not None and walk.near_miss_px >= edge:
+        errors.append(
+            f"sweep.walk.near_miss_px: must be less than the distance from the frame edge to "
+            f"the critical zone ({edge:g} px), got {walk.near_miss_px:g}"
+        )
     slowest = min(sw.speeds_m_s) * sw.px_per_m
     if walk.entry_s - edge / slowest < 0:
         errors.append(
@@ -187,6 +216,7 @@ def seeds_for(exp: Experiment, miss: float, runs: int) -> list[int]:
 def grid_size(exp: Experiment, runs: int) -> int:
     sw = exp.spec.sweep
     per_cell = sum(len(seeds_for(exp, m, runs)) for m in sw.miss_rates)
+    per_cell += sw.walk.near_miss_px is not None
     return len(sw.speeds_m_s) * len(sw.latencies_ms) * per_cell * len(chosen_methods(exp))
 
 
@@ -213,10 +243,10 @@ def sweep_prediction(
     period = 1.0 / walk.fps
     points: list[dict[str, Any]] = []
     bounds: list[dict[str, Any]] = []
-    for speed in sw.speeds_m_s:
-        v = speed * sw.px_per_m
-        people = walk_people(walk, v, edge)
-        scene = {
+    near: list[dict[str, Any]] = []
+
+    def source(people: list[dict[str, Any]]) -> dict[str, Any]:
+        return {
             "plugin": "scenario",
             "people": people,
             "width": walk.width,
@@ -224,6 +254,11 @@ def sweep_prediction(
             "fps": walk.fps,
             "duration": exp.time_limit(methods[0]) + 1.0,
         }
+
+    for speed in sw.speeds_m_s:
+        v = speed * sw.px_per_m
+        scene = source(walk_people(walk, v, edge))
+        near_scene = source(near_miss_people(walk, v, edge))
         for latency_ms in sw.latencies_ms:
             latency = latency_ms / 1000
             available, needed = edge / v, needed_s(walk.fps, latency, arm)
@@ -238,12 +273,15 @@ def sweep_prediction(
                 }
             )
             frames = round(latency * walk.fps)
+            extras: dict[str, dict[str, Any]] = {}
+            for method in methods:
+                extras[method.id] = {}
+                if sw.horizon == "needed" and _predicts(method):
+                    scale = sw.horizon_scale.get(method.id, 1.0)
+                    extras[method.id]["tracker"] = {"horizon_s": round(scale * needed + margin, 6)}
             for miss in sw.miss_rates:
                 for method in methods:
-                    extra: dict[str, Any] = {}
-                    if sw.horizon == "needed" and _predicts(method):
-                        scale = sw.horizon_scale.get(method.id, 1.0)
-                        extra["tracker"] = {"horizon_s": round(scale * needed + margin, 6)}
+                    extra = extras[method.id]
                     cell: dict[str, Any] = {
                         "encounters": 0,
                         "avoided": 0,
@@ -256,6 +294,26 @@ def sweep_prediction(
                         _add(cell, run_method(exp, method, config), exp.spec.standstill_rad_s)
                         progress(1)
                     points.append(_point(method, speed, latency_ms, miss, cell, extra))
+            if walk.near_miss_px is None:
+                continue
+            for method in methods:
+                detector = {"seed": 0, "miss_rate": 0.0, "latency_frames": frames}
+                config = randomised(
+                    exp, method, near_scene, detector, extras[method.id], "prediction sweep"
+                )
+                m = run_method(exp, method, config).metrics
+                progress(1)
+                near.append(
+                    {
+                        "method": method.id,
+                        "speed_m_s": speed,
+                        "latency_ms": latency_ms,
+                        "oe": m["oe"]["oe"] if m["oe"]["completed"] else None,
+                        "stop_s": m["stops"]["total_s"],
+                        "stops": m["stops"]["count"],
+                        "encounters": m["car"]["encounters"],
+                    }
+                )
     return {
         "runs": runs,
         "px_per_m": sw.px_per_m,
@@ -271,6 +329,8 @@ def sweep_prediction(
         "methods": {m.id: m.name for m in methods},
         "bounds": bounds,
         "points": points,
+        "near_miss_px": walk.near_miss_px,
+        "near_miss": near,
     }
 
 
@@ -391,6 +451,8 @@ def markdown(sweep: dict[str, Any]) -> str:
             row.append("n/a" if a is None or z is None else f"{100 * (z - a):+.1f}")
             out.append("| " + " | ".join(row) + " |")
         out.append("")
+    if sweep.get("near_miss"):
+        out += _near_table(sweep, ids)
     for ident, v in goal(sweep).items():
         cells = [f"{s:g} m/s {lat:g} ms miss {m:g}" for s, lat, m in v["failed"]]
         where = "; not in " + ", ".join(cells) if 0 < len(cells) <= 8 else ""
@@ -399,3 +461,29 @@ def markdown(sweep: dict[str, Any]) -> str:
             f"physically possible cells{where}"
         )
     return "\n".join(out)
+
+
+def _near_table(sweep: dict[str, Any], ids: list[str]) -> list[str]:
+    """OE and STOP time when the person stops short of the critical zone (false stops)."""
+    at = {(p["method"], p["speed_m_s"], p["latency_ms"]): p for p in sweep["near_miss"]}
+    first, last = ids[0], ids[-1]
+    out = [
+        f"Near miss (the person stops {sweep['near_miss_px']:g} px short of the critical zone, "
+        "stands, walks back; no encounter; miss rate 0):",
+        "",
+    ]
+    head = ["speed m/s", "latency ms"]
+    head += [f"OE {i}" for i in ids] + [f"STOP s {i}" for i in ids] + [f"ΔOE {last} − {first}"]
+    out.append("| " + " | ".join(head) + " |")
+    out.append("|" + "---|" * len(head))
+    for b in sweep["bounds"]:
+        key = (b["speed_m_s"], b["latency_ms"])
+        pts = [at[(i, *key)] for i in ids]
+        row = [f"{key[0]:g}", f"{key[1]:g}"]
+        row += ["n/a" if p["oe"] is None else f"{100 * p['oe']:.1f} %" for p in pts]
+        row += [f"{p['stop_s']:.1f}" for p in pts]
+        a, z = pts[0]["oe"], pts[-1]["oe"]
+        row.append("n/a" if a is None or z is None else f"{100 * (z - a):+.1f}")
+        out.append("| " + " | ".join(row) + " |")
+    out.append("")
+    return out
