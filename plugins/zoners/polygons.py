@@ -192,9 +192,8 @@ def _segments_meet(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarra
             (s[:, 0] - o[:, 0]) * (t[:, 1] - o[:, 1]) - (s[:, 1] - o[:, 1]) * (t[:, 0] - o[:, 0])
         )
 
-    def on(
-        o: np.ndarray, s: np.ndarray, t: np.ndarray
-    ) -> np.ndarray:  # t on segment o-s, collinear
+    def on(o: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """t within the bounding box of o-s (so on the segment, when collinear)."""
         lo, hi = np.minimum(o, s), np.maximum(o, s)
         return ((lo <= t) & (t <= hi)).all(axis=1)
 
@@ -306,7 +305,7 @@ class PolygonsZoner:
         self.held = [k for k, n in enumerate(self.inertia) if n > 0]
         self.polygons = [np.asarray(z.polygon, dtype=np.float64) for z in zones.values()]
         self._atlases: dict[tuple[int, int], Atlas] = {}
-        self.frame = 0  # zones() calls so far: inertia counts them
+        self.calls = 0  # zones() calls so far, one a frame: inertia counts them
         self.inside_at: dict[tuple[object, int], int] = {}  # (track, zone) -> last frame inside
 
     def atlas(self, width: int, height: int) -> Atlas:
@@ -371,8 +370,8 @@ class PolygonsZoner:
         return found & near
 
     def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]:
-        self.frame += 1
-        now = self.frame
+        self.calls += 1
+        now = self.calls
         if self.inside_at:  # forget what inertia can no longer hold: state stays bounded
             self.inside_at = {
                 key: at for key, at in self.inside_at.items() if now - at <= self.inertia[key[1]]
