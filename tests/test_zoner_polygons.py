@@ -551,6 +551,34 @@ def test_duplicate_zone_names_are_rejected_by_the_yaml_reader():
         loads(text)
 
 
+def zone(name: str, polygon: Any, **extra: Any) -> dict[str, Any]:
+    return {"zones": {name: {"level": "stop", "polygon": polygon, **extra}}}
+
+
+DOCUMENTED = [  # docs/ZONES.md, "What validation says", in its order
+    zone("cell", [[0.3, 0.2], [0.7, 0.6], [0.7, 0.2], [0.3, 0.6]]),
+    zone("door", [[0, 0], [0.1, 0]]),
+    zone("gate", [[0, 0], [0.1, 0], [0.1, 0.1], [0, 0]]),
+    zone("aisle", [[0, 0], [1.2, 0], [1, 1], [0, 1]]),
+    zone("aisle", [[0, 0], [1, 0], [1, 1], [0, 1], [float("nan"), 3]]),
+    {**zone("critical", [[0, 0], [1280, 0], [1280, 721]]), **SIXTEEN_BY_NINE},
+    zone("b", [[0, 0], [1, 0], [2, 0]]),
+    zone("cell", SQUARE, inertia=1000),
+    {**zone("cell", [[0, 0], [100, 0], [100, 100]]), "units": "pixels"},
+    {**zone("cell", SQUARE), "frame": {"width": 1280, "height": 720}},
+    {"zones": {}},
+]
+
+
+def test_the_messages_in_the_docs_are_what_validation_says(registry):
+    text = (ROOT / "docs" / "ZONES.md").read_text()
+    block = text.split("## What validation says", 1)[1].split("```")[1]
+    documented = [line.removeprefix("error: ") for line in block.splitlines() if line]
+    assert len(documented) == len(DOCUMENTED)
+    for line, section in zip(documented, DOCUMENTED, strict=True):
+        assert line in errors(registry, section), line
+
+
 def test_a_valid_config_gives_the_defaults():
     s = PolygonsSettings.model_validate(critical(SQUARE))
     assert (s.units, s.anchor, s.frame, s.zones["critical"].inertia) == (
