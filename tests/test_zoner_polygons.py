@@ -345,6 +345,53 @@ def test_inertia_holds_a_tracked_person_exactly_n_frames_after_leaving(n, path):
         assert len(z.inside_at) <= 1
 
 
+CORNER = [[0, 0], [0.2, 0], [0.2, 0.2], [0, 0.2]]  # x 0-40, y 0-32 in W x H
+PLACES = {"cell": box(90, 70, 110, 90), "corner": box(5, 5, 15, 15), "both": box(30, 20, 60, 50)}
+PLACES["nowhere"] = box(170, 140, 190, 150)
+
+
+@FAST
+@given(
+    st.integers(0, 4),
+    st.integers(0, 4),
+    st.lists(
+        st.lists(st.sampled_from([*PLACES, "gone"]), min_size=3, max_size=3),
+        min_size=1,
+        max_size=25,
+    ),
+)
+def test_inertia_for_several_people_and_zones_follows_the_model(n_cell, n_corner, frames):
+    """Three tracks wander between two zones with their own inertia; every hit is what the
+    model says for that track and zone, and nothing the model demands is missing."""
+    z = zoner(
+        {
+            "cell": {"level": "stop", "polygon": SQUARE, "inertia": n_cell},
+            "corner": {"level": "slow", "polygon": CORNER, "inertia": n_corner},
+        }
+    )
+    inertia = {"cell": n_cell, "corner": n_corner}
+    last_in: dict[tuple[int, str], int] = {}
+    for t, places in enumerate(frames):
+        dets = []
+        for track, place in enumerate(places):
+            if place != "gone":
+                p = PLACES[place]
+                dets.append(box(p.x1, p.y1, p.x2, p.y2, track=track))
+        got = {(h.detection.track_id, h.zone) for h in z.zones(dets, W, H)}
+        expected = set()
+        for det in dets:
+            for name in inertia:
+                now_in = in_zone(one_zone(SQUARE if name == "cell" else CORNER), det)
+                before = last_in.get((det.track_id, name))  # type: ignore[arg-type]
+                if now_in or (before is not None and t - before <= inertia[name]):
+                    expected.add((det.track_id, name))
+        assert got == expected, t
+        for track, name in got:
+            det = next(d for d in dets if d.track_id == track)
+            if in_zone(one_zone(SQUARE if name == "cell" else CORNER), det):
+                last_in[track, name] = t  # type: ignore[index]
+
+
 def test_inertia_needs_a_track_and_is_per_zone():
     z = zoner(
         {
