@@ -11,6 +11,7 @@ import hashlib
 import ipaddress
 import json
 import math
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, cast
@@ -173,6 +174,9 @@ class FaultSpec(Section):
     )
     frames: int = Field(1, ge=1, description="how many frames are affected")
     seconds: float = Field(0.5, gt=0, le=60, description="duration of a stall / slow call")
+    camera: str | None = Field(
+        None, description="with `cameras:`, the one camera affected; null = every camera"
+    )
 
     @model_validator(mode="after")
     def _known(self) -> FaultSpec:
@@ -227,7 +231,11 @@ PLAIN_SECTIONS: dict[str, type[Section]] = {
     "faults": FaultsConfig,
     "runtime": RuntimeConfig,
 }
-SECTIONS = (*PLUGIN_SECTIONS, *PLAIN_SECTIONS)
+CAMERA_SECTIONS = ("source", "detector", "tracker", "zoner")
+"""The sections each camera of `cameras:` may set; the others are the cell's, shared."""
+SECTIONS = (*PLUGIN_SECTIONS, "cameras", *PLAIN_SECTIONS)
+MAX_CAMERAS = 8
+_CAMERA_NAME = re.compile(r"[A-Za-z0-9_-]{1,32}")
 
 
 @dataclass(frozen=True)
@@ -247,15 +255,24 @@ class Config:
     """A validated configuration with every plugin resolved and every default filled in."""
 
     stages: dict[str, StageChoice]
+    """The plugin of every section; with `cameras:`, only the shared ones (policy, optimizer,
+    robot): each camera's source, detector, tracker and zoner are in `cameras`."""
     motion: MotionConfig
     telemetry: TelemetryConfig
     safety: SafetyConfig
     faults: FaultsConfig = field(default_factory=FaultsConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
     path: str | None = None
+    cameras: dict[str, dict[str, StageChoice]] = field(default_factory=dict)
+    """With several cameras: name -> its sections (its own, or the top-level ones)."""
 
     def as_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {n: c.as_dict() for n, c in self.stages.items()}
+        if self.cameras:
+            out["cameras"] = {
+                name: {n: c.as_dict() for n, c in sections.items()}
+                for name, sections in self.cameras.items()
+            }
         out["motion"] = self.motion.model_dump(mode="json")
         out["telemetry"] = self.telemetry.model_dump(mode="json")
         out["safety"] = self.safety.model_dump(mode="json")
@@ -274,9 +291,17 @@ class Config:
         return replace(self, telemetry=self.telemetry.model_copy(update=updates))
 
     def plugin_versions(self) -> dict[str, str]:
+        every = [
+            *self.stages.items(),
+            *(
+                (f"cameras.{camera}.{n}", c)
+                for camera, sections in self.cameras.items()
+                for n, c in sections.items()
+            ),
+        ]
         return {
             name: f"{c.plugin.name} ({c.plugin.distribution} {c.plugin.version})"
-            for name, c in self.stages.items()
+            for name, c in every
         }
 
 
@@ -354,24 +379,32 @@ def parse_config(data: Any, registry: Registry) -> Config:
         if k not in SECTIONS
     ]
     data = {k: v for k, v in data.items() if isinstance(k, str)}
-    if "source" not in data:
+    several = data.get("cameras") is not None
+    if "source" not in data and not several:
         errors.append("source: required (fencekit never guesses a camera)")
+    if "source" in data and several:
+        errors.append("cameras: give `source` (one camera) or `cameras` (several), not both")
     stages: dict[str, StageChoice] = {}
     for section, kind in PLUGIN_SECTIONS.items():
         value = data.get(section, SECTION_DEFAULTS.get(section))
-        if value is None:
-            continue
-        choice = _resolve(section, kind, value, registry, errors)
+        if value is None or (several and section in CAMERA_SECTIONS and section not in data):
+            continue  # with cameras, a default is resolved only if a camera needs it
+        choice = _resolve((section,), kind, value, registry, errors)
         if choice is not None:
             stages[section] = choice
+    cameras = _cameras(data["cameras"], stages, registry, errors) if several else {}
+    if several:
+        stages = {k: v for k, v in stages.items() if k not in CAMERA_SECTIONS}
     plain: dict[str, Any] = {}
     for section, model in PLAIN_SECTIONS.items():
         try:
             plain[section] = model.model_validate(data.get(section) or {})
         except ValidationError as exc:
             errors.extend(format_errors(exc, (section,)))
+    if "faults" in plain:
+        errors.extend(_fault_cameras(plain["faults"], cameras))
     if errors:
-        raise ConfigError(errors)
+        raise ConfigError(list(dict.fromkeys(errors)))
     return Config(
         stages,
         plain["motion"],
@@ -379,16 +412,82 @@ def parse_config(data: Any, registry: Registry) -> Config:
         plain["safety"],
         plain["faults"],
         plain["runtime"],
+        cameras=cameras,
     )
 
 
-def _resolve(
-    section: str, kind: str, value: Any, registry: Registry, errors: list[str]
+def _cameras(
+    value: Any, shared: dict[str, StageChoice], registry: Registry, errors: list[str]
+) -> dict[str, dict[str, StageChoice]]:
+    """`cameras: {name: {source, detector?, tracker?, zoner?}}`; a section a camera leaves out
+    is the top-level one (or its default)."""
+    if not isinstance(value, dict) or not value:
+        errors.append("cameras: a mapping of camera name -> {source, detector, tracker, zoner}")
+        return {}
+    if len(value) > MAX_CAMERAS:
+        errors.append(f"cameras: {len(value)} cameras (at most {MAX_CAMERAS})")
+        return {}
+    cameras: dict[str, dict[str, StageChoice]] = {}
+    for name, sections in value.items():
+        where = f"cameras.{_key(name)}"
+        if not isinstance(name, str) or not _CAMERA_NAME.fullmatch(name):
+            errors.append(f"{where}: a camera name is 1-32 letters, digits, '-' or '_'")
+            continue
+        if not isinstance(sections, dict) or "source" not in sections:
+            errors.append(f"{where}.source: required (fencekit never guesses a camera)")
+            continue
+        errors.extend(
+            f"{where}.{_key(k)}: unknown key; a camera has {', '.join(CAMERA_SECTIONS)}"
+            for k in sections
+            if k not in CAMERA_SECTIONS
+        )
+        chosen: dict[str, StageChoice] = {}
+        for section in CAMERA_SECTIONS:
+            if section in sections:
+                own = _resolve(
+                    ("cameras", name, section),
+                    PLUGIN_SECTIONS[section],
+                    sections[section],
+                    registry,
+                    errors,
+                )
+                if own is not None:
+                    chosen[section] = own
+            elif (common := _shared(section, shared, registry, errors)) is not None:
+                chosen[section] = common
+        cameras[name] = chosen
+    return cameras
+
+
+def _shared(
+    section: str, shared: dict[str, StageChoice], registry: Registry, errors: list[str]
 ) -> StageChoice | None:
+    """The top-level section a camera falls back to, its default resolved on first need."""
+    default = SECTION_DEFAULTS.get(section)
+    if section not in shared and default is not None:
+        choice = _resolve((section,), PLUGIN_SECTIONS[section], default, registry, errors)
+        if choice is not None:
+            shared[section] = choice
+    return shared.get(section)
+
+
+def _fault_cameras(faults: FaultsConfig, cameras: dict[str, Any]) -> list[str]:
+    return [
+        f"faults.inject[{i}].camera: unknown camera {show(spec.camera, 40)}; "
+        f"cameras: {', '.join(cameras) or 'none (no cameras: section)'}"
+        for i, spec in enumerate(faults.inject)
+        if spec.camera is not None and spec.camera not in cameras
+    ]
+
+
+def _resolve(
+    path: tuple[str, ...], kind: str, value: Any, registry: Registry, errors: list[str]
+) -> StageChoice | None:
+    section, noun = ".".join(path), path[-1]
     if isinstance(value, str):
         value = {"plugin": value}
     if not isinstance(value, dict) or not isinstance(value.get("plugin"), str):
-        errors.append(f"{section}.plugin: required, the name of a {section} plugin")
+        errors.append(f"{section}.plugin: required, the name of a {noun} plugin")
         return None
     odd = [k for k in value if not isinstance(k, str)]
     errors.extend(f"{section}.{_key(k)}: option names are strings" for k in odd)
@@ -399,15 +498,13 @@ def _resolve(
         choices = ", ".join(registry.names(kind)) or "none installed"
         why = registry.why_missing(name)
         errors.append(
-            _one_line(
-                f"{section}.plugin: unknown {section} {show(name)}{why}; installed: {choices}"
-            )
+            _one_line(f"{section}.plugin: unknown {noun} {show(name)}{why}; installed: {choices}")
         )
         return None
     try:
         settings = info.settings_model.model_validate(options)
     except ValidationError as exc:
-        errors.extend(format_errors(exc, (section,)))
+        errors.extend(format_errors(exc, path))
         return None
     return StageChoice(info, settings)
 

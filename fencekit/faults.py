@@ -139,11 +139,19 @@ WRAPPERS: dict[str, type[_Wrapper]] = {
 }
 
 
-def wrap(stages: dict[str, Any], config: FaultsConfig, counter: FrameCounter) -> dict[str, Any]:
-    """Wrap the stages that have faults planned; the rest pass through untouched."""
+def wrap(
+    stages: dict[str, Any],
+    config: FaultsConfig,
+    counter: FrameCounter,
+    camera: str | None = None,
+) -> dict[str, Any]:
+    """Wrap the stages that have faults planned; the rest pass through untouched.
+
+    A fault that names a camera goes to that camera's stage only; one that does not, to
+    every camera's."""
     wrapped = dict(stages)
     for stage, cls in WRAPPERS.items():
-        specs = [s for s in config.inject if s.stage == stage]
+        specs = [s for s in config.inject if s.stage == stage and s.camera in (None, camera)]
         if specs and stage in wrapped:
             wrapped[stage] = cls(wrapped[stage], specs, counter)
     return wrapped

@@ -1,4 +1,5 @@
-"""The frame loop: source -> detector -> (tracker) -> zoner -> policy -> controller -> robot.
+"""The frame loop: cameras (source -> detector -> tracker -> zoner) -> policy -> controller
+-> robot.
 
 Every stage runs inside a guard: an exception, a value outside its contract
 (fencekit.contracts), a stage that does not answer in time or a robot fault
@@ -6,7 +7,9 @@ becomes a fault cause, the policy turns it into STOP, and the cause is logged an
 put in the frame's event. One rule is enforced in one place, `_execute`, the only
 door to the robot: no move leaves while any fault is active, or on a decision
 older than the bound. Replays run on the file's own timeline (a simulated clock),
-so they are deterministic and can run faster than real time.
+so they are deterministic and can run faster than real time. With several cameras
+(`cameras:`), each frame of the loop is one frame from every camera; their zone hits meet
+at the policy, so the most restrictive camera wins, and a fault on any camera is a fault.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import statistics
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, TypeVar
 
@@ -31,14 +34,12 @@ from fencekit.config import Config
 from fencekit.contracts import (
     ContractViolation,
     check_decision,
-    check_detections,
     check_robot_state,
-    check_tracks,
-    check_zone_hits,
     show,
 )
 from fencekit.controller import MotionController
 from fencekit.fault_records import FaultRecords, cause_key
+from fencekit.perception import Camera, Lane, Seen, what
 from fencekit.telemetry import EventSink, RunStats
 from fencekit.types import (
     Command,
@@ -76,13 +77,15 @@ STOP_POLL_S = 0.01
 FUTURE_TOLERANCE_S = 0.01
 """A live frame stamped later than now by more than this has an untrustworthy age."""
 _NO_PIXELS = np.zeros((0, 0, 3), np.uint8)
-_TIMING_KEYS = {"detector": "detect", "tracker": "track", "zoner": "zone", "policy": "policy"}
 LATENCY_WINDOW = 31
 """Frames in the running median of capture-to-command latency handed to the tracker."""
 
 
 @dataclass
 class Stages:
+    """The built plugins. source, detector, zoner and tracker are the first camera's;
+    `more_cameras` the others, when the config has `cameras:`."""
+
     source: Source
     detector: Detector
     zoner: Zoner
@@ -91,33 +94,60 @@ class Stages:
     robot: RobotBackend
     frame_counter: faults.FrameCounter = field(default_factory=faults.FrameCounter)
     tracker: Tracker | None = None
+    camera_name: str = "main"
+    more_cameras: list[Camera] = field(default_factory=list)
+
+    def cameras(self) -> list[Camera]:
+        first = Camera(self.camera_name, self.source, self.detector, self.zoner, self.tracker)
+        return [first, *self.more_cameras]
 
 
 def build_stages(config: Config) -> Stages:
-    """Construct every plugin (this loads the model) before any device is opened."""
+    """Construct every plugin (this loads the models) before any device is opened."""
+    counter = faults.FrameCounter()
+    built = _build(config.stages, config, counter, "")
+    cameras = [
+        Camera(
+            name,
+            (b := _build(sections, config, counter, f"cameras.{name}."))["source"],
+            b["detector"],
+            b["zoner"],
+            b.get("tracker"),
+        )
+        for name, sections in config.cameras.items()
+    ]
+    first = cameras.pop(0) if cameras else None
+    return Stages(
+        source=first.source if first else built["source"],
+        detector=first.detector if first else built["detector"],
+        zoner=first.zoner if first else built["zoner"],
+        policy=built["policy"],
+        controller=MotionController(built["optimizer"], config.motion),
+        robot=built["robot"],
+        frame_counter=counter,
+        tracker=first.tracker if first else built.get("tracker"),
+        camera_name=first.name if first else "main",
+        more_cameras=cameras,
+    )
+
+
+def _build(
+    choices: dict[str, Any], config: Config, counter: faults.FrameCounter, path: str
+) -> dict[str, Any]:
+    """Each plugin of `choices` built (faults wrapped in as planned); a failure names it."""
     built: dict[str, Any] = {}
-    for section, choice in config.stages.items():
+    for section, choice in choices.items():
         try:
             built[section] = choice.build()
         except FencekitError:
             raise
         except Exception as exc:
             raise FencekitError(
-                f"{section}: plugin {choice.plugin.name!r} failed to start: "
+                f"{path}{section}: plugin {choice.plugin.name!r} failed to start: "
                 f"{type(exc).__name__}: {exc}"
             ) from exc
-    counter = faults.FrameCounter()
-    built = faults.wrap(built, config.faults, counter)
-    return Stages(
-        source=built["source"],
-        detector=built["detector"],
-        zoner=built["zoner"],
-        policy=built["policy"],
-        controller=MotionController(built["optimizer"], config.motion),
-        robot=built["robot"],
-        frame_counter=counter,
-        tracker=built.get("tracker"),
-    )
+    camera = path.removeprefix("cameras.").rstrip(".") or None
+    return faults.wrap(built, config.faults, counter, camera)
 
 
 @dataclass
@@ -131,6 +161,10 @@ class FrameResult:
     robot: RobotState
     faults: list[str]
     timings_ms: dict[str, float] = field(default_factory=dict)
+    cameras: dict[str, Frame] = field(default_factory=dict)
+    """Every camera's frame, when there are several (`frame` is the first camera's)."""
+    camera_of: list[str] = field(default_factory=list)
+    """The camera of each detection, when there are several."""
 
 
 class RunEnded(Exception):
@@ -171,14 +205,13 @@ class Pipeline:
         self.stop_requested: str | None = None
         self.watchdog: Watchdog | None = None
         self._replay_now = -math.inf
-        self._last_live_capture = -math.inf
-        self.capture: CaptureThread | None = None
         self.dropped_frames = 0
-        self.workers = {name: StageWorker(name, clock) for name in _TIMING_KEYS}
+        self._labels = {name: f"{name} {c.plugin.name!r}" for name, c in config.stages.items()}
+        self.lanes = self._lanes(clock)
+        self.policy_worker = StageWorker("policy", clock)
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._solver_worker = StageWorker("optimizer", clock)
         self._stop_at: float | None = None
-        self._labels = {name: f"{name} {c.plugin.name!r}" for name, c in config.stages.items()}
         self._send_lock = threading.Lock()
         self._latch: str | None = None
         """A watchdog trip: STOP until a fresh frame has passed the whole pipeline."""
@@ -187,11 +220,29 @@ class Pipeline:
         self._unheard: dict[str, str] = {}
         """Faults the policy has not been told of yet (it must, for its holds to start)."""
         self._ended = False
+        self._halter_off = False
+
+    def _lanes(self, clock: Callable[[], float]) -> list[Lane]:
+        cameras = self.stages.cameras()
+        if len({bool(c.source.live) for c in cameras}) > 1:
+            raise FencekitError("cameras: all live or all replays (a replay's clock is its file)")
+        several = len(cameras) > 1
+        return [Lane(c, self._camera_labels(c), several, clock) for c in cameras]
+
+    def _camera_labels(self, camera: Camera) -> dict[str, str]:
+        """`detector 'yolov8-onnx'`: each perception stage by the plugin the config chose."""
+        choices = self.config.cameras.get(camera.name) or self.config.stages
+        return {
+            stage: f"{stage} {choices[stage].plugin.name!r}"
+            if stage in choices
+            else f"{stage} {type(getattr(camera, stage)).__name__!r}"
+            for stage in ("source", "detector", "tracker", "zoner")
+        }
 
     def counts(self) -> tuple[int, int]:
         """Frames the live capture has dropped so far, and watchdog trips (for the views)."""
-        capture = self.capture
-        return self.dropped_frames + (capture.dropped if capture else 0), self.watchdog_trips
+        dropped = sum(lane.capture.dropped for lane in self.lanes if lane.capture)
+        return self.dropped_frames + dropped, self.watchdog_trips
 
     def request_stop(self, reason: str) -> None:
         """End the run: the robot is halted at once (by the stop thread) and the loop ends
@@ -212,8 +263,7 @@ class Pipeline:
         )
         halter = threading.Thread(target=self._halt_on_stop, name="fencekit-stop", daemon=True)
         try:
-            s.source.open()
-            self._start_capture()
+            self._open_sources()
             try:
                 s.robot.connect()
                 halter.start()
@@ -223,11 +273,11 @@ class Pipeline:
                 finally:
                     if self.watchdog is not None:
                         self.watchdog.stop()
+                    self._stop_halter(halter)
                     self._final_stop(end_reason)
                     s.robot.close()
             finally:
-                self._stop_capture()
-                s.source.close()
+                self._close_sources()
         finally:
             self._ended = True
             self.events.close()
@@ -238,11 +288,27 @@ class Pipeline:
         summary = self.stats.summary(time.perf_counter() - wall0)
         summary["end"] = end_reason
         summary["dropped_frames"] = self.dropped_frames
+        if len(self.lanes) > 1:
+            summary["cameras"] = {
+                lane.camera.name: {
+                    "frames": lane.frames,
+                    "faults": lane.faults,
+                    "frames_with_people": lane.people,
+                }
+                for lane in self.lanes
+            }
         return summary
+
+    def _stop_halter(self, halter: threading.Thread) -> None:
+        """The loop is over: the stop thread ends (a halt it is sending finishes first), so
+        nothing reaches the robot or the audit log after the final STOP and the end."""
+        self._halter_off = True
+        if halter.is_alive():
+            halter.join(timeout=2 * SEND_WAIT_S)
 
     def _halt_on_stop(self) -> None:
         """The stop thread: polls, so that a signal handler needs no lock to wake it."""
-        while not self._ended:
+        while not (self._ended or self._halter_off):
             if self.stop_requested is not None:
                 self._trip(f"stop requested: {self.stop_requested}")
                 return
@@ -254,42 +320,51 @@ class Pipeline:
         t, frames = self.robot_state.t, self.stats.frames
         self._audit_or_log("end", reason=end_reason, t=t, frames=frames)
 
-    def _start_capture(self) -> None:
-        wanted = self.config.runtime.capture_thread
-        if wanted or (wanted is None and self.stages.source.live):
-            self.capture = CaptureThread(
-                self.stages.source, self.config.runtime.prefetch_frames, self._preparer()
-            )
-            self.capture.start()
+    def _open_sources(self) -> None:
+        """Open every camera's source (closing those opened if one fails) and its capture."""
+        opened: list[Lane] = []
+        try:
+            for lane in self.lanes:
+                lane.camera.source.open()
+                opened.append(lane)
+                self._start_capture(lane)
+        except BaseException:
+            for lane in reversed(opened):
+                self._stop_capture(lane)
+                with contextlib.suppress(Exception):
+                    lane.camera.source.close()
+            raise
 
-    def _preparer(self) -> Callable[[Frame], Frame] | None:
-        """The detector's optional prepare step, for the capture thread; what it raises is
-        carried with the frame, and its detection is then a fault."""
-        prepare = getattr(self.stages.detector, "prepare", None)
-        if not callable(prepare):
-            return None
-
-        def prepared(frame: Frame) -> Frame:
+    def _close_sources(self) -> None:
+        for lane in self.lanes:
+            self._stop_capture(lane)
+        for lane in self.lanes:
             try:
-                return replace(frame, prepared=prepare(frame.pixels))
+                lane.camera.source.close()
             except Exception as exc:
-                return replace(frame, prepared=exc)
+                log.error("%s close raised %s", lane.labels["source"], what(exc))
 
-        return prepared
+    def _start_capture(self, lane: Lane) -> None:
+        wanted = self.config.runtime.capture_thread
+        source = lane.camera.source
+        if wanted or (wanted is None and source.live):
+            prefetch = self.config.runtime.prefetch_frames
+            lane.capture = CaptureThread(source, prefetch, _preparer(lane.camera.detector))
+            lane.capture.start()
 
-    def _stop_capture(self) -> None:
-        if self.capture is not None:
-            self.dropped_frames += self.capture.dropped
-            self.capture.close()
-            self.capture = None
+    def _stop_capture(self, lane: Lane) -> None:
+        if lane.capture is not None:
+            self.dropped_frames += lane.capture.dropped
+            lane.capture.close()
+            lane.capture = None
 
-    def _read(self) -> Frame | None:
-        """The next frame, from the capture thread if there is one; None at the end."""
-        if self.capture is None:
-            return self.stages.source.read()
+    def _read(self, lane: Lane) -> Frame | None:
+        """The camera's next frame, from its capture thread if it has one; None at the end."""
+        if lane.capture is None:
+            return lane.camera.source.read()
         while True:
             try:
-                return self.capture.read(timeout=0.1)
+                return lane.capture.read(timeout=0.1)
             except TimeoutError:
                 self._keep_waiting()
 
@@ -316,11 +391,11 @@ class Pipeline:
         """The configured limit, else 3 frame periods (at most 0.2 s) when time is real."""
         if self.config.safety.watchdog_s is not None:
             return self.config.safety.watchdog_s
-        source = self.stages.source
-        if not (source.live or self.realtime):
+        live = bool(self.stages.source.live)
+        if not (live or self.realtime):
             return None
-        period = 1.0 / source.fps if source.fps and source.fps > 0 else 0.1
-        return min(3 * period, 0.2) if source.live else 3 * period
+        period = max(_period(lane.camera.source) for lane in self.lanes)
+        return min(3 * period, 0.2) if live else 3 * period
 
     def decision_bound(self) -> float | None:
         """How old (wall clock, from capture) a frame may be when its command is sent."""
@@ -342,52 +417,60 @@ class Pipeline:
             return str(exc)
 
     def _frames(self) -> str:
-        s = self.stages
         wall_start: float | None = None
         t_first: float | None = None
+        live = bool(self.stages.source.live)
         while self.max_frames is None or self.stats.frames < self.max_frames:
             if self.stop_requested:
                 return self.stop_requested
             t0 = time.perf_counter()
-            try:
-                frame = self._read()
-            except RunEnded:
-                raise
-            except Exception as exc:
-                cause = f"source failed: {_what(exc)}"
-                if not s.source.live:
-                    return cause
-                self._source_fault(cause)
+            frames: list[object] = []
+            for lane in self.lanes:
+                try:
+                    frame = self._read(lane)
+                except RunEnded:
+                    raise
+                except Exception as exc:
+                    cause = f"{lane.named('source failed')}: {what(exc)}"
+                    if not live:
+                        return cause
+                    self._source_fault(lane, cause)
+                    break
+                if frame is None:
+                    return lane.named("source ended")
+                frames.append(frame)
+            if len(frames) < len(self.lanes):
                 continue
-            if frame is None:
-                return "source ended"
-            if self.realtime and not s.source.live and isinstance(frame, Frame):
-                wall_start, t_first = _pace(frame, wall_start, t_first)
-            result = self.step(frame, read_ms=(time.perf_counter() - t0) * 1e3)
+            first = frames[0]
+            if self.realtime and not live and isinstance(first, Frame):
+                wall_start, t_first = _pace(first, wall_start, t_first)
+            result = self.step(first, (time.perf_counter() - t0) * 1e3, frames[1:])
             if self.views is not None:
                 self.views.publish(result)  # stores it and returns: never blocks, never raises
             if self.on_frame is not None:
                 self.on_frame(result)
         return f"max_frames {self.max_frames} reached"
 
-    def _source_fault(self, cause: str) -> None:
+    def _source_fault(self, lane: Lane, cause: str) -> None:
         """A live source failed: STOP now, then reopen it with back-off."""
         now = self.clock()
         self.fault_records.note([cause], now, -1)
         self.fault_records.end_frame(now, -1)
         self._hear_later([cause])
-        self.stats.faults["source"] += 1
+        self.stats.faults[cause.split(":")[0]] += 1
+        lane.faults += 1
         if self.stages.controller.last is None or self.stages.controller.last.mode != Mode.STOP:
             stop = self.stages.controller.force_stop(f"fault: {cause}", -1, now)
             self._execute(stop, [cause], None, {})
         delay = 0.05
-        self._stop_capture()
+        self._stop_capture(lane)
+        source = lane.camera.source
         while not self.stop_requested:
             try:
-                self.stages.source.close()
-                self.stages.source.open()
-                self._start_capture()
-                log.info("source reopened after: %s", cause)
+                source.close()
+                source.open()
+                self._start_capture(lane)
+                log.info("%s reopened after: %s", lane.labels["source"], cause)
                 return
             except Exception as exc:
                 log.warning("source still unavailable (%s); retrying in %.2f s", exc, delay)
@@ -399,33 +482,41 @@ class Pipeline:
         while self.stop_requested is None and (left := end - time.monotonic()) > 0:
             time.sleep(min(left, STOP_POLL_S))
 
-    def step(self, frame: Frame, read_ms: float = 0.0) -> FrameResult:
-        """Run one frame through every stage after the source."""
+    def step(
+        self, frame: object, read_ms: float = 0.0, others: Sequence[object] = ()
+    ) -> FrameResult:
+        """Run one frame (and one of every other camera, `others`) through every stage after
+        the sources."""
         t_step = time.perf_counter() - read_ms / 1e3
-        s = self.stages
+        given = self._lane_frames([frame, *others])
         bound = self.decision_bound()
-        live = bool(s.source.live)
-        born = _capture_time(frame) if live else self.clock()
+        live = bool(self.stages.source.live)
+        born = _born(given) if live else self.clock()
         deadline = None if bound is None or born is None else born + bound
         faults: list[str] = []
         timings: dict[str, float] = {"source": read_ms}
-        now = self._clock(frame)
-        problem = self._check_frame(frame, now)
-        if not isinstance(frame, Frame) or not isinstance(frame.index, int):
-            frame = Frame(_NO_PIXELS, -1, now)
-        index = frame.index
-        s.frame_counter.frame = index
+        now = self._clock(given)
+        problems = [
+            p
+            for lane, f in zip(self.lanes, given, strict=True)
+            if (p := self._check_frame(lane, f, now))
+        ]
+        frames = [
+            f if isinstance(f, Frame) and isinstance(f.index, int) else Frame(_NO_PIXELS, -1, now)
+            for f in given
+        ]
+        index = frames[0].index
+        self.stages.frame_counter.frame = index
         trips, latched = self._trips, self._latch
         if latched:
             faults.append(latched)
         faults.extend(self._unheard.values())
         state = self._poll(now, faults, timings)
-        detections: list[Detection] = []
-        hits: list[ZoneHit] = []
-        if problem is not None:
-            faults.append(problem)
-        elif faults == ([latched] if latched else []):  # any other fault means STOP anyway
-            detections, hits = self._perceive(frame, deadline, faults, timings)
+        seen: list[Seen] = []
+        faults.extend(problems)
+        if faults == ([latched] if latched else []):  # any other fault means STOP anyway
+            seen = self._perceive(frames, deadline, faults, timings)
+        hits = [h for one in seen for h in one.hits]
         self._guard_solver()
         decision, command = self._decide(index, now, hits, faults, timings, deadline, bound)
         self.fault_records.note(faults, now, index)
@@ -442,20 +533,66 @@ class Pipeline:
             self._clear_latch(trips)
         self._note_mode(decision, now, index)
         result = FrameResult(
-            frame, now, detections, hits, decision, command, state, faults, timings
+            frames[0],
+            now,
+            [d for one in seen for d in one.detections],
+            hits,
+            decision,
+            command,
+            state,
+            faults,
+            timings,
         )
+        if len(self.lanes) > 1:
+            result.cameras = {
+                lane.camera.name: f for lane, f in zip(self.lanes, frames, strict=True)
+            }
+            result.camera_of = [
+                lane.camera.name
+                for lane, one in zip(self.lanes, seen, strict=False)
+                for _ in one.detections
+            ]
         self._record(result)
-        self._latencies.append(self._latency(frame, t_step))
+        self._latencies.append(self._latency(frames, t_step))
         if self.watchdog is not None:
             self.watchdog.beat()
         return result
 
-    def _latency(self, frame: Frame, t_step: float) -> float:
-        """Capture to command: from the capture stamp for a live source; for a replay, whose
-        stamps are the file's timeline, the frame's processing time (read and step)."""
-        if self.stages.source.live and (t := _capture_time(frame)) is not None:
+    def _lane_frames(self, frames: list[object]) -> list[object]:
+        """One frame per camera: a missing one is None (a fault), extra ones are refused."""
+        if len(frames) > len(self.lanes):
+            raise FencekitError(f"step got {len(frames)} frames for {len(self.lanes)} cameras")
+        return frames + [None] * (len(self.lanes) - len(frames))
+
+    def _latency(self, frames: Sequence[object], t_step: float) -> float:
+        """Capture to command: from the oldest capture stamp for a live source; for a replay,
+        whose stamps are the file's timeline, the frame's processing time (read and step)."""
+        if self.stages.source.live and (t := _born(frames)) is not None:
             return max(self.clock() - t, 0.0)
         return time.perf_counter() - t_step
+
+    def _perceive(
+        self,
+        frames: list[Frame],
+        deadline: float | None,
+        faults: list[str],
+        timings: dict[str, float],
+    ) -> list[Seen]:
+        """Every camera's chain, started together and collected in camera order."""
+        latency = statistics.median(self._latencies) if self._latencies else 0.0
+        t0 = time.perf_counter()
+        tickets = [lane.start(f, latency) for lane, f in zip(self.lanes, frames, strict=True)]
+        seen = [
+            lane.finish(t, deadline, self._keep_waiting)
+            for lane, t in zip(self.lanes, tickets, strict=True)
+        ]
+        for one in seen:
+            timings.update(one.timings)
+            if one.fault is not None:
+                faults.append(one.fault)
+        if len(self.lanes) > 1:
+            timings["perceive"] = (time.perf_counter() - t0) * 1e3
+        return seen
 
     def _poll(self, now: float, faults: list[str], timings: dict[str, float]) -> RobotState:
         t0 = time.perf_counter()
@@ -468,69 +605,24 @@ class Pipeline:
             faults.append(f"{label} poll returned {exc}")
             state = RobotState(t=now, fault="robot state unavailable")
         except Exception as exc:
-            faults.append(f"{label} poll raised {_what(exc)}")
+            faults.append(f"{label} poll raised {what(exc)}")
             state = RobotState(t=now, fault="robot state unavailable")
         timings["robot_poll"] = (time.perf_counter() - t0) * 1e3
         self.robot_state = state
         return state
 
-    def _perceive(
+    def _call_policy(
         self,
-        frame: Frame,
+        fn: Callable[[], Decision],
         deadline: float | None,
         faults: list[str],
         timings: dict[str, float],
-    ) -> tuple[list[Detection], list[ZoneHit]]:
-        s = self.stages
-        before = len(faults)
-        w, h = frame.width, frame.height
-        detections = self._call(
-            "detector",
-            lambda: check_detections(_detect(s.detector, frame), w, h),
-            deadline,
-            faults,
-            timings,
-        )
-        if detections is None or len(faults) > before:
-            return [], []
-        found = detections
-        if s.tracker is not None:
-            tracker, seen = s.tracker, detections
-            latency = statistics.median(self._latencies) if self._latencies else 0.0
-            tracked = self._call(
-                "tracker",
-                lambda: check_tracks(tracker.track(seen, frame, latency), seen),
-                deadline,
-                faults,
-                timings,
-            )
-            if tracked is None:
-                return seen, []
-            found = tracked
-        hits = self._call(
-            "zoner",
-            lambda: check_zone_hits(s.zoner.zones(found, w, h), found),
-            deadline,
-            faults,
-            timings,
-        )
-        if hits is None:
-            return found, []
-        return found, hits
-
-    def _call(
-        self,
-        stage: str,
-        fn: Callable[[], T],
-        deadline: float | None,
-        faults: list[str],
-        timings: dict[str, float],
-    ) -> T | None:
-        """fn() on the stage's worker, guarded: any failure is a fault naming the plugin."""
-        label = self._labels[stage]
+    ) -> Decision | None:
+        """fn() on the policy's worker, guarded: any failure is a fault naming the plugin."""
+        label = self._labels["policy"]
         t0 = time.perf_counter()
         try:
-            return self.workers[stage].call(fn, deadline, self._keep_waiting)
+            return self.policy_worker.call(fn, deadline, self._keep_waiting)
         except RunEnded:
             raise
         except StageHung as exc:
@@ -538,9 +630,9 @@ class Pipeline:
         except ContractViolation as exc:
             faults.append(f"{label} returned {exc}")
         except Exception as exc:
-            faults.append(f"{label} raised {_what(exc)}")
+            faults.append(f"{label} raised {what(exc)}")
         finally:
-            timings[_TIMING_KEYS[stage]] = (time.perf_counter() - t0) * 1e3
+            timings["policy"] = (time.perf_counter() - t0) * 1e3
         return None
 
     def _decide(
@@ -557,8 +649,7 @@ class Pipeline:
         cause = "; ".join(faults) if faults else None
         if cause is not None and bound is not None:
             deadline = self.clock() + bound  # the policy must hear of the fault: its holds
-        decision = self._call(
-            "policy",
+        decision = self._call_policy(
             lambda: _policy_decision(s.policy, hits, now, cause),
             deadline,
             faults,
@@ -604,7 +695,7 @@ class Pipeline:
                 self.stages.robot.execute(command)
                 failure = None
             except Exception as exc:
-                failure = f"{self._labels['robot']} execute raised {_what(exc)}"
+                failure = f"{self._labels['robot']} execute raised {what(exc)}"
         if failure is not None:
             log.error("%s; halting", failure)
             self._add_faults([failure], faults, command)
@@ -667,13 +758,14 @@ class Pipeline:
             if self._trips == trips:
                 self._latch = None
 
-    def _clock(self, frame: Frame) -> float:
-        """Wall-monotonic for live sources; for replays the file's timeline, never going back."""
+    def _clock(self, frames: list[object]) -> float:
+        """Wall-monotonic for live sources; for replays the file's timeline (the latest of
+        the cameras'), never going back."""
         if self.stages.source.live:
             return self.clock()
-        t = _capture_time(frame)
-        if t is not None:
-            self._replay_now = max(self._replay_now, t)
+        stamps = [t for f in frames if (t := _capture_time(f)) is not None]
+        if stamps:
+            self._replay_now = max(self._replay_now, *stamps)
         return self._replay_now if math.isfinite(self._replay_now) else 0.0
 
     def _note_mode(self, decision: Decision, now: float, index: int) -> None:
@@ -714,8 +806,12 @@ class Pipeline:
             log.error("final STOP failed (%s); halting", exc)
             self._halt(cmd.reason)
 
-    def _check_frame(self, frame: object, now: float) -> str | None:
-        """Why this frame cannot be used, or None."""
+    def _check_frame(self, lane: Lane, frame: object, now: float) -> str | None:
+        """Why this frame cannot be used, or None (camera-named when there are several)."""
+        problem = self._frame_problem(lane, frame, now)
+        return lane.named(problem) if problem is not None else None
+
+    def _frame_problem(self, lane: Lane, frame: object, now: float) -> str | None:
         if not isinstance(frame, Frame):
             return f"source returned {type(frame).__name__}, not a Frame: {show(frame)}"
         t = _capture_time(frame)
@@ -726,9 +822,9 @@ class Pipeline:
         if self.stages.source.live:
             if t > now + FUTURE_TOLERANCE_S:
                 return f"source: frame {frame.index} stamped {t - now:.3f} s in the future"
-            if t < self._last_live_capture:
+            if t < lane.last_live_capture:
                 return f"source: frame {frame.index} out of order (captured before the last one)"
-            self._last_live_capture = t
+            lane.last_live_capture = t
         max_age = self._max_age()
         if max_age is not None and now - t > max_age:
             return f"source: stale frame {frame.index}: {now - t:.3f} s old"
@@ -761,22 +857,40 @@ class Pipeline:
 
 def frame_event(r: FrameResult) -> dict[str, Any]:
     index = {id(d): i for i, d in enumerate(r.detections)}
-    return {
+    detections = [d.as_dict() for d in r.detections]
+    for d, camera in zip(detections, r.camera_of, strict=False):
+        d["camera"] = camera
+    event: dict[str, Any] = {
         "frame": r.frame.index,
         "item": r.frame.item,
         "t": round(r.now, 6),
         "mode": str(r.decision.mode),
         "reason": r.decision.reason,
-        "detections": [d.as_dict() for d in r.detections],
-        "zones": [
-            {"det": index.get(id(h.detection)), "zone": h.zone, "level": str(h.level)}
-            for h in r.hits
-        ],
+        **({"speed": round(r.decision.speed, 4)} if r.decision.speed < 1.0 else {}),
+        "detections": detections,
+        "zones": [_hit_event(h, index) for h in r.hits],
         "command": r.command.as_dict() if r.command else None,
         "robot": r.robot.as_dict(),
         "faults": r.faults,
         "timings_ms": {k: round(v, 3) for k, v in r.timings_ms.items()},
     }
+    if r.cameras:
+        event["cameras"] = {
+            name: {"frame": f.index, "item": f.item, "t_capture": round(f.t_capture, 6)}
+            for name, f in r.cameras.items()
+        }
+    return event
+
+
+def _hit_event(hit: ZoneHit, index: dict[int, int]) -> dict[str, Any]:
+    out: dict[str, Any] = {
+        "det": index.get(id(hit.detection)),
+        "zone": hit.zone,
+        "level": str(hit.level),
+    }
+    if hit.speed < 1.0:
+        out["speed"] = round(hit.speed, 4)
+    return out
 
 
 def _policy_decision(
@@ -788,20 +902,31 @@ def _policy_decision(
     return decision
 
 
-def _what(exc: BaseException) -> str:
-    """`Type: message` of an exception, the message cut to a few hundred characters."""
-    try:
-        text = str(exc)
-    except Exception:
-        text = show(exc.args)
-    return f"{type(exc).__name__}: {text if len(text) <= 200 else text[:197] + '...'}"
+def _period(source: Source) -> float:
+    fps = source.fps
+    return 1.0 / fps if isinstance(fps, int | float) and math.isfinite(fps) and fps > 0 else 0.1
 
 
-def _detect(detector: Detector, frame: Frame) -> list[Detection]:
-    """The detector's answer; a failure of its prepare step is raised as its own."""
-    if isinstance(frame.prepared, Exception):
-        raise frame.prepared
-    return detector.detect(frame)
+def _born(frames: Sequence[object]) -> float | None:
+    """When the oldest of the frames was captured; None if any stamp is unusable."""
+    stamps = [_capture_time(f) for f in frames]
+    return None if any(t is None for t in stamps) else min(stamps)  # type: ignore[type-var]
+
+
+def _preparer(detector: Detector) -> Callable[[Frame], Frame] | None:
+    """The detector's optional prepare step, for the capture thread; what it raises is
+    carried with the frame, and its detection is then a fault."""
+    prepare = getattr(detector, "prepare", None)
+    if not callable(prepare):
+        return None
+
+    def prepared(frame: Frame) -> Frame:
+        try:
+            return replace(frame, prepared=prepare(frame.pixels))
+        except Exception as exc:
+            return replace(frame, prepared=exc)
+
+    return prepared
 
 
 def _capture_time(frame: object) -> float | None:

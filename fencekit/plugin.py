@@ -24,6 +24,7 @@ from fencekit.types import (
     RobotState,
     Solution,
     Source,
+    Tracker,
     ZoneHit,
     Zoner,
 )
@@ -46,6 +47,7 @@ __all__ = [
     "Solution",
     "Source",
     "StageFault",
+    "Tracker",
     "ZoneHit",
     "Zoner",
     "hookimpl",

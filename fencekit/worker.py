@@ -61,22 +61,34 @@ class StageWorker:
         `keep_waiting` runs every POLL_S while waiting; it may raise to abandon the
         wait (a stop request).
         """
+        return self.wait(self.start(fn), deadline, keep_waiting)  # type: ignore[return-value]
+
+    def start(self, fn: Callable[[], object]) -> int:
+        """Hand fn to the worker and return at once; the ticket for `wait`.
+
+        Raises StageHung when the worker is still busy with an abandoned call.
+        """
         with self._cond:
             if self._started is not None:
                 busy = self.clock() - self._started
                 raise StageHung(f"still busy with an abandoned call ({busy:.3f} s)")
             self._generation += 1
-            generation = self._generation
-            self._job, self._outcome, self._started = (generation, fn), None, self.clock()
+            self._job, self._outcome, self._started = (self._generation, fn), None, self.clock()
             self._ensure_thread()
             self._cond.notify_all()
+            return self._generation
+
+    def wait(self, ticket: int, deadline: float | None, keep_waiting: Callable[[], None]) -> object:
+        """The answer of the call `ticket` named; past `deadline` it is abandoned."""
+        with self._cond:
             try:
-                outcome = self._wait(generation, deadline, keep_waiting)
+                outcome = self._wait(ticket, deadline, keep_waiting)
             except BaseException:
-                self._generation += 1  # the late answer, if it ever comes, is discarded
+                if self._generation == ticket:
+                    self._generation += 1  # the late answer, if it ever comes, is discarded
                 raise
         if outcome.error is None:
-            return outcome.value  # type: ignore[return-value]
+            return outcome.value
         if isinstance(outcome.error, Exception):
             raise outcome.error
         raise StageFault(f"{type(outcome.error).__name__}: {show(outcome.error)}")

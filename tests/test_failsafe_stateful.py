@@ -24,6 +24,7 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -253,9 +254,11 @@ class FrameIndexing(Pipeline):
 
     script: Script
 
-    def step(self, frame: Frame, read_ms: float = 0.0) -> FrameResult:
+    def step(
+        self, frame: object, read_ms: float = 0.0, others: Sequence[object] = ()
+    ) -> FrameResult:
         self.script.frame = frame.index if isinstance(frame, Frame) else -1
-        return super().step(frame, read_ms)
+        return super().step(frame, read_ms, others)
 
 
 class FailSafe(RuleBasedStateMachine):
@@ -446,7 +449,7 @@ class FailSafe(RuleBasedStateMachine):
     @rule()
     def hung_detector_comes_back(self) -> None:
         self.script.stall.set()
-        wait_for(lambda: not self.pipeline.workers["detector"].busy)
+        wait_for(lambda: not self.pipeline.lanes[0].worker.busy)
         self.stalled = False
 
     # --- robot, loop, stop --------------------------------------------------------------

@@ -9,7 +9,7 @@ from pydantic import Field, ValidationInfo, field_validator
 
 from fencekit import hookimpl
 from fencekit.registry import PluginSettings
-from fencekit.types import Frame, Register, Source
+from fencekit.types import FencekitError, Frame, Register, Source
 
 from ._capture import CaptureSource
 from ._probe import MAX_FPS, check_video
@@ -23,6 +23,14 @@ class VideoSettings(PluginSettings):
     )
     path: Path = Field(description="video file: MP4/MOV, AVI, Matroska/WebM, MPEG-TS/PS, GIF, ...")
     loop: bool = Field(False, description="start over at the end (soak tests)")
+    start_s: float = Field(
+        0.0,
+        ge=0,
+        le=86_400,
+        allow_inf_nan=False,
+        description="skip this much of the file first (its timeline still starts at 0): "
+        "two cameras replaying one recording offset in time",
+    )
 
     @field_validator("path")
     @classmethod
@@ -39,6 +47,19 @@ class VideoSource(CaptureSource):
             str(settings.path), f"video file {settings.path}", settings.fps, settings.loop
         )
         self.item = settings.path.name
+        self.start_s = settings.start_s
+
+    def open(self) -> None:
+        """Open the file and skip `start_s` of it, frame by frame (exact for any codec)."""
+        super().open()
+        skip = round(self.start_s * self.fps)
+        for skipped in range(skip):
+            if self._grab() is None:
+                self.close()
+                raise FencekitError(
+                    f"source: {self.description} ends after {skipped} frames, before "
+                    f"start_s {self.start_s:g} s ({skip} frames)"
+                )
 
     def read(self) -> Frame | None:
         """The next frame, named by the file it came from."""

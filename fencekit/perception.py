@@ -1,0 +1,171 @@
+"""One camera's perception: its frames become person boxes and zone hits.
+
+detect -> (track) -> zone run as one job on the camera's own worker thread: one thread
+hand-off per frame instead of one per stage, and several cameras work side by side.
+Each answer is checked against its contract (fencekit.contracts) inside the job; a
+failure, or a job that does not answer by the frame's deadline, is a fault naming the
+camera (when there are several), the stage and the plugin.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from typing import TypeVar
+
+from fencekit.capture import CaptureThread
+from fencekit.contracts import ContractViolation, check_detections, check_tracks, check_zone_hits
+from fencekit.errors import StageFault
+from fencekit.types import Detection, Detector, Frame, Source, Tracker, ZoneHit, Zoner
+from fencekit.worker import StageHung, StageWorker
+
+T = TypeVar("T")
+TIMING_KEYS = {"detector": "detect", "tracker": "track", "zoner": "zone"}
+"""Stage -> its key in a frame's `timings_ms` (prefixed `NAME.` for each of several cameras)."""
+
+
+@dataclass
+class Camera:
+    """The plugins that watch the cell through one camera."""
+
+    name: str
+    source: Source
+    detector: Detector
+    zoner: Zoner
+    tracker: Tracker | None = None
+
+
+@dataclass
+class Seen:
+    """What one camera's chain made of a frame; `fault` is set when any stage failed."""
+
+    detections: list[Detection] = field(default_factory=list)
+    hits: list[ZoneHit] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    fault: str | None = None
+
+
+class Lane:
+    """A camera in the loop: its worker, its capture thread, the last live capture time."""
+
+    def __init__(
+        self,
+        camera: Camera,
+        labels: dict[str, str],
+        several: bool,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.camera = camera
+        self.several = several
+        """One of several cameras: faults, zones and timings then carry the camera's name."""
+        self.labels = {stage: self.named(label) for stage, label in labels.items()}
+        self.worker = StageWorker(f"camera-{camera.name}" if several else "perception", clock)
+        self.stage = "detector"
+        """The stage the chain is in (or was in, when it hung)."""
+        self.capture: CaptureThread | None = None
+        self.last_live_capture = -math.inf
+        self.frames = 0
+        self.faults = 0
+        self.people = 0
+        """Frames of this camera with at least one seen person."""
+
+    def named(self, text: str) -> str:
+        return f"camera {self.camera.name}: {text}" if self.several else text
+
+    def key(self, stage_key: str) -> str:
+        return f"{self.camera.name}.{stage_key}" if self.several else stage_key
+
+    def start(self, frame: Frame, latency_s: float) -> int | Seen:
+        """Hand the frame to the worker; a ticket, or the fault if the worker is stuck."""
+        try:
+            return self.worker.start(lambda: self._chain(frame, latency_s))
+        except StageHung as exc:
+            return Seen(fault=f"{self.labels[self.stage]} {exc}")
+
+    def finish(
+        self, ticket: int | Seen, deadline: float | None, keep_waiting: Callable[[], None]
+    ) -> Seen:
+        """The chain's answer; a hang past `deadline` is a fault naming the stage it was in.
+
+        What `keep_waiting` raises (a stop request) goes through.
+        """
+        if isinstance(ticket, Seen):
+            return self._count(ticket)
+        t0 = time.perf_counter()
+        try:
+            seen = self.worker.wait(ticket, deadline, keep_waiting)
+        except StageHung as exc:
+            stage = self.stage
+            waited = {self.key(TIMING_KEYS[stage]): (time.perf_counter() - t0) * 1e3}
+            return self._count(Seen(timings=waited, fault=f"{self.labels[stage]} {exc}"))
+        except StageFault as exc:  # a BaseException the plugin raised, handed over
+            return self._count(Seen(fault=f"{self.labels[self.stage]} raised {what(exc)}"))
+        assert isinstance(seen, Seen)
+        return self._count(seen)
+
+    def _count(self, seen: Seen) -> Seen:
+        self.frames += 1
+        self.faults += seen.fault is not None
+        self.people += any(d.origin == "seen" for d in seen.detections)
+        return seen
+
+    def _chain(self, frame: Frame, latency_s: float) -> Seen:
+        """detect -> track -> zone, on the worker; every answer checked, every stage timed."""
+        cam, seen = self.camera, Seen()
+        w, h = frame.width, frame.height
+        try:
+            found = self._timed(
+                "detector", seen, lambda: check_detections(_detect(cam.detector, frame), w, h)
+            )
+            seen.detections = found
+            if (tracker := cam.tracker) is not None:
+                given = found
+                found = self._timed(
+                    "tracker",
+                    seen,
+                    lambda: check_tracks(tracker.track(given, frame, latency_s), given),
+                )
+                seen.detections = found
+            boxes = found
+            hits = self._timed(
+                "zoner", seen, lambda: check_zone_hits(cam.zoner.zones(boxes, w, h), boxes)
+            )
+            seen.hits = (
+                [replace(h, zone=self._named_zone(h.zone)) for h in hits] if self.several else hits
+            )
+        except ContractViolation as exc:
+            seen.fault = f"{self.labels[self.stage]} returned {exc}"
+        except Exception as exc:
+            seen.fault = f"{self.labels[self.stage]} raised {what(exc)}"
+        return seen
+
+    def _named_zone(self, zone: str) -> str:
+        return f"{self.camera.name}:{zone}"
+
+    def _timed(self, stage: str, seen: Seen, fn: Callable[[], list[T]]) -> list[T]:
+        self.stage = stage
+        t0 = time.perf_counter()
+        try:
+            return fn()
+        finally:
+            seen.timings[self.key(TIMING_KEYS[stage])] = (time.perf_counter() - t0) * 1e3
+
+
+def what(exc: BaseException) -> str:
+    """`Type: message` of an exception, the message cut to a few hundred characters."""
+    from fencekit.contracts import show
+
+    try:
+        text = str(exc)
+    except Exception:
+        text = show(exc.args)
+    return f"{type(exc).__name__}: {text if len(text) <= 200 else text[:197] + '...'}"
+
+
+def _detect(detector: Detector, frame: Frame) -> list[Detection]:
+    """The detector's answer; a failure of its prepare step is raised as its own."""
+    if isinstance(frame.prepared, Exception):
+        raise frame.prepared
+    return detector.detect(frame)
