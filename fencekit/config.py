@@ -523,15 +523,19 @@ def json_schema(registry: Registry) -> dict[str, Any]:
         ]
         if not variants:
             continue
-        union = variants[0] if len(variants) == 1 else _union(variants)
-        default = ... if section == "source" else None
-        fields[section] = (union if default is ... else union | None, default)
+        fields[section] = (variants[0] if len(variants) == 1 else _union(variants)) | None, None
+    per_camera = {k: v for k, v in fields.items() if k in CAMERA_SECTIONS}
+    if "source" in per_camera:
+        per_camera["source"] = (per_camera["source"][0], ...)
+    camera = create_model("Camera", __config__=ConfigDict(extra="forbid"), **per_camera)
+    fields["cameras"] = (dict[str, camera] | None, None)
     for section, section_model in PLAIN_SECTIONS.items():
         fields[section] = (section_model, section_model())
     model = create_model("FencekitConfig", __config__=ConfigDict(extra="forbid"), **fields)
     schema = model.model_json_schema()
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     schema["title"] = "fencekit configuration"
+    schema["oneOf"] = [{"required": ["source"]}, {"required": ["cameras"]}]
     return schema
 
 

@@ -274,7 +274,7 @@ class Detector(Protocol):
       `0 <= score <= 1`; `class_id` is an int and `label` a str.
     - it may raise: that is a fault too. It may be slow: the watchdog stops the arm meanwhile,
       and a result that arrives after its frame is too old is discarded.
-    - `detect` runs on a worker thread of its own (always the same one, never two at once).
+    - `detect` runs on its camera's worker thread (always the same one, never two at once).
     - optional `prepare(pixels)`: work that needs only the pixels (resizing, the input
       tensor), which the capture thread runs for the next frame while `detect` works on
       this one; its result arrives as `frame.prepared`. `detect` must still work when it is
@@ -299,7 +299,7 @@ class Tracker(Protocol):
     - extra boxes are finite with x1 <= x2, y1 <= y2; they may reach past the frame.
     - `frame.t_capture` is the time the boxes were seen; `latency_s` the pipeline's
       measured capture-to-command latency (median of recent frames), for a horizon.
-    - `track` runs on a worker thread of its own; keep it fast.
+    - `track` runs on its camera's worker thread, between detector and zoner; keep it fast.
     """
 
     def track(
@@ -321,7 +321,9 @@ class Zoner(Protocol):
       zoner's zones: `{zone name: {"level": "normal" | "slow" | "stop", "polygon": [[x, y],
       ...]}}`, one entry for every zone `zones()` can name, each polygon at least 3 points
       (it may reach past the frame). JSON-serialisable and the same on every call.
-    - pure: the same input gives the same hits. `zones` runs on a worker thread of its own.
+    - pure (the same input gives the same hits), except for state that only delays leaving a
+      zone, never entering one (`polygons`' inertia). `zones` runs on its camera's worker
+      thread, after the detector and the tracker.
     """
 
     def zones(self, detections: list[Detection], width: int, height: int) -> list[ZoneHit]: ...
