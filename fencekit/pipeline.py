@@ -327,6 +327,8 @@ class Pipeline:
             for lane in self.lanes:
                 lane.camera.source.open()
                 opened.append(lane)
+            self._check_replay_rates()
+            for lane in self.lanes:
                 self._start_capture(lane)
         except BaseException:
             for lane in reversed(opened):
@@ -334,6 +336,19 @@ class Pipeline:
                 with contextlib.suppress(Exception):
                     lane.camera.source.close()
             raise
+
+    def _check_replay_rates(self) -> None:
+        """Replays are paired frame by frame, so their frame rates must agree (live cameras
+        each give their newest frame, whatever their rates)."""
+        if self.stages.source.live or len(self.lanes) < 2:
+            return
+        rates = {lane.camera.name: 1.0 / _period(lane.camera.source) for lane in self.lanes}
+        if max(rates.values()) - min(rates.values()) > 1e-6 * max(rates.values()):
+            shown = ", ".join(f"{name} {fps:g} fps" for name, fps in rates.items())
+            raise FencekitError(
+                f"cameras: replays at different frame rates ({shown}) cannot be paired frame "
+                "by frame; set each source's fps"
+            )
 
     def _close_sources(self) -> None:
         for lane in self.lanes:

@@ -26,7 +26,7 @@ from fencekit.config import ConfigError, parse_config
 from fencekit.controller import MotionController
 from fencekit.perception import Camera
 from fencekit.pipeline import FrameResult, Pipeline, Stages
-from fencekit.types import Command, Detection, Frame, Mode, RobotState
+from fencekit.types import Command, Detection, FencekitError, Frame, Mode, RobotState
 
 W, H = 640, 360
 PIXELS = np.zeros((H, W, 3), np.uint8)
@@ -300,3 +300,14 @@ def test_two_replays_of_the_shared_footage_offset_in_time(tmp_path):
     cameras = summary["summary"]["cameras"] if "summary" in summary else summary["cameras"]
     assert cameras["a"]["frames_with_people"] == 0
     assert cameras["b"]["frames_with_people"] == 4
+
+
+def test_replays_at_different_frame_rates_are_refused_not_misaligned(registry, image_dir):
+    """Replays are paired frame by frame: a 10 fps and a 30 fps file would drift apart
+    silently, so the run refuses to start, naming both rates."""
+    a, b = Script(["nobody"] * 3), Script(["nobody"] * 3)
+    b.fps = 30.0
+    pipeline, robot, results = cell(registry, {"left": a, "right": b}, image_dir)
+    with pytest.raises(FencekitError, match="left 10 fps, right 30 fps"):
+        pipeline.run()
+    assert not results and not robot.commands
