@@ -230,7 +230,9 @@ def prediction_figure(sweep: dict[str, Any], path: Path) -> Path:
                     else:
                         value = at[(ident, s, latency, miss)][metric]
                     y.append(np.nan if value is None else 100 * value)
-                ax.plot(speeds, y, styles[k % len(styles)], label=name, ms=4, lw=1.2)
+                # earlier methods drawn larger, so lines that coincide (CAR 0) stay visible
+                size = max(8 - 2.5 * k, 3)
+                ax.plot(speeds, y, styles[k % len(styles)], label=name, ms=size, lw=1.2)
             ax.set_xlim(lo, hi)
             if metric == "car":
                 ax.set_ylim(-5, 105)
