@@ -310,6 +310,125 @@ def test_openvino_on_a_broken_file(tmp_path: Path, models: Any) -> None:
         detector(broken, runtime="openvino")
 
 
+# --- input_size: a smaller network input (the anchor grid of a static export rewritten) ---
+
+
+def anchor_head_model(path: Path, h: int, w: int) -> Path:
+    """A static h x w model with a YOLOv8 head's baked anchor grid: per anchor of strides 8,
+    16, 32, its cell's mean brightness g decides the person score sigmoid(20 (g - 0.5)); the
+    box is centred on the anchor (anchors * strides) and 2 strides wide. Like an Ultralytics
+    export, the grid is three constants (centres [1, 2, N], strides [1, N], N in a Reshape)."""
+    anchors, strides = _runtimes.anchor_grid(h, w)
+    n = anchors.shape[2]
+    nodes, pooled = [], []
+    for s in _runtimes.YOLO_STRIDES:
+        nodes += [
+            helper.make_node(
+                "AveragePool", ["images"], [f"p{s}"], kernel_shape=[s, s], strides=[s, s]
+            ),
+            helper.make_node("Reshape", [f"p{s}", "flat"], [f"r{s}"]),
+        ]
+        pooled.append(f"r{s}")
+    nodes += [
+        helper.make_node("Concat", pooled, ["feat"], axis=2),
+        helper.make_node("Reshape", ["feat", "dfl_shape"], ["feat_n"]),
+        helper.make_node("ReduceMean", ["feat_n"], ["g"], axes=[1], keepdims=1),
+        helper.make_node("Mul", ["g", "zero"], ["g0"]),
+        helper.make_node("Add", ["anchors", "g0"], ["centres"]),
+        helper.make_node("Mul", ["centres", "strides"], ["xy"]),
+        helper.make_node("Add", ["two", "g0"], ["cells"]),
+        helper.make_node("Mul", ["cells", "strides"], ["wh"]),
+        helper.make_node("Concat", ["xy", "wh"], ["boxes"], axis=1),
+        helper.make_node("Sub", ["g", "half"], ["gc"]),
+        helper.make_node("Mul", ["gc", "gain"], ["logit"]),
+        helper.make_node("Sigmoid", ["logit"], ["score"]),
+        helper.make_node("Concat", ["boxes", "score"], ["output0"], axis=1),
+    ]
+    consts = {
+        "flat": np.array([1, 3, -1], np.int64),
+        "dfl_shape": np.array([1, 3, n], np.int64),
+        "anchors": anchors,
+        "strides": strides,
+        "zero": np.array(0.0, np.float32),
+        "two": np.full((1, 2, 1), 2.0, np.float32),
+        "half": np.array(0.5, np.float32),
+        "gain": np.array(20.0, np.float32),
+    }
+    graph = helper.make_graph(
+        nodes,
+        "anchor_head",
+        [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, h, w])],
+        [helper.make_tensor_value_info("output0", TensorProto.FLOAT, [1, 5, n])],
+        [numpy_helper.from_array(v, k) for k, v in consts.items()],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.helper.set_model_props(model, {"names": "{0: 'person'}"})
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return path
+
+
+def _bright_block(h: int = 720, w: int = 1280) -> Frame:
+    px = np.zeros((h, w, 3), np.uint8)
+    px[200:520, 300:700] = 255
+    return Frame(px, 0, 0.0)
+
+
+def test_input_size_rewrites_the_anchor_grid_like_a_native_export(tmp_path: Path) -> None:
+    """640x640 export, input_size [384, 640] on OpenVINO == the same head exported at 384x640
+    on onnxruntime: the same raw output on the same tensor and the same detections."""
+    square = anchor_head_model(tmp_path / "square.onnx", 640, 640)
+    native = anchor_head_model(tmp_path / "rect.onnx", 384, 640)
+    rewritten = detector(square, runtime="openvino", precision="f32", input_size=[384, 640])
+    reference = detector(native, runtime="onnxruntime")
+    assert rewritten.input_size == reference.input_size == (384, 640)
+    assert rewritten._output_shape == reference._output_shape == (1, 5, 5040)
+    frame = _bright_block()
+    tensor = reference.preprocess(frame.pixels)
+    np.testing.assert_allclose(rewritten.run(tensor), reference.run(tensor), atol=1e-4)
+    got, ref = rewritten.detect(frame), reference.detect(frame)
+    assert ref and [d.label for d in got] == [d.label for d in ref]
+    flat = [v for d in got for v in (d.x1, d.y1, d.x2, d.y2, d.score)]
+    assert flat == pytest.approx(
+        [v for d in ref for v in (d.x1, d.y1, d.x2, d.y2, d.score)], abs=1e-3
+    )
+    for d in got:  # on the block, not where a stale 640x640 grid would put it
+        assert (
+            300 - 64 <= (d.x1 + d.x2) / 2 <= 700 + 64 and 200 - 64 <= (d.y1 + d.y2) / 2 <= 520 + 64
+        )
+
+
+def test_input_size_of_the_model_itself_changes_nothing(tmp_path: Path) -> None:
+    square = anchor_head_model(tmp_path / "square.onnx", 640, 640)
+    plain = detector(square, runtime="openvino", precision="f32")
+    same = detector(square, runtime="openvino", precision="f32", input_size=[640, 640])
+    frame = _bright_block()
+    assert same.detect(frame) == plain.detect(frame) != []
+
+
+def test_input_size_without_an_anchor_grid_is_refused(models: Any) -> None:
+    with pytest.raises(FencekitError, match=r"detector.input_size: \[384, 640\].*no YOLOv8 anchor"):
+        detector(models(), runtime="openvino", input_size=[384, 640])
+
+
+def test_input_size_of_a_static_export_needs_openvino(tmp_path: Path) -> None:
+    square = anchor_head_model(tmp_path / "square.onnx", 640, 640)
+    with pytest.raises(FencekitError, match=r"detector.input_size: .* needs runtime openvino"):
+        detector(square, runtime="onnxruntime", input_size=[384, 640])
+
+
+@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
+def test_input_size_of_a_dynamic_export_is_used_as_it_is(models: Any, runtime: str) -> None:
+    det = detector(models(input_hw=None), runtime=runtime, input_size=[384, 640])
+    assert det.input_size == (384, 640) and len(det.detect(_frame())) == 1
+
+
+@pytest.mark.parametrize("size", [[380, 640], [0, 640], [384, 640, 3], [8192, 640]])
+def test_input_size_must_be_a_grid_of_32(models: Any, size: list[int]) -> None:
+    with pytest.raises(ValueError, match="input_size"):
+        YoloV8Settings(model=models(), input_size=size)
+
+
 # --- the real float model on ../shared: the same people ----------------------------------
 
 SHARED = Path(os.environ.get("FENCEKIT_SHARED", Path(__file__).resolve().parents[2] / "shared"))
@@ -353,7 +472,9 @@ def found() -> Iterator[Callable[[str], dict[str, list[list[float]]]]]:
 
 @needs_shared
 @pytest.mark.parametrize("tau", [0.65, 0.5])
-@pytest.mark.parametrize("setting", [s.name for s in SETTINGS if s.name != REFERENCE])
+@pytest.mark.parametrize(
+    "setting", [s.name for s in SETTINGS if s.name != REFERENCE and s.input_size is None]
+)
 def test_every_runtime_finds_the_reference_people_on_the_shared_images(
     found: Callable[[str], dict[str, list[list[float]]]], setting: str, tau: float
 ) -> None:

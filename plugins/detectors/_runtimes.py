@@ -228,6 +228,8 @@ class OpenVinoRuntime:
             model = self.core.read_model(str(path))
         except Exception as exc:  # OpenVINO raises RuntimeError / its own GeneralFailure
             raise not_loadable(path, exc) from None
+        if s.input_size is not None and model.inputs:
+            resize_input(model, (s.input_size[0], s.input_size[1]), path)
         self.inputs = [_ov_tensor_info(port) for port in model.inputs]
         self.output_names = [port.get_any_name() for port in model.outputs]
         self.metadata = _ov_metadata(model)
@@ -276,6 +278,95 @@ class OpenVinoRuntime:
             f"device CPU, precision {self.precision} "
             f"({self.precision_reason}), threads {self.threads}"
         )
+
+
+YOLO_STRIDES = (8, 16, 32)
+
+
+def anchor_grid(h: int, w: int) -> tuple[F32, F32]:
+    """A YOLOv8 head's anchor centres [1, 2, N] (x, y in grid cells + 0.5) and strides [1, N]
+    for an h x w input, as Ultralytics' make_anchors bakes them into a static export."""
+    points, strides = [], []
+    for stride in YOLO_STRIDES:
+        gh, gw = h // stride, w // stride
+        sy, sx = np.meshgrid(np.arange(gh) + 0.5, np.arange(gw) + 0.5, indexing="ij")
+        points.append(np.stack([sx.ravel(), sy.ravel()]))
+        strides.append(np.full(gh * gw, stride))
+    return (
+        np.concatenate(points, 1)[None].astype(np.float32),
+        np.concatenate(strides)[None].astype(np.float32),
+    )
+
+
+def resize_input(model: Any, size: tuple[int, int], path: Path) -> None:
+    """Reshape an OpenVINO model's image input to [1, 3, h, w] (`detector.input_size`).
+
+    A dynamic input is only fixed. A static YOLOv8 export has its anchor grid baked in as
+    constants for its own size (anchor centres [1, 2, N], strides [1, N], and N in the DFL
+    reshapes); each is found by value, checked to be exactly the grid for the old size, and
+    replaced by the grid for the new one. Anything else is refused, so the rewrite can never
+    silently decode boxes on the wrong grid.
+    """
+    import openvino.opset13 as ops
+
+    port = model.inputs[0]
+    dims = [d.get_length() if d.is_static else None for d in port.get_partial_shape()]
+    where = f"detector.input_size: {list(size)}"
+    if len(dims) != 4:
+        raise FencekitError(f"{where}: the input of {path} is not [1, 3, H, W]")
+    old = (dims[2], dims[3])
+    if old == size:
+        return
+    if None in old:
+        model.reshape({port: [1, 3, *size]})
+        return
+    assert old[0] is not None and old[1] is not None
+    old_anchors, old_strides = anchor_grid(old[0], old[1])
+    new_anchors, new_strides = anchor_grid(*size)
+    n_old = old_anchors.shape[2]
+    grids, reshapes = [], []
+    for op in model.get_ordered_ops():
+        if op.get_type_name() != "Constant":
+            continue
+        value = op.get_data()
+        if value.shape == old_anchors.shape and np.array_equal(value, old_anchors):
+            grids.append((op, new_anchors.astype(value.dtype), np.zeros((1, 2, 1), value.dtype)))
+        elif value.shape == old_strides.shape and np.array_equal(value, old_strides):
+            grids.append((op, new_strides.astype(value.dtype), np.ones((1, 1), value.dtype)))
+        elif _counts_anchors(op, value, n_old):
+            reshapes.append((op, np.array([*value[:-1], -1], value.dtype)))
+    kinds = {v.ndim for _, v, _ in grids}
+    if kinds != {3, 2} or not reshapes:
+        raise FencekitError(
+            f"{where}: {path} has a static {old[0]}x{old[1]} input and no YOLOv8 anchor grid "
+            "this detector can rewrite; export it at that size (yolo export imgsz=H,W) or "
+            "with dynamic=True"
+        )
+    try:
+        later = []
+        for op, value in reshapes:  # -1: valid for the old and the new anchor count
+            op.output(0).replace(ops.constant(value).output(0))
+        for op, value, placeholder in grids:  # broadcasts against either count
+            stand_in = ops.constant(placeholder)
+            op.output(0).replace(stand_in.output(0))
+            later.append((stand_in, value))
+        model.reshape({port: [1, 3, *size]})
+        for stand_in, value in later:
+            stand_in.output(0).replace(ops.constant(value).output(0))
+        model.validate_nodes_and_infer_types()
+    except Exception as exc:
+        raise FencekitError(f"{where}: cannot reshape {path} ({_first_line(exc)})") from None
+
+
+def _counts_anchors(op: Any, value: npt.NDArray[Any], n: int) -> bool:
+    """A Reshape's target shape whose last dim is the anchor count (the DFL head's)."""
+    return (
+        value.ndim == 1
+        and 3 <= value.size <= 4
+        and value.dtype.kind == "i"
+        and value[-1] == n
+        and all(t.get_node().get_type_name() == "Reshape" for t in op.output(0).get_target_inputs())
+    )
 
 
 def _ov_tensor_info(port: Any) -> TensorInfo:

@@ -71,6 +71,12 @@ class YoloV8Settings(PluginSettings):
         description="letterbox: keep aspect, pad 114, centred; stretch: the paper's plain resize",
     )
     nms_iou: float = Field(default=0.45, gt=0, le=1, description="NMS IoU threshold, after tau")
+    input_size: tuple[int, int] | None = Field(
+        default=None,
+        description="network input [h, w], multiples of 32; null = the model's own (640x640). "
+        "[384, 640] holds a 16:9 frame with 12 pad rows instead of 140 (Ultralytics' rect "
+        "inference), 40% less work; a static export is rewritten for it on openvino only",
+    )
     runtime: Literal["auto", "onnxruntime", "openvino"] = Field(
         default="auto",
         description="auto: openvino when it is installed and the model is a float graph "
@@ -104,6 +110,13 @@ class YoloV8Settings(PluginSettings):
         description="onnxruntime worker threads busy-wait after a run (faster run, but they "
         "compete with the rest of the frame on few cores)",
     )
+
+    @field_validator("input_size")
+    @classmethod
+    def _input_size_is_a_grid(cls, value: tuple[int, int] | None) -> tuple[int, int] | None:
+        if value is not None and not all(32 <= v <= 4096 and v % 32 == 0 for v in value):
+            raise ValueError(f"must be [h, w], each a multiple of 32 in 32..4096, got {value}")
+        return value
 
     @field_validator("model")
     @classmethod
@@ -270,6 +283,8 @@ def nms(boxes: F32, scores: F32, classes: npt.NDArray[np.intp], iou: float) -> l
     x1, y1, x2, y2 = boxes.T
     areas = np.maximum(x2 - x1, 0) * np.maximum(y2 - y1, 0)
     order = np.argsort(-scores, kind="stable")
+    if order.size == 1:
+        return [int(order[0])]
     keep: list[int] = []
     while order.size:
         i, rest = int(order[0]), order[1:]
@@ -321,7 +336,9 @@ def _imgsz(meta: dict[str, str]) -> tuple[int, int] | None:
 
 
 def _input_size(shape: list[Any], meta: dict[str, str], where: str) -> tuple[int, int]:
-    """[1, 3, H, W] with H, W from the shape, else metadata imgsz, else 640x640."""
+    """[1, 3, H, W] with H, W from the shape, else metadata imgsz, else 640x640. A configured
+    `input_size` reaches here as the shape (the runtime resized the graph) or, for a dynamic
+    input, through `meta`."""
     batch_ok = len(shape) == 4 and (shape[0] == 1 or not isinstance(shape[0], int))
     if not (batch_ok and shape[1] == 3):
         raise FencekitError(
@@ -385,6 +402,15 @@ class YoloV8Detector:
         self.input_name: str = inp[0].name
         self.output_name: str = self.runtime.output_names[0]
         self.input_size = _input_size(list(inp[0].shape), meta, where)
+        wanted = settings.input_size
+        if wanted is not None and self.input_size != tuple(wanted):
+            if all(isinstance(d, int) for d in inp[0].shape[2:]):
+                raise FencekitError(
+                    f"detector.input_size: {list(wanted)} needs runtime openvino, which rewrites "
+                    f"the anchor grid of a static export; {self.model_path} has a static input "
+                    f"{list(inp[0].shape)} (or export it with imgsz={wanted[0]},{wanted[1]})"
+                )
+            self.input_size = (int(wanted[0]), int(wanted[1]))
         self.names = _class_names(meta)
         self._geometry_fn = (
             letterbox_geometry if settings.resize == "letterbox" else stretch_geometry
@@ -404,6 +430,11 @@ class YoloV8Detector:
         self._class_mask = np.zeros(self.num_classes, bool)
         self._class_mask[settings.classes] = True
         self._classes = np.asarray(settings.classes, np.intp)
+        self._single_class = len(set(settings.classes)) == 1
+        first = 4 + settings.classes[0]
+        self._wanted_rows: Any = first if self._single_class else np.unique(self._classes) + 4
+        """A row index (a view, no copy) for one class, else the rows of every wanted class."""
+        self._unmaps: dict[tuple[int, int], tuple[F32, F32, F32]] = {}
         self._log_start()
 
     # --- start-up ---
@@ -583,8 +614,8 @@ class YoloV8Detector:
         return self.runtime.run(tensor)
 
     def _checked(self, raw: object) -> F32:
-        out = np.asarray(raw)
-        if out.shape != self._output_shape or not np.issubdtype(out.dtype, np.floating):
+        out = raw if isinstance(raw, np.ndarray) else np.asarray(raw)
+        if out.shape != self._output_shape or out.dtype.kind != "f":
             raise StageFault(
                 f"yolov8-onnx: model output {list(out.shape)} {out.dtype}, expected "
                 f"{list(self._output_shape)} float"
@@ -605,20 +636,25 @@ class YoloV8Detector:
         The threshold runs first on the wanted classes' rows only; the argmax over all
         classes (the paper's "best class is a person") is taken for those few candidates.
         Every value that can change the answer is checked for NaN / Inf (a NaN score would
-        otherwise compare as "no person").
+        otherwise compare as "no person"): the wanted rows by their minimum (NaN and -Inf
+        propagate into it; +Inf passes the threshold), the candidates' columns in full.
+
+        It runs right after the inference has evicted the caches, where each numpy call costs
+        10-100 us, so it makes as few as it can: the wanted row is a view (one class) and is
+        read twice (min, threshold), the candidates' columns are gathered once.
         """
         out = self._checked(raw_output)
-        scores = out[4:]
-        wanted = scores[self._classes]
-        if not np.isfinite(wanted).all():
+        wanted = out[self._wanted_rows]
+        if not math.isfinite(wanted.min()):
             raise self._non_finite(out)
-        idx = np.flatnonzero((wanted > self._tau_raw).any(axis=0))
+        above = wanted > self._tau_raw
+        idx = np.flatnonzero(above if self._single_class else above.any(axis=0))
         if idx.size == 0:
             return []
-        candidates = scores[:, idx]
-        raw_boxes = out[:4, idx]
-        if not (np.isfinite(candidates).all() and np.isfinite(raw_boxes).all()):
+        columns = out[:, idx]
+        if not np.isfinite(columns).all():
             raise self._non_finite(out)
+        candidates = columns[4:]
         if self.score_mode == "probabilities" and (
             candidates.max() > 1.0 or candidates.min() < 0.0
         ):
@@ -629,26 +665,39 @@ class YoloV8Detector:
         cls = candidates.argmax(axis=0)
         best = candidates[cls, np.arange(idx.size)]
         keep = self._class_mask[cls] & (best > self._tau_raw)
-        idx, cls, best = idx[keep], cls[keep], best[keep]
-        if idx.size == 0:
+        if not keep.any():
             return []
+        cls, best = cls[keep], best[keep]
         conf = best.astype(np.float64)
         if self.score_mode == "logits":
             conf = 1.0 / (1.0 + np.exp(-conf))
-        boxes = self._to_frame(raw_boxes[:, keep].astype(np.float32), frame_shape)
+        boxes = self._to_frame(columns[:4, keep].astype(np.float32, copy=False), frame_shape)
         kept = nms(boxes, conf.astype(np.float32), cls, self.settings.nms_iou)
         return [self._detection(boxes[i], float(conf[i]), int(cls[i])) for i in kept]
 
     def _to_frame(self, cxcywh: F32, frame_shape: tuple[int, ...]) -> F32:
+        """(4, k) cx, cy, w, h in input pixels -> (k, 4) x1, y1, x2, y2 in frame pixels."""
         h, w = int(frame_shape[0]), int(frame_shape[1])
-        geo = self.geometry(h, w)
-        cx, cy, bw, bh = cxcywh
-        boxes = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1)
-        boxes[:, 0::2] = (boxes[:, 0::2] - geo.left) / geo.scale_x
-        boxes[:, 1::2] = (boxes[:, 1::2] - geo.top) / geo.scale_y
-        np.clip(boxes[:, 0::2], 0, w, out=boxes[:, 0::2])
-        np.clip(boxes[:, 1::2], 0, h, out=boxes[:, 1::2])
-        return boxes
+        offset, scale, limit = self._unmap(h, w)
+        centre, half = cxcywh[:2], cxcywh[2:] / 2
+        corners = np.concatenate([centre - half, centre + half])
+        corners -= offset
+        corners /= scale
+        np.clip(corners, 0, limit, out=corners)
+        return corners.T
+
+    def _unmap(self, h: int, w: int) -> tuple[F32, F32, F32]:
+        """Per frame size: the (4, 1) columns that undo the letterbox or stretch and clip."""
+        maps = self._unmaps.get((h, w))
+        if maps is None:
+            geo = self.geometry(h, w)
+            column = lambda *v: np.array(v, np.float32)[:, None]  # noqa: E731
+            maps = self._unmaps[(h, w)] = (
+                column(geo.left, geo.top, geo.left, geo.top),
+                column(geo.scale_x, geo.scale_y, geo.scale_x, geo.scale_y),
+                column(w, h, w, h),
+            )
+        return maps
 
     def _detection(self, box: F32, score: float, class_id: int) -> Detection:
         label = (self.names or {}).get(class_id, f"class{class_id}")

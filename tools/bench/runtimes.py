@@ -53,14 +53,23 @@ class Setting:
     model: str
     runtime: str
     precision: str
+    input_size: tuple[int, int] | None = None
+    """None: the model's own 640x640; RECT: the 16:9 frame with 12 pad rows, not 140."""
 
     def options(self, shared: Path, **extra: Any) -> dict[str, Any]:
+        size = {"input_size": list(self.input_size)} if self.input_size else {}
         return {
             "model": shared / "models" / self.model,
             "runtime": self.runtime,
             "precision": self.precision,
+            **size,
             **extra,
         }
+
+
+RECT = (384, 640)
+"""Ultralytics' rect letterbox for a 16:9 frame (640x360 plus 2 x 12 pad rows): every shared
+clip is 16:9; 5040 anchors instead of 8400."""
 
 
 SETTINGS = (
@@ -71,6 +80,9 @@ SETTINGS = (
     Setting("openvino f16", "yolov8n_f32.onnx", "openvino", "f16"),
     Setting("openvino int8 f32", "yolov8n_int8.onnx", "openvino", "f32"),
     Setting("openvino int8 bf16", "yolov8n_int8.onnx", "openvino", "bf16"),
+    Setting("openvino f32 384x640", "yolov8n_f32.onnx", "openvino", "f32", RECT),
+    Setting("openvino bf16 384x640", "yolov8n_f32.onnx", "openvino", "bf16", RECT),
+    Setting("openvino f16 384x640", "yolov8n_f32.onnx", "openvino", "f16", RECT),
 )
 
 
@@ -134,17 +146,28 @@ def iou(a: list[float], b: list[float]) -> float:
     return inter / union if union > 0 else 0.0
 
 
-def record(shared: Path) -> dict[str, Any]:
+def chosen(names: list[str] | None) -> tuple[Setting, ...]:
+    """SETTINGS by name (the reference always), or all of them."""
+    if not names:
+        return SETTINGS
+    unknown = set(names) - {s.name for s in SETTINGS}
+    if unknown:
+        raise SystemExit(f"unknown settings {sorted(unknown)}; known: {[s.name for s in SETTINGS]}")
+    return tuple(s for s in SETTINGS if s.name == REFERENCE or s.name in names)
+
+
+def record(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, Any]:
     """Per clip, per frame, per setting: the person boxes above FLOOR."""
-    dets = build(SETTINGS, shared, tau=FLOOR)
+    dets = build(settings, shared, tau=FLOOR)
     ref = dets[REFERENCE]
     out: dict[str, Any] = {}
     for clip, frames in clips(shared):
         per: dict[str, list[Any]] = {name: [] for name in dets}
         for px in frames:
-            tensor = ref.preprocess(px)  # every setting reads this same tensor
+            tensor = ref.preprocess(px)  # every setting of the same input size reads it
             for name, det in dets.items():
-                per[name].append(people(det, tensor, px.shape))
+                own = tensor if det.input_size == ref.input_size else det.preprocess(px)
+                per[name].append(people(det, own, px.shape))
         out[clip] = per
         print(f"{clip}: {len(per[REFERENCE])} frames", file=sys.stderr, flush=True)
     return out
@@ -187,8 +210,8 @@ def compare(frames: dict[str, list[Any]], name: str, tau: float) -> dict[str, An
     }
 
 
-def accuracy(shared: Path) -> dict[str, Any]:
-    raw = record(shared)
+def accuracy(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, Any]:
+    raw = record(shared, settings)
     table = {
         str(tau): {
             clip: {name: compare(frames, name, tau) for name in frames}
@@ -509,13 +532,19 @@ def main(argv: list[str] | None = None) -> None:
         help="an --accuracy JSON: settings that lost no person anywhere may be the fastest "
         f"accurate one (default: {', '.join(ACCURATE)})",
     )
+    parser.add_argument(
+        "--settings",
+        nargs="+",
+        metavar="NAME",
+        help=f"only these settings (and {REFERENCE}); default: all",
+    )
     args = parser.parse_args(argv)
     for model in {s.model for s in SETTINGS}:
         if not (args.shared / "models" / model).is_file():
             raise SystemExit(f"needs {args.shared / 'models' / model} (pass --shared)")
     result: dict[str, Any] = {"machine": machine()}
     if args.accuracy:
-        result["accuracy"] = accuracy(args.shared)
+        result["accuracy"] = accuracy(args.shared, chosen(args.settings))
         text = accuracy_markdown(result["accuracy"])
     else:
         accurate = lossless(args.accurate_from) if args.accurate_from else set(ACCURATE)
