@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from fencekit import hookimpl
+from fencekit.contracts import show
 from fencekit.registry import PluginSettings
 from fencekit.types import Detection, Frame, Register, Tracker
 
@@ -26,11 +27,18 @@ if TYPE_CHECKING:
 MIN_SIDE_PX = 1.0
 """Boxes thinner than this are widened to it (about their centre) for IoU only, so a line
 or a point still overlaps its own track."""
+MAX_SWEEP_PX = 1e9
+"""A prediction moves an edge at most this far (any frame is far smaller): the swept box
+stays finite, and reaches past every zone, however long the horizon or the time unseen."""
+MAX_STD = 1e100
+"""Standard deviations (prior velocity, process noise) are capped here, so that squaring
+a huge setting cannot overflow; beyond it every value means 'unknown'."""
 
 
 class KalmanSettings(PluginSettings):
     iou_min: float = Field(
         0.1,
+        strict=True,
         gt=0,
         le=1,
         description="a detection continues a track only if its IoU with the track's "
@@ -38,13 +46,16 @@ class KalmanSettings(PluginSettings):
     )
     max_age_s: float = Field(
         1.0,
+        strict=True,
         gt=0,
         allow_inf_nan=False,
         description="a lost track's last box is held (origin held) this long after it was "
         "last seen, then the track is deleted",
     )
     predict: bool = Field(
-        True, description="add the swept predicted box of each track (false: IDs and holds only)"
+        True,
+        strict=True,
+        description="add the swept predicted box of each track (false: IDs and holds only)",
     )
     horizon_s: float | Literal["auto"] = Field(
         "auto",
@@ -53,28 +64,32 @@ class KalmanSettings(PluginSettings):
     )
     stopping_time_s: float = Field(
         0.3,
+        strict=True,
         ge=0,
         allow_inf_nan=False,
         description="the arm's stopping time, s (added to the latency when horizon_s is auto)",
     )
     max_speed_px_s: float = Field(
         5000.0,
+        strict=True,
         gt=0,
         allow_inf_nan=False,
         description="a prediction never moves a box faster than this, px/s (a glitch cannot "
         "throw a box to infinity)",
     )
     min_observations: int = Field(
-        2, ge=2, le=1000, description="detections a track needs before it is predicted"
+        2, strict=True, ge=2, le=1000, description="detections a track needs before it is predicted"
     )
     max_tracks: int = Field(
         256,
+        strict=True,
         ge=1,
         le=100_000,
         description="tracks kept at most; past it the oldest held track is dropped first",
     )
     accel_noise_px_s2: float = Field(
         1000.0,
+        strict=True,
         gt=0,
         allow_inf_nan=False,
         description="process noise: how much a centre's velocity may change in one second, "
@@ -82,6 +97,7 @@ class KalmanSettings(PluginSettings):
     )
     size_noise_px_s2: float = Field(
         500.0,
+        strict=True,
         gt=0,
         allow_inf_nan=False,
         description="process noise: how much the growth rate of a box's width or height may "
@@ -89,6 +105,7 @@ class KalmanSettings(PluginSettings):
     )
     measurement_noise_px: float = Field(
         5.0,
+        strict=True,
         gt=0,
         allow_inf_nan=False,
         description="measurement noise: std of a detected box's centre, width and height, px",
@@ -100,10 +117,16 @@ class KalmanSettings(PluginSettings):
         """One clear error, not one per member of the union."""
         if value == "auto":
             return value
-        number = isinstance(value, int | float) and not isinstance(value, bool)
-        if number and math.isfinite(value) and value >= 0:  # type: ignore[arg-type,operator]
-            return float(value)  # type: ignore[arg-type]
-        raise ValueError(f"must be 'auto' or a finite number of seconds >= 0, got {value!r}")
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            try:
+                seconds = float(value)
+            except OverflowError:  # a 400-digit YAML integer
+                seconds = math.inf
+            if math.isfinite(seconds) and seconds >= 0:
+                return seconds
+        raise ValueError(
+            f"must be 'auto' or a finite number of seconds >= 0, got {show(value, 40)}"
+        )
 
     def horizon(self, latency_s: float) -> float:
         """The prediction horizon, s, for the pipeline's measured latency."""
@@ -234,7 +257,7 @@ class KalmanTracker:
         kf.x = np.concatenate([_measured(det), np.zeros(4)]).reshape(8, 1)
         kf.H = np.hstack([np.eye(4), np.zeros((4, 4))])
         kf.R = np.eye(4) * s.measurement_noise_px**2
-        r2, v2 = s.measurement_noise_px**2, (s.max_speed_px_s / 2) ** 2
+        r2, v2 = s.measurement_noise_px**2, min(s.max_speed_px_s / 2, MAX_STD) ** 2
         kf.P = np.diag([r2] * 4 + [v2] * 4)  # the rates are unknown until the second box
         return kf
 
@@ -246,7 +269,8 @@ class KalmanTracker:
             return
         kf = tr.kf
         kf.F, kf.Q = self._motion(dt)
-        kf.predict()
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge step: reset below
+            kf.predict()
         tr.t_filter = now
         if not np.all(np.isfinite(kf.x)) or not np.all(np.isfinite(kf.P)):
             tr.kf = self._new_filter(tr.last)  # never carry a broken state forward
@@ -258,18 +282,21 @@ class KalmanTracker:
         s = self.settings
         f = np.eye(8)
         f[:4, 4:] = np.eye(4) * dt
-        q = np.array([s.accel_noise_px_s2] * 2 + [s.size_noise_px_s2] * 2) ** 2
+        std = np.minimum([s.accel_noise_px_s2] * 2 + [s.size_noise_px_s2] * 2, MAX_STD)
+        q, step = std**2, np.float64(dt)  # numpy: a step of years is inf, not OverflowError
         k = np.arange(4)
         noise = np.zeros((8, 8))
-        noise[k, k] = q * dt**3 / 3
-        noise[k, k + 4] = noise[k + 4, k] = q * dt**2 / 2
-        noise[k + 4, k + 4] = q * dt
+        with np.errstate(over="ignore"):  # inf: _predict_to starts the filter afresh
+            noise[k, k] = q * step**3 / 3
+            noise[k, k + 4] = noise[k + 4, k] = q * step**2 / 2
+            noise[k + 4, k + 4] = q * step
         f.flags.writeable = noise.flags.writeable = False
         self._motion_cache = (dt, f, noise)
         return f, noise
 
     def _update(self, tr: _Track, det: Detection, now: float) -> None:
-        tr.kf.update(_measured(det).reshape(4, 1))
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge box: reset below
+            tr.kf.update(_measured(det).reshape(4, 1))
         if not np.all(np.isfinite(tr.kf.x)) or not np.all(np.isfinite(tr.kf.P)):
             tr.kf = self._new_filter(det)
             tr.observations = 0
@@ -281,13 +308,14 @@ class KalmanTracker:
         unseen time plus the horizon, each edge's speed capped at max_speed_px_s."""
         if tr.observations < self.settings.min_observations:
             return None
-        ahead = (now - tr.last_seen) + horizon
+        ahead = min((now - tr.last_seen) + horizon, 1e300)  # finite: inf x 0 would be nan
         vx, vy, vw, vh = (float(v) for v in np.asarray(tr.kf.x, dtype=float).ravel()[4:8])
         edges = np.array([vx - vw / 2, vy - vh / 2, vx + vw / 2, vy + vh / 2])
-        if not (np.all(np.isfinite(edges)) and math.isfinite(ahead)):
-            return None
+        if not np.all(np.isfinite(edges)):
+            edges = np.zeros(4)  # no velocity to trust: the box itself, never no box
         cap = self.settings.max_speed_px_s
-        move = np.clip(edges, -cap, cap) * ahead
+        with np.errstate(over="ignore"):
+            move = np.clip(np.clip(edges, -cap, cap) * ahead, -MAX_SWEEP_PX, MAX_SWEEP_PX)
         b = tr.last
         fx1, fy1, fx2, fy2 = (
             c + float(m) for c, m in zip((b.x1, b.y1, b.x2, b.y2), move, strict=True)
@@ -298,8 +326,8 @@ class KalmanTracker:
             fy1 = fy2 = (fy1 + fy2) / 2
         x1, y1 = min(b.x1, fx1), min(b.y1, fy1)
         x2, y2 = max(b.x2, fx2), max(b.y2, fy2)
-        if not all(math.isfinite(c) for c in (x1, y1, x2, y2)):
-            return None
+        if not all(math.isfinite(c) for c in (x1, y1, x2, y2)):  # a box near 1e308 moved out
+            x1, y1, x2, y2 = b.x1, b.y1, b.x2, b.y2
         return replace(b, x1=x1, y1=y1, x2=x2, y2=y2, track_id=tr.track_id, origin="predicted")
 
 
@@ -319,15 +347,21 @@ def _box_of(x: np.ndarray) -> tuple[float, float, float, float]:
 def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """IoU of every box in `a` (n, 4) with every box in `b` (m, 4), sides at least
     MIN_SIDE_PX so that degenerate boxes still overlap."""
-    a, b = _widened(a), _widened(b)
-    x1 = np.maximum(a[:, None, 0], b[None, :, 0])
-    y1 = np.maximum(a[:, None, 1], b[None, :, 1])
-    x2 = np.minimum(a[:, None, 2], b[None, :, 2])
-    y2 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        a, b = _widened(a), _widened(b)
+        # IoU does not change with scale: boxes near 1e308 are scaled down so that no width
+        # or area overflows (a person standing still keeps their track whatever the box)
+        every = np.concatenate([a.ravel(), b.ravel()])
+        big = float(np.max(np.abs(every[np.isfinite(every)]), initial=1.0))
+        if big > 1e100:
+            a, b = a / big, b / big
+        x1 = np.maximum(a[:, None, 0], b[None, :, 0])
+        y1 = np.maximum(a[:, None, 1], b[None, :, 1])
+        x2 = np.minimum(a[:, None, 2], b[None, :, 2])
+        y2 = np.minimum(a[:, None, 3], b[None, :, 3])
+        inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
+        area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+        area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
         return inter / (area_a[:, None] + area_b[None, :] - inter)
 
 
@@ -335,8 +369,10 @@ def _widened(boxes: np.ndarray) -> np.ndarray:
     out = boxes.astype(float).copy()
     for lo, hi in ((0, 2), (1, 3)):
         short = out[:, hi] - out[:, lo] < MIN_SIDE_PX
-        mid = (out[short, lo] + out[short, hi]) / 2
-        out[short, lo], out[short, hi] = mid - MIN_SIDE_PX / 2, mid + MIN_SIDE_PX / 2
+        mid = out[short, lo] / 2 + out[short, hi] / 2
+        # far from 0 half a pixel is lost in rounding: at least one step of the float there
+        half = np.maximum(MIN_SIDE_PX / 2, np.abs(np.spacing(mid)))
+        out[short, lo], out[short, hi] = mid - half, mid + half
     return out
 
 
