@@ -29,7 +29,8 @@ from fencekit.controller import SPEED_STEP
 from fencekit.registry import PluginSettings
 from fencekit.types import Detection, Mode, Register, ZoneHit, Zoner
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
+"""A finite number; strict: `true` is not 1.0 (an int is fine, as is every YAML float)."""
 Point = tuple[Finite, Finite]
 Point3 = tuple[Finite, Finite, Finite]
 
@@ -81,8 +82,10 @@ def quad_problem(points: Sequence[Sequence[float]]) -> str | None:
     if not all(math.isfinite(c) for p in pts for c in p):
         return "every coordinate must be a finite number"
     extent = max(max(abs(c) for p in pts for c in p), 1.0)
+    # every test below is scale-free: on points scaled into [-1, 1] no square overflows
+    pts = [(x / extent, y / extent) for x, y in pts]
     for (i, a), (j, b) in itertools.combinations(enumerate(pts), 2):
-        if math.dist(a, b) <= 1e-9 * extent:
+        if math.dist(a, b) <= 1e-9:
             return f"points {i + 1} and {j + 1} coincide"
     for i, j, k in itertools.combinations(range(4), 3):
         a, b, c = pts[i], pts[j], pts[k]
@@ -99,11 +102,16 @@ def quad_problem(points: Sequence[Sequence[float]]) -> str | None:
 
 
 def _normaliser(points: np.ndarray) -> np.ndarray:
-    """Hartley's similarity: the points' centroid to 0, their mean distance to sqrt 2."""
-    centre = points.mean(axis=0)
-    spread = float(np.mean(np.linalg.norm(points - centre, axis=1)))
-    s = math.sqrt(2) / spread
-    return np.array([[s, 0.0, -s * centre[0]], [0.0, s, -s * centre[1]], [0.0, 0.0, 1.0]])
+    """Hartley's similarity: the points' centroid to 0, their mean distance to sqrt 2
+    (worked out on the points scaled into [-1, 1], so that coordinates near 1e308 cannot
+    overflow a sum or a square)."""
+    k = max(float(np.max(np.abs(points))), 1.0)
+    q = points / k
+    centre = q.mean(axis=0)
+    d = q - centre
+    spread = float(np.mean(np.hypot(d[:, 0], d[:, 1])))
+    r = math.sqrt(2) / spread  # the scale for q; for the points it is r / k
+    return np.array([[r / k, 0.0, -r * centre[0]], [0.0, r / k, -r * centre[1]], [0, 0, 1.0]])
 
 
 def _apply(h: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -157,14 +165,21 @@ def solve_homography(
         normalised = _perspective(_apply(t_px, px)[0], _apply(t_fl, fl)[0])
     except np.linalg.LinAlgError:
         raise ValueError("the four pairs give no homography (a singular system)") from None
-    h = np.linalg.inv(t_fl) @ normalised @ t_px
-    _, w = _apply(h, px)
+    with np.errstate(over="ignore", invalid="ignore"):
+        h = np.linalg.inv(t_fl) @ normalised @ t_px
+        _, w = _apply(h, px)
+    if not (np.all(np.isfinite(h)) and np.all(np.isfinite(w))):
+        raise ValueError(
+            "the homography overflows: give pixels and metres as they are (not scaled by "
+            "powers of ten)"
+        )
     if not (np.all(w > 0) or np.all(w < 0)):
         raise ValueError(
             "the marked pixels straddle the horizon: every point must be on the floor in view"
         )
     h = h / float(np.mean(w))
-    if signed_area(px.tolist()) * signed_area(fl.tolist()) > 0:
+    # the orientation of the normalised points (a positive similarity keeps it): no overflow
+    if signed_area(_apply(t_px, px)[0].tolist()) * signed_area(_apply(t_fl, fl)[0].tolist()) > 0:
         raise ValueError(
             "the floor points run the same way round as the pixels, a mirrored mapping no "
             "camera gives (image y points down): floor_m must be in a right-handed frame with "
@@ -172,8 +187,8 @@ def solve_homography(
         )
     mapped, _ = _apply(h, px)
     back, _ = _apply(np.linalg.inv(h), fl)
-    err_m = float(np.max(np.linalg.norm(mapped - fl, axis=1)))
-    err_px = float(np.max(np.linalg.norm(back - px, axis=1)))
+    err_m = float(np.max(np.hypot(*(mapped - fl).T)))
+    err_px = float(np.max(np.hypot(*(back - px).T)))
     tol_m = REPROJECTION_TOL * max(1.0, float(np.ptp(fl)))
     tol_px = REPROJECTION_TOL * max(1.0, float(np.ptp(px)))
     if not (err_m <= tol_m and err_px <= tol_px):
@@ -270,7 +285,9 @@ class Calibration(PluginSettings):
         description="the same four points on the floor, [x, y] metres in a right-handed frame "
         "with z up (e.g. the robot's base frame)"
     )
-    image_size: tuple[int, int] | None = Field(
+    image_size: (
+        tuple[Annotated[int, Field(strict=True)], Annotated[int, Field(strict=True)]] | None
+    ) = Field(
         None,
         description="[width, height] of the image the pixels were marked in; frames of "
         "another size with the same aspect are rescaled, of another aspect are STOP. "
@@ -304,7 +321,11 @@ class Calibration(PluginSettings):
 class RobotGeometry(PluginSettings):
     base_m: Point = Field(description="[x, y] of the robot's base on the floor, metres")
     reach_m: float = Field(
-        ge=0, le=100, allow_inf_nan=False, description="the arm's reach around the base, metres"
+        ge=0,
+        le=100,
+        allow_inf_nan=False,
+        strict=True,
+        description="the arm's reach around the base, metres",
     )
 
 
@@ -320,17 +341,24 @@ class SeparationSettings(PluginSettings):
         gt=0,
         le=10,
         allow_inf_nan=False,
+        strict=True,
         description="v_max: the TCP's peak speed in a NORMAL move (motion.d_normal), m/s; the "
         "speed fraction scales it",
     )
     v_human_m_s: float = Field(
-        1.6, gt=0, le=10, allow_inf_nan=False, description="v_h: a person's speed (ISO 13855)"
+        1.6,
+        gt=0,
+        le=10,
+        allow_inf_nan=False,
+        strict=True,
+        description="v_h: a person's speed (ISO 13855)",
     )
     reaction_time_s: float = Field(
         0.2,
         ge=0,
         le=10,
         allow_inf_nan=False,
+        strict=True,
         description="T_r: from a person's step to the arm's reaction: a frame period, "
         "detection, pipeline and the controller's response",
     )
@@ -339,6 +367,7 @@ class SeparationSettings(PluginSettings):
         ge=0,
         le=10,
         allow_inf_nan=False,
+        strict=True,
         description="T_s: the arm's stopping time from v_max (its manual's stop data)",
     )
     stopping_distance_m: float | None = Field(
@@ -346,6 +375,7 @@ class SeparationSettings(PluginSettings):
         ge=0,
         le=10,
         allow_inf_nan=False,
+        strict=True,
         description="S_s at v_max, metres, scaled linearly with speed; null: v_r T_s / 2 "
         "(constant deceleration)",
     )
@@ -354,6 +384,7 @@ class SeparationSettings(PluginSettings):
         ge=0,
         le=10,
         allow_inf_nan=False,
+        strict=True,
         description="C: how far a person reaches past the detected body (ISO 13855: 0.85 m "
         "when only the body is seen, not a hand)",
     )
@@ -362,6 +393,7 @@ class SeparationSettings(PluginSettings):
         ge=0,
         le=10,
         allow_inf_nan=False,
+        strict=True,
         description="Z_d, fixed part: the foot point's error on the floor (box fit, calibration)",
     )
     foot_error_px: float = Field(
@@ -369,17 +401,24 @@ class SeparationSettings(PluginSettings):
         ge=0,
         le=1000,
         allow_inf_nan=False,
+        strict=True,
         description="Z_d, per person: this many pixels of box error, in metres at the foot "
         "point (grows with distance from the camera)",
     )
     robot_uncertainty_m: float = Field(
-        0.05, ge=0, le=10, allow_inf_nan=False, description="Z_r: the arm's position error"
+        0.05,
+        ge=0,
+        le=10,
+        allow_inf_nan=False,
+        strict=True,
+        description="Z_r: the arm's position error",
     )
     min_speed: float = Field(
         0.5,
         gt=0,
         le=1,
         allow_inf_nan=False,
+        strict=True,
         description="below this fraction of v_max the hit is STOP; keep it >= d_normal / d_max "
         "(5 / 11 by default), the slowest move the duration bound allows",
     )
@@ -388,6 +427,7 @@ class SeparationSettings(PluginSettings):
         ge=0,
         le=0.5,
         allow_inf_nan=False,
+        strict=True,
         description="speeds are rounded down to 1 - k * step, so each drop re-issues the move "
         f"(the controller re-issues on a drop > {SPEED_STEP}); 0: unrounded",
     )
@@ -396,6 +436,7 @@ class SeparationSettings(PluginSettings):
         gt=0,
         le=1000,
         allow_inf_nan=False,
+        strict=True,
         description="a foot point farther than this from the base is off the trusted floor: STOP",
     )
     feet_cut_off: Literal["stop", "bottom-edge"] = Field(
@@ -404,7 +445,12 @@ class SeparationSettings(PluginSettings):
         "bottom-edge (take the edge as the foot; not fail-safe)",
     )
     edge_margin_px: float = Field(
-        1.0, ge=0, le=100, allow_inf_nan=False, description="how near the bottom edge 'touching' is"
+        1.0,
+        ge=0,
+        le=100,
+        allow_inf_nan=False,
+        strict=True,
+        description="how near the bottom edge 'touching' is",
     )
 
     @field_validator("speed_step")
@@ -427,9 +473,10 @@ class SeparationSettings(PluginSettings):
             return given
         mine = calibration.homography().matrix
         theirs = np.asarray(given, dtype=float)
-        norm = float(np.linalg.norm(theirs))
-        if not norm > 0:
+        if not np.any(theirs):
             raise ValueError("is all zeros")
+        theirs = theirs / np.max(np.abs(theirs))  # entries near 1e308: no norm overflows
+        norm = float(np.linalg.norm(theirs))
         a, b = mine / np.linalg.norm(mine), theirs / norm
         off = float(np.max(np.abs(a - b * math.copysign(1.0, float(np.sum(a * b))))))
         if not off <= AGREEMENT_TOL:
@@ -467,7 +514,8 @@ class SeparationZoner:
         """S_p(v_max): from here on nothing is limited."""
         if s.speed_step > 0:
             count = math.floor((1 - s.min_speed) / s.speed_step + 1e-9)
-            self.levels = [round(1 - k * s.speed_step, 9) for k in range(1, count + 1)]
+            levels = (round(1 - k * s.speed_step, 9) for k in range(1, count + 1))
+            self.levels = [v for v in levels if v > 0]  # 1 - 2 x 0.5 is no speed: STOP
         else:
             self.levels = [] if s.min_speed >= 1 else [s.min_speed]
         self.lowest = self.levels[-1] if self.levels else 1.0
