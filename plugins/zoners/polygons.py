@@ -8,6 +8,7 @@ box that touches an edge overlaps.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -153,6 +154,9 @@ def polygon_problem(poly: np.ndarray) -> str | None:
     all, adjacent ones only at their shared point.
     """
     n = len(poly)
+    big = float(np.max(np.abs(poly), initial=0.0))
+    if big > 2.0**64:  # a power of two is exact: the tests below keep their answers
+        poly = np.ldexp(poly, -math.frexp(big)[1])  # and no product overflows
     a, b = poly, np.roll(poly, -1, axis=0)
     for i in range(n):
         if np.array_equal(a[i], b[i]):
