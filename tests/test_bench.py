@@ -125,3 +125,59 @@ def test_bench_offers_the_simulated_day():
         [sys.executable, "-m", "fencekit", "bench", "--help"], capture_output=True, text=True
     )
     assert out.returncode == 0 and "--day" in out.stdout
+
+
+def _runtime_result() -> dict:
+    """A made-up section 9 result: the shape `bench.runtimes.speed` returns."""
+
+    def stats(p50: float) -> dict:
+        return {"p50": p50, "p99": p50 * 2, "n": 55}
+
+    def lat(inference: float, checked: int = 0) -> dict:
+        return {
+            "overhead_ms": stats(0.9),
+            "capture_to_command_ms": stats(inference + 2),
+            "prepare_ms": stats(1.1),
+            "inference_ms": stats(inference),
+            "checked_frames": checked,
+        }
+
+    rows = {"onnxruntime f32": 47.0, "openvino f32": 38.6, "openvino bf16 + f32 check": 15.9}
+    ratio = {"ratio_median": 1.0, "ratio_min": 0.9, "ratio_max": 1.1}
+    return {
+        "machine": {"cpu": "Test CPU", "cores": 2, "onnxruntime": "1", "openvino": "2"},
+        "inference": {
+            "rows": {
+                n: {"ms": ms, "round_min_ms": ms, "round_max_ms": ms, "rounds": 15}
+                for n, ms in rows.items()
+            }
+        },
+        "latency": {
+            "onnxruntime f32": lat(47.0),
+            "openvino f32": lat(38.6),
+            "openvino bf16 + f32 check": lat(16.0, checked=2),
+        },
+        "end_to_end": {
+            "openvino bf16 + f32 check": {
+                "throughput": {"bare_fps_median": 60.0, "thread": ratio, "inline": ratio}
+            }
+        },
+        "lost": {"onnxruntime f32": 0, "openvino f32": 0, "openvino bf16 + f32 check": 0},
+        "accurate": ["onnxruntime f32", "openvino bf16 + f32 check", "openvino f32"],
+        "fastest_accurate": "openvino bf16 + f32 check",
+        "fastest": "openvino bf16 + f32 check",
+        "load_average": {"start": [0.5, 0.4, 0.3], "end": [1.0, 0.6, 0.4]},
+    }
+
+
+def test_runtimes_section_is_every_setting_side_by_side_with_machine_and_load():
+    from fencekit_tools.bench.report import SECTION_RUNTIMES, runtimes_section
+
+    text = "\n".join(runtimes_section(_runtime_result(), "Measured now."))
+    assert text.startswith(SECTION_RUNTIMES) and "Measured now." in text
+    assert "Test CPU, 2 cores" in text and "[0.5, 0.4, 0.3] at the start" in text
+    rows = [line for line in text.splitlines() if line.startswith("| openvino")]
+    assert rows[0].startswith("| openvino bf16 + f32 check | 15.9 (15.9–15.9) | 0 | 16.0 ms")
+    assert "**18.0** / 36.0 ms | 2 of 60 |" in rows[0]
+    assert "below the paper's 31.4 ms (Jetson Orin Nano GPU) in this run: " in text
+    assert "in this run: openvino bf16 + f32 check." in text.replace("\n", " ")

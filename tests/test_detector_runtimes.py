@@ -257,6 +257,70 @@ def test_onnxruntime_refuses_a_lower_precision(models: Any, precision: str) -> N
         detector(models(), runtime="onnxruntime", precision=precision)
 
 
+# --- check_margin: a lower precision, its unsure frames run again in f32 ----------------
+
+
+def _checked(models: Any, monkeypatch: pytest.MonkeyPatch, score: float) -> YoloV8Detector:
+    _cpu_with(monkeypatch, ["FP32", "BF16", "FP16", "INT8"])
+    box = FakeBox(320, 320, 100, 200, 0, score)
+    return detector(models((box,)), runtime="openvino", precision="bf16", check_margin=0.1)
+
+
+def _shifted(det: YoloV8Detector, by: float) -> None:
+    """The lower precision errs: its person scores come out `by` higher than f32's."""
+    run = det.runtime.run
+
+    def erring(tensor: Any) -> Any:
+        out = np.array(run(tensor))
+        out[0, 4] += by
+        return out
+
+    det.runtime.run = erring  # type: ignore[method-assign]
+
+
+def test_check_margin_keeps_a_sure_frame_in_the_lower_precision(
+    models: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    det = _checked(models, monkeypatch, 0.9)
+    assert det.check_runtime is not None
+    assert det.check_runtime.precision == "f32"  # type: ignore[attr-defined]
+    (d,) = det.detect(_frame())
+    assert d.score == pytest.approx(0.9, abs=2e-3) and det.checked_frames == 0
+
+
+@pytest.mark.parametrize(
+    ("f32_score", "error", "found"),
+    [
+        (0.67, -0.06, 1),  # the lower precision says 0.61 (no one): f32 finds the person
+        (0.62, +0.06, 0),  # it says 0.68 (someone): f32 says no one
+        (0.70, +0.02, 1),  # 0.72, within the margin: f32's box and score are the answer
+    ],
+)
+def test_check_margin_answers_in_f32_near_tau(
+    models: Any, monkeypatch: pytest.MonkeyPatch, f32_score: float, error: float, found: int
+) -> None:
+    det = _checked(models, monkeypatch, f32_score)
+    _shifted(det, error)
+    got = det.detect(_frame())
+    assert len(got) == found and det.checked_frames == 1
+    assert [d.score for d in got] == pytest.approx([f32_score] * found, abs=2e-3)
+
+
+def test_check_margin_leaves_an_empty_frame_alone(
+    models: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    det = _checked(models, monkeypatch, 0.3)
+    assert det.detect(_frame()) == [] and det.checked_frames == 0
+
+
+@pytest.mark.parametrize(
+    "kw", [{"runtime": "onnxruntime"}, {"runtime": "openvino", "precision": "f32"}]
+)
+def test_check_margin_needs_a_lower_precision_on_openvino(models: Any, kw: dict[str, Any]) -> None:
+    with pytest.raises(FencekitError, match=r"detector.check_margin: .* needs runtime openvino"):
+        detector(models(), check_margin=0.1, **kw)
+
+
 # --- the OpenVINO path decodes like the reference ----------------------------------------
 
 

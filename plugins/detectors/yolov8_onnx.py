@@ -87,6 +87,15 @@ class YoloV8Settings(PluginSettings):
         description="openvino inference precision; auto = f32, because bf16 lost people on the "
         "shared footage (docs/DETECTOR.md); onnxruntime runs the graph as it is (auto or f32)",
     )
+    check_margin: float = Field(
+        default=0.0,
+        ge=0,
+        lt=1,
+        description="openvino bf16/f16 only: a frame with a person score within this margin of "
+        "tau is run again in f32 and the f32 result is used, so the person decision is f32's "
+        "whenever the lower precision errs by less (bf16 errs <= 0.057 on the shared footage); "
+        "0 = off",
+    )
     providers: list[str] = Field(
         default_factory=lambda: ["CPUExecutionProvider"],
         min_length=1,
@@ -360,6 +369,13 @@ def _frame_error(pixels: object) -> str | None:
     return None
 
 
+def _raw_threshold(tau: float, logits: bool) -> float:
+    """tau on the model's own scale: as a logit when the model outputs logits."""
+    if not logits:
+        return tau
+    return math.inf if tau >= 1 else math.log(tau / (1 - tau))
+
+
 class InputBuffer:
     """One input tensor and the scratch images that fill it; the pad is written once per size."""
 
@@ -389,6 +405,9 @@ class YoloV8Detector:
         ops = None if isinstance(self._graph, str) else {n.op_type for n in self._graph.values()}
         runtime, self.runtime_reason = choose_runtime(settings.runtime, settings.precision, ops)
         self.runtime: Runtime = open_runtime(runtime, self.model_path, settings)
+        self.check_runtime: Runtime | None = self._open_check(runtime)
+        self.checked_frames = 0
+        """Frames that `check_margin` ran again in f32 (for benchmarks)."""
         where = f"detector.model: {self.model_path}"
         inp = self.runtime.inputs
         if len(inp) != 1 or not inp[0].float32:
@@ -426,7 +445,10 @@ class YoloV8Detector:
         self.score_mode, self.score_mode_reason = self._score_mode(probe[0, 4:], where)
         logits = self.score_mode == "logits"
         tau = settings.tau
-        self._tau_raw = (math.inf if tau >= 1 else math.log(tau / (1 - tau))) if logits else tau
+        self._tau_raw = _raw_threshold(tau, logits)
+        margin = settings.check_margin
+        self._check_low = _raw_threshold(max(tau - margin, 1e-6), logits)
+        self._check_high = tau + margin
         self._class_mask = np.zeros(self.num_classes, bool)
         self._class_mask[settings.classes] = True
         self._classes = np.asarray(settings.classes, np.intp)
@@ -452,6 +474,19 @@ class YoloV8Detector:
         if problem:
             raise FencekitError(f"detector.model: {problem}")
         return path
+
+    def _open_check(self, runtime: str) -> Runtime | None:
+        """The f32 runtime that `check_margin` re-runs uncertain frames on, or None."""
+        s = self.settings
+        if s.check_margin == 0:
+            return None
+        precision = getattr(self.runtime, "precision", "f32")
+        if runtime != "openvino" or precision == "f32":
+            raise FencekitError(
+                "detector.check_margin: checks a lower precision against f32, so it needs "
+                f"runtime openvino and precision bf16 or f16 (got {runtime} {precision})"
+            )
+        return open_runtime("openvino", self.model_path, s.model_copy(update={"precision": "f32"}))
 
     @staticmethod
     def _read_graph(path: Path) -> dict[str, _Node] | str:
@@ -554,6 +589,13 @@ class YoloV8Detector:
             self.runtime_reason,
             self.runtime.describe(),
         )
+        if self.check_runtime is not None:
+            log.info(
+                "yolov8-onnx: a frame with a person score within %g of tau %g is run again in "
+                "f32 (check_margin)",
+                s.check_margin,
+                s.tau,
+            )
 
     # --- per frame ---
 
@@ -613,6 +655,29 @@ class YoloV8Detector:
         """The raw output; on OpenVINO it is valid until the next run."""
         return self.runtime.run(tensor)
 
+    def run_check(self, tensor: F32) -> npt.NDArray[Any]:
+        """The raw output of the f32 check runtime (`check_margin`)."""
+        assert self.check_runtime is not None
+        return self.check_runtime.run(tensor)
+
+    def infer(self, tensor: F32, frame_shape: tuple[int, ...]) -> list[Detection]:
+        """Run and postprocess one input tensor, with the f32 check when it is on.
+
+        With `check_margin` m the lower-precision output is decoded at tau - m; if any person
+        it keeps scores below tau + m, the same tensor is run in f32 and that is the answer.
+        Otherwise every kept score is > tau + m, nothing lies in [tau - m, tau + m], and the
+        result is the lower precision's at tau (NMS keeps the same boxes above tau whatever
+        lies below them). So when the lower precision errs by less than m the person decision
+        is f32's; bench.runtimes --accuracy measures that on every shared frame.
+        """
+        if self.check_runtime is None:
+            return self.postprocess(self.run(tensor), frame_shape)
+        found = self._decode(self.run(tensor), frame_shape, self._check_low)
+        if all(d.score > self._check_high for d in found):
+            return found
+        self.checked_frames += 1
+        return self.postprocess(self.run_check(tensor), frame_shape)
+
     def _checked(self, raw: object) -> F32:
         out = raw if isinstance(raw, np.ndarray) else np.asarray(raw)
         if out.shape != self._output_shape or out.dtype.kind != "f":
@@ -643,11 +708,16 @@ class YoloV8Detector:
         10-100 us, so it makes as few as it can: the wanted row is a view (one class) and is
         read twice (min, threshold), the candidates' columns are gathered once.
         """
+        return self._decode(raw_output, frame_shape, self._tau_raw)
+
+    def _decode(
+        self, raw_output: object, frame_shape: tuple[int, ...], tau_raw: float
+    ) -> list[Detection]:
         out = self._checked(raw_output)
         wanted = out[self._wanted_rows]
         if not math.isfinite(wanted.min()):
             raise self._non_finite(out)
-        above = wanted > self._tau_raw
+        above = wanted > tau_raw
         idx = np.flatnonzero(above if self._single_class else above.any(axis=0))
         if idx.size == 0:
             return []
@@ -664,7 +734,7 @@ class YoloV8Detector:
             )
         cls = candidates.argmax(axis=0)
         best = candidates[cls, np.arange(idx.size)]
-        keep = self._class_mask[cls] & (best > self._tau_raw)
+        keep = self._class_mask[cls] & (best > tau_raw)
         if not keep.any():
             return []
         cls, best = cls[keep], best[keep]
@@ -715,7 +785,7 @@ class YoloV8Detector:
             tensor = prepared.buffer.tensor
         else:
             tensor = self.preprocess(frame.pixels)
-        return self.postprocess(self.run(tensor), frame.pixels.shape)
+        return self.infer(tensor, frame.pixels.shape)
 
 
 @hookimpl

@@ -344,38 +344,51 @@ def _day_control(c: dict[str, Any] | None) -> list[str]:
 
 
 def runtimes_section(r: dict[str, Any], provenance: str = "") -> list[str]:
-    """Section 9: every detector runtime and precision on the same frames, then the pipeline
-    on the fastest accurate one against a bare loop of that runtime (issue 11)."""
+    """Section 9: every detector runtime and precision on the same frames, side by side in
+    the pipeline too, then throughput against a bare loop (issue 11)."""
     if "skipped" in r:
         return [SECTION_RUNTIMES, "", f"Skipped: {r['skipped']}", ""]
     from .runtimes import speed_markdown
 
-    load, best = r["load_average"], r["fastest_accurate"]
-    e2e = r["end_to_end"][best]
-    c50 = e2e["capture_to_command_ms"]["p50"]
+    load, best, m = r["load_average"], r["fastest_accurate"], r.get("machine", {})
+    lat = r.get("latency") or r["end_to_end"]
     paper = PAPER_SL_MS["immediate stop"]
-    goal = "below" if c50 < paper else "ABOVE"
+    accurate = r.get("accurate", [best])
+    below = [n for n in accurate if n in lat and lat[n]["capture_to_command_ms"]["p50"] < paper]
+    c50 = lat[best]["capture_to_command_ms"]["p50"]
+    machine = (
+        f"{m.get('cpu', '?')}, {m.get('cores', '?')} cores, onnxruntime "
+        f"{m.get('onnxruntime', '?')}, OpenVINO {m.get('openvino', '?')}"
+    )
+    rounds = r["inference"]["rows"][best]["rounds"]
     return [
         SECTION_RUNTIMES,
         "",
         *([provenance, ""] if provenance else []),
-        "`python -m fencekit_tools.bench.runtimes`: yolov8n from ../shared on every runtime and",
-        "precision, the same five letterboxed frames, `intra_op_threads` 2 for all, settings in",
-        f"a rotating order for {r['inference']['rows'][best]['rounds']} rounds after a warm-up;",
-        "ms per inference is the median of the per-round medians. Accuracy of each setting",
-        "against onnxruntime f32 (all shared footage) is in docs/DETECTOR.md; *accurate* = lost",
-        "no person on any shared frame. Then, for the fastest accurate setting and the fastest",
-        "of all: `fencekit run` on the office video against a bare loop of the same runtime on",
-        "pre-made tensors of the same frames (alternating rounds; with the capture thread, which",
-        "also runs the detector's `prepare`, and decoding inline), framework overhead per",
-        "1280x720 frame (the step minus inference) and capture-to-command (prepare + step).",
-        f"Load average {load['start']} at the start, {load['end']} at the end (1 / 5 / 15 min).",
+        f"Machine: {machine}. Load average (1 / 5 / 15 min) {load['start']} at the start,",
+        f"{load['end']} at the end: the machine is shared, so compare the settings within this",
+        "table (measured in alternating rounds), not with another run's absolute numbers.",
+        "",
+        "`python -m fencekit_tools.bench.runtimes`: yolov8n from ../shared on every runtime,",
+        "precision and input size, `intra_op_threads` 2 for all. *ms per inference*: the same",
+        f"five letterboxed frames, settings in a rotating order for {rounds} rounds after a",
+        "warm-up, median of the per-round medians (for an f32-checked setting: run, decode",
+        "and the f32 run when unsure). *Frames lost*: frames of the shared footage (1498) where",
+        "onnxruntime f32 at 640x640, the reference, has a person above 0.65 and the setting has",
+        "none (`--accuracy`, docs/DETECTOR.md). The pipeline columns: every setting's",
+        "pipeline stepped one 1280x720 frame at a time in rotating rounds; *overhead* is the",
+        "step minus inference; *capture-to-command* is prepare (which the capture thread runs",
+        "during the previous frame's inference in a live pipeline) plus the whole step.",
+        "Then, for the fastest accurate setting and the fastest of all, `fencekit run` on the",
+        "office video against a bare loop of the same runtime on pre-made tensors of the same",
+        "frames (alternating rounds; capture thread with prepare, and decoding inline).",
         "",
         speed_markdown(r),
         "",
-        f"Fastest accurate setting: **{best}**, capture-to-command p50 **{c50} ms**, {goal} the",
-        f"paper's {paper} ms (Jetson Orin Nano GPU) with recall equal to the float reference.",
-        f"Fastest of all: {r['fastest']}, which loses people (docs/DETECTOR.md).",
+        f"Accurate (no frame lost, at 0.65 and at 0.5): {', '.join(accurate)}. Fastest of them",
+        f"by ms per inference: **{best}**, capture-to-command p50 **{c50} ms**; accurate and",
+        f"below the paper's {paper} ms (Jetson Orin Nano GPU) in this run: "
+        f"{', '.join(below) if below else 'none'}.",
         "",
     ]
 

@@ -32,7 +32,6 @@ import numpy.typing as npt
 
 from fencekit.types import FencekitError, Frame
 
-from . import _time_detector
 from .common import build_plugin, cpu_name
 
 FLOOR = 0.25
@@ -55,18 +54,24 @@ class Setting:
     precision: str
     input_size: tuple[int, int] | None = None
     """None: the model's own 640x640; RECT: the 16:9 frame with 12 pad rows, not 140."""
+    check_margin: float = 0.0
+    """> 0: a frame with a person score this close to tau is run again in f32."""
 
     def options(self, shared: Path, **extra: Any) -> dict[str, Any]:
         size = {"input_size": list(self.input_size)} if self.input_size else {}
+        check = {"check_margin": self.check_margin} if self.check_margin else {}
         return {
             "model": shared / "models" / self.model,
             "runtime": self.runtime,
             "precision": self.precision,
             **size,
+            **check,
             **extra,
         }
 
 
+CHECK = 0.1
+"""check_margin: bf16's person scores err by <= 0.057 against f32 on the shared footage."""
 RECT = (384, 640)
 """Ultralytics' rect letterbox for a 16:9 frame (640x360 plus 2 x 12 pad rows): every shared
 clip is 16:9; 5040 anchors instead of 8400."""
@@ -83,6 +88,10 @@ SETTINGS = (
     Setting("openvino f32 384x640", "yolov8n_f32.onnx", "openvino", "f32", RECT),
     Setting("openvino bf16 384x640", "yolov8n_f32.onnx", "openvino", "bf16", RECT),
     Setting("openvino f16 384x640", "yolov8n_f32.onnx", "openvino", "f16", RECT),
+    Setting("openvino bf16 + f32 check", "yolov8n_f32.onnx", "openvino", "bf16", None, CHECK),
+    Setting(
+        "openvino bf16 384x640 + f32 check", "yolov8n_f32.onnx", "openvino", "bf16", RECT, CHECK
+    ),
 )
 
 
@@ -134,7 +143,7 @@ def clips(shared: Path) -> Iterator[tuple[str, Iterator[npt.NDArray[np.uint8]]]]
 
 def people(det: Any, tensor: npt.NDArray[np.float32], shape: tuple[int, ...]) -> list[list[float]]:
     """Person boxes above FLOOR as [x1, y1, x2, y2, score], best first."""
-    found = det.postprocess(det.run(tensor), shape)
+    found = det.infer(tensor, shape)
     return [[d.x1, d.y1, d.x2, d.y2, d.score] for d in found if d.class_id == 0]
 
 
@@ -299,18 +308,26 @@ def inference(shared: Path, rounds: int, per_round: int) -> dict[str, Any]:
     settings in a rotating order every round after a warm-up; median of the round medians."""
     dets = build(SETTINGS, shared)
     ref = dets[REFERENCE]
-    tensors = [ref.preprocess(px).copy() for px in read_frames(shared, per_round)]
+    pixels = read_frames(shared, per_round)
+    shape = pixels[0].shape
+    tensors = [ref.preprocess(px).copy() for px in pixels]
+    own = {  # a setting with another input size gets its own letterbox of the same frames
+        name: [det.preprocess(px).copy() for px in pixels]
+        for name, det in dets.items()
+        if det.input_size != ref.input_size
+    }
     names = list(dets)
-    for det in dets.values():
-        for tensor in tensors[:3]:
+    for name, det in dets.items():
+        for tensor in own.get(name, tensors)[:3]:
             det.run(tensor)
     per_setting: dict[str, list[float]] = {name: [] for name in names}
     for r in range(rounds):
         for name in names[r % len(names) :] + names[: r % len(names)]:
             det, times = dets[name], []
-            for tensor in tensors:
+            checked = det.check_runtime is not None  # run, decode, f32 again when unsure
+            for tensor in own.get(name, tensors):
                 t0 = time.perf_counter()
-                det.run(tensor)
+                det.infer(tensor, shape) if checked else det.run(tensor)
                 times.append(time.perf_counter() - t0)
             per_setting[name].append(statistics.median(times))
     rows = {}
@@ -404,39 +421,83 @@ class EndToEnd:
         out["bare_fps_median"] = round(statistics.median(r["bare_fps"] for r in rows), 2)
         return out
 
-    def latency(self, frames: int) -> dict[str, Any]:
-        """Per 1280x720 frame, stepped one at a time: framework overhead (everything on the
-        critical path but the inference) and capture-to-command (prepare + the whole step)."""
+
+class Latency:
+    """One setting's pipeline stepped one 1280x720 frame at a time, in rounds that alternate
+    with the other settings': framework overhead (the step minus inference, the f32 check
+    included in inference) and capture-to-command (prepare + the whole step)."""
+
+    WARM = 5
+
+    def __init__(self, e2e: EndToEnd):
         from fencekit.pipeline import Pipeline
 
-        pipeline = Pipeline(self.config(), max_frames=frames)
-        det = pipeline.stages.detector
-        runs = _time_detector(det)
-        prepare = getattr(det, "prepare", None)
-        stages = pipeline.stages
-        stages.robot.connect()
-        overhead, latency, prepared_ms = [], [], []
-        try:
-            for i, px in enumerate(read_frames(self.shared, frames, HD)):
-                t0 = time.perf_counter()
-                frame = Frame(px, i, i / 30.0, prepared=prepare(px) if prepare else None)
-                t1 = time.perf_counter()
-                before = len(runs)
-                pipeline.step(frame)
-                t2 = time.perf_counter()
-                overhead.append((t2 - t1) * 1e3 - sum(runs[before:]))
-                latency.append((t2 - t0) * 1e3)
-                prepared_ms.append((t1 - t0) * 1e3)
-        finally:
-            stages.robot.close()
-            pipeline.events.close()
-        warm = slice(5, None)
+        self.pipeline = Pipeline(e2e.config(), max_frames=10**9)
+        self.det = det = self.pipeline.stages.detector
+        self.runs: list[float] = []
+        for name in ("run", "run_check"):
+            if hasattr(det, name):
+                setattr(det, name, self._timed(getattr(det, name)))
+        self.prepare = getattr(det, "prepare", None)
+        self.pipeline.stages.robot.connect()
+        self.index = 0
+        self.overhead: list[float] = []
+        self.latency: list[float] = []
+        self.prepared: list[float] = []
+        self.inference: list[float] = []
+
+    def _timed(self, inner: Any) -> Any:
+        def timed(tensor: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return inner(tensor)
+            finally:
+                self.runs.append((time.perf_counter() - t0) * 1e3)
+
+        return timed
+
+    def step(self, frames: list[Any]) -> None:
+        for px in frames:
+            i, self.index = self.index, self.index + 1
+            t0 = time.perf_counter()
+            frame = Frame(px, i, i / 30.0, prepared=self.prepare(px) if self.prepare else None)
+            t1 = time.perf_counter()
+            before = len(self.runs)
+            self.pipeline.step(frame)
+            t2 = time.perf_counter()
+            if i < self.WARM:
+                continue
+            inference = sum(self.runs[before:])
+            self.overhead.append((t2 - t1) * 1e3 - inference)
+            self.latency.append((t2 - t0) * 1e3)
+            self.prepared.append((t1 - t0) * 1e3)
+            self.inference.append(inference)
+
+    def close(self) -> dict[str, Any]:
+        self.pipeline.stages.robot.close()
+        self.pipeline.events.close()
         return {
-            "overhead_ms": _stats(overhead[warm]),
-            "capture_to_command_ms": _stats(latency[warm]),
-            "prepare_ms": _stats(prepared_ms[warm]),
-            "inference_ms": _stats(runs[warm]),
+            "overhead_ms": _stats(self.overhead),
+            "capture_to_command_ms": _stats(self.latency),
+            "prepare_ms": _stats(self.prepared),
+            "inference_ms": _stats(self.inference),
+            "checked_frames": getattr(self.det, "checked_frames", 0),
         }
+
+
+def latencies(
+    settings: list[Setting], shared: Path, workdir: Path, rounds: int, per_round: int
+) -> dict[str, Any]:
+    """Every setting's latency on the same 1280x720 frames, settings in a rotating order."""
+    frames = read_frames(shared, per_round, HD)
+    probes = {s.name: Latency(EndToEnd(s, shared, workdir)) for s in settings}
+    names = list(probes)
+    for probe in probes.values():
+        probe.step(frames[: Latency.WARM])
+    for r in range(rounds):
+        for name in names[r % len(names) :] + names[: r % len(names)]:
+            probes[name].step(frames)
+    return {name: probe.close() for name, probe in probes.items()}
 
 
 def _stats(values: list[float]) -> dict[str, float]:
@@ -453,47 +514,84 @@ def fastest_accurate(speed: dict[str, Any], accurate: set[str]) -> str:
     return min((n for n in rows if n in accurate), key=lambda n: rows[n]["ms"])
 
 
+LOST = {
+    "onnxruntime f32": 0,
+    "onnxruntime int8": 2,
+    "openvino f32": 0,
+    "openvino bf16": 3,
+    "openvino f16": 0,
+    "openvino int8 f32": 2,
+    "openvino int8 bf16": 2,
+    "openvino f32 384x640": 1,
+    "openvino bf16 384x640": 4,
+    "openvino f16 384x640": 1,
+}
+"""Frames of the shared footage (1498) where the setting has no person above 0.65 and the
+reference has one (`--accuracy`, docs/DETECTOR.md); the f32-checked ones are filled in
+from their own run below."""
+
+
 def speed(
     shared: Path, rounds: int, accurate: set[str], pipeline_frames: int, pipeline_rounds: int = 10
 ) -> dict[str, Any]:
-    """Every setting side by side, then the pipeline on the fastest accurate one and on the
-    fastest of all."""
-    result: dict[str, Any] = {"inference": inference(shared, rounds, per_round=5)}
+    """Every setting side by side (ms per inference, then capture-to-command and overhead in
+    the pipeline, in alternating rounds), then the pipeline's throughput against a bare loop
+    on the fastest accurate setting and on the fastest of all."""
+    result: dict[str, Any] = {"machine": machine(), "inference": inference(shared, rounds, 5)}
+    rows = result["inference"]["rows"]
     best = fastest_accurate(result["inference"], accurate)
-    fastest = fastest_accurate(result["inference"], set(result["inference"]["rows"]))
+    fastest = fastest_accurate(result["inference"], set(rows))
     with tempfile.TemporaryDirectory() as tmp:
+        ran = [s for s in SETTINGS if s.name in rows]
+        result["latency"] = latencies(ran, shared, Path(tmp), 6, max(pipeline_frames // 6, 5))
         for name in dict.fromkeys([best, fastest]):
             e2e = EndToEnd(next(s for s in SETTINGS if s.name == name), shared, Path(tmp))
             result.setdefault("end_to_end", {})[name] = {
                 "throughput": e2e.throughput(pipeline_rounds, pipeline_frames),
-                **e2e.latency(pipeline_frames),
+                **result["latency"][name],
             }
     result["fastest_accurate"], result["fastest"] = best, fastest
+    result["accurate"] = sorted(accurate)
     return result
 
 
 def speed_markdown(result: dict[str, Any]) -> str:
-    rows = result["inference"]["rows"]
+    rows, lat = result["inference"]["rows"], result.get("latency", {})
     lines = [
-        "| setting | ms per inference (median of round medians) | round medians min–max |",
-        "|---|---|---|",
+        "| setting | ms per inference (median of round medians; min–max) | frames lost at 0.65 "
+        "(of 1498) | inference in the pipeline p50 | overhead p50 / p99 | prepare p50 | "
+        "capture-to-command p50 / p99 | frames re-run in f32 |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, r in sorted(rows.items(), key=lambda kv: kv[1]["ms"]):
-        lines.append(f"| {name} | {r['ms']} | {r['round_min_ms']}–{r['round_max_ms']} |")
+        lost = result.get("lost", LOST).get(name, "?")
+        cells = [f"{r['ms']} ({r['round_min_ms']}–{r['round_max_ms']})", str(lost)]
+        e = lat.get(name)
+        if e:
+            o, c = e["overhead_ms"], e["capture_to_command_ms"]
+            n = c["n"]
+            cells += [
+                f"{e['inference_ms']['p50']} ms",
+                f"{o['p50']} / {o['p99']} ms",
+                f"{e['prepare_ms']['p50']} ms",
+                f"**{c['p50']}** / {c['p99']} ms",
+                f"{e['checked_frames']} of {n + Latency.WARM}" if e["checked_frames"] else "—",
+            ]
+        else:
+            cells += ["—"] * 5
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "| setting | bare loop fps | pipeline / bare: capture thread + prepare | "
-        "decode inline | overhead p50 / p99 | capture-to-command p50 / p99 | prepare p50 |",
-        "|---|---|---|---|---|---|---|",
+        "| setting | bare loop fps | pipeline / bare: capture thread + prepare | decode inline |",
+        "|---|---|---|---|",
     ]
     for name, e in result.get("end_to_end", {}).items():
-        t, o, c = e["throughput"], e["overhead_ms"], e["capture_to_command_ms"]
+        t = e["throughput"]
         th, il = t["thread"], t["inline"]
         lines.append(
             f"| {name} | {t['bare_fps_median']} | {th['ratio_median']} "
             f"({th['ratio_min']}–{th['ratio_max']}) | {il['ratio_median']} "
-            f"({il['ratio_min']}–{il['ratio_max']}) | {o['p50']} / {o['p99']} ms | "
-            f"{c['p50']} / {c['p99']} ms | {e['prepare_ms']['p50']} ms |"
+            f"({il['ratio_min']}–{il['ratio_max']}) |"
         )
     return "\n".join(lines)
 
