@@ -27,6 +27,7 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, ru
 
 from fencekit.config import ConfigError, parse_config
 from fencekit.contracts import check_tracks, check_zone_hits
+from fencekit.pipeline import Pipeline
 from fencekit.types import Detection, Frame, Mode
 
 W, H = 1280, 720
@@ -476,12 +477,13 @@ def _separation_settings(calibration: dict[str, Any], **over: Any) -> Separation
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     st.lists(
-        st.sampled_from(["1e200", "1e308", "nan", "inf", "-0", "1e-320", "x", ""]),
+        st.sampled_from(["1e200", "1e308", "nan", "inf", "-0", "1e-320", "x", "", "7" * 9999]),
         min_size=4,
         max_size=4,
     )
 )
 @example(["1e200", "1e200", "1e200", "1e200"])  # broke: a traceback, exit 1
+@example(["7" * 9999, "1", "1", "1"])  # broke: a 10,000-character error line
 def test_fencekit_calibrate_with_hostile_numbers_is_one_line_and_exit_2(
     scales: list[str],
 ) -> None:
@@ -501,14 +503,17 @@ def test_fencekit_calibrate_with_hostile_numbers_is_one_line_and_exit_2(
         assert result.exit_code == 2, result.output
         errors = [line for line in result.output.splitlines() if line.startswith("error:")]
         assert len(errors) >= 1 and "Traceback" not in result.output, result.output
+        assert all(len(line) <= 420 for line in errors), result.output
 
 
 def _times(value: float, k: str) -> str:
-    """`value` times `k` written as text (k may be a word that is not a number)."""
+    """`value` times `k` written as text; `k` itself when it is no finite number (a word,
+    nan, 9,999 digits)."""
     try:
-        return repr(value * float(k))
+        factor = float(k)
     except ValueError:
         return k
+    return repr(value * factor) if math.isfinite(factor) else k
 
 
 @pytest.mark.filterwarnings("error::RuntimeWarning")  # an overflow is a bug here too
@@ -648,6 +653,7 @@ def _dump(value: Any) -> str:
         st.sampled_from(["1280x720", "0x0", "-5x5", "1x2x3", "x", "", "١٢٨٠x٧٢٠", "9" * 5000]),
     ),
 )
+@example({}, "9" * 5000)  # broke: the error line echoed all 5000 characters
 @example({"calibration": {"pixels": PIXELS_OF_FLOOR, "floor_m": FLOOR}}, "65537x1")
 @example({"pixels": PIXELS_OF_FLOOR, "floor_m": scaled(FLOOR, 1e200)}, None)
 def test_fencekit_calibrate_file_with_anything_in_it_is_yaml_out_or_one_line_and_exit_2(
@@ -911,3 +917,244 @@ def test_ten_thousand_people_in_the_largest_config_get_the_answers_each_gets_alo
         for i in range(0, 10_000, 97):
             alone = {(i, zone) for _, zone in hit_set(z, [people[i]], W, H)}
             assert {hz for hz in everyone if hz[0] == i} == alone, i
+
+
+# ================================================================ several cameras, the real run
+def walker_path(data: Any, w: int, h: int) -> dict[str, Any]:
+    t0 = data.draw(st.sampled_from([0.0, 0.3, 1.0]))
+    x0, x1 = (data.draw(st.integers(-w // 4, w + w // 4)) for _ in range(2))
+    y = data.draw(st.integers(h // 4, h))
+    return {"size": [w / 8, h / 2], "path": [[t0, x0, y], [t0 + 1.5, x1, y]]}
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_two_cameras_of_other_sizes_the_strictest_camera_and_every_fault_decide(
+    data: Any,
+) -> None:
+    """The real Pipeline with two cameras unlike each other (1280x720 with polygon zones;
+    640x360 with the separation zoner calibrated at 1280x720, so rescaled), a kalman
+    tracker each, faults injected on one camera: every frame with a fault is STOP, no
+    frame's mode is below its strictest hit, no speed above its slowest hit's, and the run
+    goes on after each fault. (Replays at different rates are refused: the test below.)"""
+    people_a = [walker_path(data, 1280, 720) for _ in range(data.draw(st.integers(0, 2)))]
+    people_b = [walker_path(data, 640, 360) for _ in range(data.draw(st.integers(0, 2)))]
+    kind = data.draw(st.sampled_from(["raise", "nan", "inf", "wrong_type"]))
+    at = data.draw(st.integers(0, 12))
+    camera = data.draw(st.sampled_from(["door", "bench"]))
+    config = {
+        "cameras": {
+            "door": {
+                "source": {"plugin": "scenario", "people": people_a, "duration": 2.0, "fps": 7},
+                "zoner": polygons(
+                    {"cell": {"level": "stop", "polygon": SQUARE}}, anchor="bottom-center"
+                ),
+            },
+            "bench": {
+                "source": {
+                    "plugin": "scenario",
+                    "people": people_b,
+                    "duration": 2.0,
+                    "fps": 7,
+                    "width": 640,
+                    "height": 360,
+                },
+                "zoner": separation(
+                    calibration={
+                        "pixels": PIXELS_OF_FLOOR,
+                        "floor_m": FLOOR,
+                        "image_size": [1280, 720],
+                    }
+                ),
+            },
+        },
+        "detector": {"plugin": "simulated", "seed": 0},
+        "tracker": "kalman",
+        "policy": {"plugin": "paper", "t_buffer_s": 0.0, "stop_release_s": 0.0},
+        "optimizer": "closed-form",
+        "robot": {"plugin": "sim"},
+        "telemetry": {"summary": False},
+        "runtime": {"capture_thread": False},
+        "faults": {
+            "inject": [
+                {"stage": "detector", "kind": kind, "at_frame": at, "frames": 2, "camera": camera}
+            ]
+        },
+    }
+    results: list[Any] = []
+    Pipeline(parse_config(config, real_registry()), on_frame=results.append).run()
+    assert len(results) == 14  # the 7 fps camera's 2 s: the run ends with the first to end
+    faulted = [r.frame.index for r in results if r.faults]
+    assert faulted == [at, at + 1] if at + 1 < 14 else faulted == [at]
+    for r in results:
+        assert r.decision.mode == Mode.STOP or not r.faults
+        for hit in r.hits:
+            assert r.decision.mode >= hit.level, (r.frame.index, hit)
+            assert hit.zone.startswith(("door:", "bench:"))
+        if r.decision.mode != Mode.STOP:  # a STOP moves nothing: its speed is moot
+            assert r.decision.speed <= min((hit.speed for hit in r.hits), default=1.0)
+        if r.faults:
+            assert all(f.startswith(f"camera {camera}: ") for f in r.faults), r.faults
+
+
+def test_two_replays_at_different_rates_are_refused_at_start_in_one_line() -> None:
+    from fencekit.errors import FencekitError
+
+    source = {"plugin": "scenario", "people": [], "duration": 1.0}
+    config = {
+        "cameras": {
+            "door": {"source": {**source, "fps": 30}},
+            "bench": {"source": {**source, "fps": 29.97, "width": 64, "height": 48}},
+        },
+        "detector": {"plugin": "simulated", "seed": 0},
+        "robot": {"plugin": "sim"},
+        "telemetry": {"summary": False},
+    }
+    with pytest.raises(FencekitError) as err:
+        Pipeline(parse_config(config, real_registry())).run()
+    assert "\n" not in str(err.value) and "door 30 fps" in str(err.value), err.value
+
+
+class TimedSource:
+    """A replay whose frames carry the given capture times (backwards, repeated, NaN, huge
+    jumps), each with one person the detector always sees."""
+
+    live = False
+    fps = 30.0
+
+    def __init__(self, times: list[float]):
+        self.times, self.i = times, 0
+
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+
+    def read(self) -> Frame | None:
+        if self.i >= len(self.times):
+            return None
+        self.i += 1
+        return Frame(np.zeros((48, 64, 3), np.uint8), self.i - 1, self.times[self.i - 1])
+
+    def detect(self, frame: Frame) -> list[Detection]:
+        return [Detection(10.0, 10.0, 30.0, 40.0, 0.9)]
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.lists(
+        st.one_of(
+            st.sampled_from([0.0, 1.0, -1.0, 1e9, 1e300, math.nan, math.inf, -math.inf]),
+            st.floats(0, 3, allow_nan=False),
+        ),
+        min_size=1,
+        max_size=10,
+    )
+)
+@example([1.0, 0.5, 1.1])  # backwards, then on again
+@example([0.0, math.nan, 0.1])
+@example([0.0, 0.0, 0.0])  # time not moving
+@example([0.0, 1e300, 1e300 + 1])
+def test_a_capture_time_that_is_not_finite_or_goes_backwards_stops_then_the_tracker_goes_on(
+    times: list[float],
+) -> None:
+    """TRACKING.md: a t_capture that is not finite or goes backwards is a fault and STOPs,
+    and the tracker's state is left as it was: the next frame forward is judged normally
+    (a person in a SLOW zone: SLOW, not STOP) and keeps its track unless max_age_s passed."""
+    from fencekit_plugins.optimizers.closed_form import ClosedFormSolver, QPWeights
+    from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
+
+    from fencekit.controller import MotionController
+    from fencekit.pipeline import Stages
+
+    config = parse_config(
+        {"source": SOURCE, "telemetry": {"summary": False}, "runtime": {"capture_thread": False}},
+        real_registry(),
+    )
+    source = TimedSource(times)
+    whole = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]
+    zoner = PolygonsZoner(
+        PolygonsSettings.model_validate({"zones": {"aisle": {"level": "slow", "polygon": whole}}})
+    )
+    kalman = tracker()
+    stages = Stages(
+        source,
+        source,
+        zoner,
+        PaperPolicy(PaperPolicySettings(t_buffer_s=0.0, stop_release_s=0.0)),
+        MotionController(ClosedFormSolver(QPWeights()), config.motion),
+        _Robot(),
+        tracker=kalman,
+    )
+    results: list[Any] = []
+    Pipeline(config, stages=stages, on_frame=results.append).run()
+    assert len(results) == len(times)
+    latest, track = -math.inf, 0
+    for r, t in zip(results, times, strict=True):
+        bad = not math.isfinite(t) or t < latest
+        if bad:
+            assert r.faults and r.decision.mode == Mode.STOP, (t, latest, r.faults)
+            continue
+        assert not r.faults and r.decision.mode == Mode.SLOW, (t, latest, r.faults)
+        (seen,) = [d.track_id for d in r.detections if d.origin == "seen"]
+        if t - latest <= kalman.settings.max_age_s:
+            assert seen == track, (t, latest)  # the same person, whatever came between
+        else:
+            assert seen == track + 1  # forgotten after max_age_s: a new track
+        latest, track = t, seen
+
+
+class _Robot:
+    def connect(self) -> None: ...
+    def close(self) -> None: ...
+    def halt(self, reason: str) -> None: ...
+    def execute(self, command: Any) -> None: ...
+
+    def poll(self, now: float) -> Any:
+        from fencekit.types import RobotState
+
+        return RobotState(t=now, awaiting_move=True)
+
+
+# ================================================================ core bugs for the lead
+@pytest.mark.xfail(
+    strict=True,
+    reason="core bug: fencekit/config.py _resolve catches only pydantic's ValidationError "
+    "around info.settings_model.model_validate(options); an OverflowError/TypeError/"
+    "ZeroDivisionError a plugin's validator raises escapes parse_config as a traceback "
+    "(kalman's horizon_s: <400 digits> did, before this session's fix)",
+)
+@pytest.mark.parametrize("error", [OverflowError, TypeError, ZeroDivisionError, KeyError])
+def test_a_plugin_settings_validator_that_crashes_is_one_line_naming_the_section(
+    error: type[Exception],
+) -> None:
+    """A bad config gives one clear line naming its YAML path, whichever plugin's settings
+    model checks it: a third-party validator that raises something other than ValueError is
+    still a line under its section, not a traceback from `fencekit validate`."""
+    import copy
+    import dataclasses
+
+    from pydantic import field_validator
+
+    from fencekit.registry import PluginSettings
+
+    class Touchy(PluginSettings):
+        limit: float = 1.0
+
+        @field_validator("limit")
+        @classmethod
+        def _check(cls, value: float) -> float:
+            raise error("the plugin's own arithmetic failed")
+
+    real = real_registry()
+    registry = copy.copy(real)
+    registry.plugins = {kind: dict(p) for kind, p in real.plugins.items()}
+    info = dataclasses.replace(
+        real.get("zoners", "whole-frame"), name="touchy", settings_model=Touchy
+    )
+    registry.plugins["zoners"]["touchy"] = info
+    data = {"source": SOURCE, "zoner": {"plugin": "touchy", "limit": 2}}
+    try:
+        parse_config(data, registry)
+    except ConfigError as exc:
+        assert_one_clear_line(exc.errors, "zoner")
+    else:
+        raise AssertionError("accepted")

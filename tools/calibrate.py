@@ -14,6 +14,7 @@ from typing import Any
 import click
 
 from fencekit import hookimpl
+from fencekit.contracts import show
 from fencekit.errors import ConfigError, FencekitError, user_errors
 
 
@@ -24,7 +25,7 @@ def _pair(text: str) -> tuple[float, float, float, float]:
     except ValueError:
         values = ()
     if len(values) != 4 or not all(math.isfinite(v) for v in values):
-        raise FencekitError(f"--pair {text!r}: expected four finite numbers u,v,x,y")
+        raise FencekitError(f"--pair {show(text, 60)}: expected four finite numbers u,v,x,y")
     return values
 
 
@@ -35,7 +36,7 @@ def _size(text: str | None) -> list[int] | None:
         width, height = (int(p) for p in text.lower().split("x"))
     except ValueError:
         raise FencekitError(
-            f"--image-size {text!r}: expected WIDTHxHEIGHT, e.g. 1280x720"
+            f"--image-size {show(text, 60)}: expected WIDTHxHEIGHT, e.g. 1280x720"
         ) from None
     return [width, height]
 
