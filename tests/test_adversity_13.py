@@ -326,6 +326,82 @@ def test_a_week_long_run_of_people_coming_and_going_keeps_memory_bounded() -> No
     assert t._motion_cache is not None and len(t._motion_cache) == 3
 
 
+@st.composite
+def crowds(draw: Any) -> list[Detection]:
+    """Up to 12 people on a small stage (so that boxes overlap in chains), two classes."""
+    people = []
+    for _ in range(draw(st.integers(1, 12))):
+        x, y = draw(st.integers(0, 300)), draw(st.integers(0, 100))
+        w, h = draw(st.integers(0, 80)), draw(st.integers(0, 120))
+        people.append(Detection(x, y, x + w, y + h, 0.9, draw(st.sampled_from([0, 0, 2**63]))))
+    return people
+
+
+@FAST
+@given(crowds(), crowds(), st.floats(0, 0.2))
+def test_a_crowd_is_associated_as_well_in_groups_as_in_one_dense_problem(
+    before: list[Detection], now: list[Detection], dt: float
+) -> None:
+    """The association of a crowd past CHUNK pairs (overlap groups solved one by one) finds
+    the same total IoU as the dense tracks x detections problem: forced here by a CHUNK of
+    1 pair. iou_min is tiny so that every overlapping pair counts."""
+    import fencekit_plugins.trackers.kalman as kalman
+
+    totals = []
+    for chunk in (kalman.CHUNK, 1):
+        t = tracker(iou_min=1e-12)
+        t.track(before, Frame(PIXELS, 0, 0.0), 0.03)
+        for tr in t.tracks.values():
+            t._predict_to(tr, dt)
+        saved, kalman.CHUNK = kalman.CHUNK, chunk
+        try:
+            matches = t._associate(now)
+        finally:
+            kalman.CHUNK = saved
+        boxes = {tid: kalman._box_of(tr.kf.x) for tid, tr in t.tracks.items()}
+        total = sum(
+            float(kalman._iou(np.array([boxes[tid]]), np.array([_xyxy(now[d])]))[0, 0])
+            for d, tid in matches.items()
+        )
+        assert all(t.tracks[tid].last.class_id == now[d].class_id for d, tid in matches.items())
+        assert len(set(matches.values())) == len(matches)  # one detection per track
+        totals.append(total)
+    assert totals[0] == pytest.approx(totals[1], abs=1e-9)
+
+
+def _xyxy(d: Detection) -> tuple[float, float, float, float]:
+    return d.x1, d.y1, d.x2, d.y2
+
+
+def test_a_crowd_of_10000_against_256_tracks_takes_bounded_memory() -> None:
+    """The detector contract's 10,000 people against the default 256 tracks: one frame's
+    association allocates a few tens of MB, not a dense 256 x 10,000 problem and its
+    temporaries (145 MB before the overlap groups)."""
+    import tracemalloc
+
+    rng = np.random.default_rng(13)
+
+    def crowd() -> list[Detection]:
+        xs, ys = rng.uniform(0, 3840, 10_000), rng.uniform(0, 2160, 10_000)
+        return [
+            Detection(float(x), float(y), float(x) + 20, float(y) + 40, 0.9)
+            for x, y in zip(xs, ys, strict=True)
+        ]
+
+    t = tracker()
+    t.track(crowd(), Frame(PIXELS, 0, 0.0), 0.03)
+    people = crowd()
+    tracemalloc.start()
+    try:
+        out = t.track(people, Frame(PIXELS, 1, 1 / 30), 0.03)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    check_tracks(out, people)
+    assert len(t.tracks) <= 256
+    assert peak < 60e6, f"{peak / 1e6:.0f} MB"
+
+
 class TrackerMachine(RuleBasedStateMachine):
     """People appear, move, vanish; time stalls, jumps, stands still; the tracker keeps
     its promises after every frame (Checked)."""

@@ -27,6 +27,8 @@ if TYPE_CHECKING:
 MIN_SIDE_PX = 1.0
 """Boxes thinner than this are widened to it (about their centre) for IoU only, so a line
 or a point still overlaps its own track."""
+CHUNK = 1 << 18
+"""Track x detection pairs whose IoU one numpy pass works out (bounds a crowd's memory)."""
 MAX_SWEEP_PX = 1e9
 """A prediction moves an edge at most this far (any frame is far smaller): the swept box
 stays finite, and reaches past every zone, however long the horizon or the time unseen."""
@@ -223,20 +225,78 @@ class KalmanTracker:
             del self.tracks[tid]
 
     def _associate(self, detections: list[Detection]) -> dict[int, int]:
-        """{detection index: track id}: the assignment maximising total IoU, gated by iou_min."""
+        """{detection index: track id}: the assignment maximising total IoU, gated by iou_min.
+
+        Up to CHUNK pairs: one dense problem. A crowd beyond that keeps only overlapping
+        pairs (IoU worked out CHUNK pairs at a time) and solves each group of tracks and
+        detections linked by overlaps on its own: the same optimum, in memory that grows
+        with the overlaps, not with max_tracks x the crowd (256 x 10,000 took 145 MB).
+        """
         if not detections or not self.tracks:
             return {}
         ids = list(self.tracks)
         predicted = np.array([_box_of(self.tracks[t].kf.x) for t in ids])
         measured = np.array([(d.x1, d.y1, d.x2, d.y2) for d in detections])
-        iou = _iou(predicted, measured)
-        same_class = np.array(
-            [[self.tracks[t].last.class_id == d.class_id for d in detections] for t in ids]
+        codes: dict[int, int] = {}  # class ids as small ints (a class_id may be 2**63)
+        track_class = np.array(
+            [codes.setdefault(self.tracks[t].last.class_id, len(codes)) for t in ids]
         )
-        iou = np.where(same_class & np.isfinite(iou), iou, 0.0)
-        rows, cols = self._assign(-iou)
+        det_class = np.array([codes.setdefault(d.class_id, len(codes)) for d in detections])
         gate = self.settings.iou_min
-        return {int(c): ids[r] for r, c in zip(rows, cols, strict=True) if iou[r, c] >= gate}
+        if len(ids) * len(measured) <= CHUNK:  # the usual scene: one dense problem
+            iou = _iou(predicted, measured)
+            same = track_class[:, None] == det_class[None, :]
+            iou = np.where(same & np.isfinite(iou), iou, 0.0)
+            a, b = self._assign(-iou)
+            return {int(j): ids[i] for i, j in zip(a, b, strict=True) if iou[i, j] >= gate}
+        rows, cols, values = [], [], []
+        step = max(1, CHUNK // len(measured))
+        for i in range(0, len(ids), step):
+            iou = _iou(predicted[i : i + step], measured)
+            same = track_class[i : i + step, None] == det_class[None, :]
+            r, c = np.nonzero(same & (iou > 0))  # NaN compares False: no pair
+            rows.append(r + i)
+            cols.append(c)
+            values.append(iou[r, c])
+        r, c, v = np.concatenate(rows), np.concatenate(cols), np.concatenate(values)
+        matches: dict[int, int] = {}
+        for tr, dt, iou in self._groups(r, c, v, len(ids), len(measured)):
+            if len(tr) == 1 and len(dt) == 1:  # one track, one detection: nothing to solve
+                if iou[0, 0] >= gate:
+                    matches[int(dt[0])] = ids[int(tr[0])]
+                continue
+            a, b = self._assign(-iou)
+            matches.update(
+                (int(dt[j]), ids[int(tr[i])])
+                for i, j in zip(a, b, strict=True)
+                if iou[i, j] >= gate
+            )
+        return matches
+
+    @staticmethod
+    def _groups(
+        r: np.ndarray, c: np.ndarray, v: np.ndarray, n: int, m: int
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The overlapping pairs (track r, detection c, IoU v) split into the connected
+        groups of the track-detection overlap graph: (tracks, detections, dense IoU)."""
+        if not len(r):
+            return []
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        graph = coo_matrix((np.ones(len(r)), (r, c + n)), shape=(n + m, n + m))
+        _, label = connected_components(graph, directed=False)
+        group = label[r]
+        order = np.argsort(group, kind="stable")
+        cuts = np.flatnonzero(np.diff(group[order])) + 1
+        out = []
+        for edges in np.split(order, cuts):
+            tracks, ti = np.unique(r[edges], return_inverse=True)
+            dets, di = np.unique(c[edges], return_inverse=True)
+            dense = np.zeros((len(tracks), len(dets)))
+            dense[ti, di] = v[edges]
+            out.append((tracks, dets, dense))
+        return out
 
     def _start(self, det: Detection, now: float, seen_now: set[int]) -> _Track | None:
         """A new track for an unmatched detection, evicting the oldest held track if full."""
