@@ -1234,3 +1234,47 @@ def test_a_plugin_settings_validator_that_crashes_is_one_line_naming_the_section
         assert_one_clear_line(exc.errors, "zoner")
     else:
         raise AssertionError("accepted")
+
+
+DRILL_BUG = pytest.mark.xfail(
+    strict=True,
+    reason="core bug: fencekit/config.py accepts faults.inject[i].camera on the shared stages "
+    "(optimizer, robot, events), but fencekit/faults.py wrap() applies a spec only where "
+    "s.camera in (None, camera), and the shared stages are wrapped with camera=None "
+    "(pipeline.build_stages -> _build(config.stages, ..., '')): the drill never happens",
+)
+
+
+@pytest.mark.parametrize(
+    "stage, kind, at, camera",
+    [
+        ("robot", "disconnect", 3, None),
+        ("optimizer", "raise", 0, None),
+        ("detector", "raise", 3, "door"),
+        pytest.param("robot", "disconnect", 3, "door", marks=DRILL_BUG),
+        pytest.param("optimizer", "raise", 0, "door", marks=DRILL_BUG),
+    ],
+)
+def test_a_fault_injected_on_a_camera_happens_or_the_config_says_why_not(
+    tmp_path: Any, stage: str, kind: str, at: int, camera: str | None
+) -> None:
+    """A drill must happen: `faults.inject: [{stage, kind, camera}]` either faults its frame
+    or is refused when the config is read, in one line naming its path."""
+    person = {"size": [100, 300], "path": [[0, 640, 400], [2, 640, 400]]}
+    source = {"plugin": "scenario", "people": [person], "duration": 1.0}
+    data = {
+        "cameras": {"door": {"source": source}, "bench": {"source": source}},
+        "detector": {"plugin": "simulated", "seed": 0},
+        "zoner": {"plugin": "whole-frame", "level": "slow"},
+        "robot": {"plugin": "sim"},
+        "telemetry": {"summary": False, "events": str(tmp_path / "events.jsonl")},
+        "runtime": {"capture_thread": False},
+        "faults": {"inject": [{"stage": stage, "kind": kind, "at_frame": at, "camera": camera}]},
+    }
+    lines = config_lines(data)
+    if lines is not None:
+        assert_one_clear_line(lines, "faults.inject")
+        return
+    results: list[Any] = []
+    Pipeline(parse_config(data, real_registry()), on_frame=results.append).run()
+    assert results[at].faults, f"the {stage} drill on camera {camera} never happened"
