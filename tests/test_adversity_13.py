@@ -28,7 +28,7 @@ from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, ru
 from fencekit.config import ConfigError, parse_config
 from fencekit.contracts import check_tracks, check_zone_hits
 from fencekit.pipeline import Pipeline
-from fencekit.types import Detection, Frame, Mode
+from fencekit.types import Decision, Detection, Frame, Mode
 
 W, H = 1280, 720
 PIXELS = np.zeros((1, 1, 3), np.uint8)  # the tracker reads only the time of a frame
@@ -521,8 +521,24 @@ POINT_SETS = st.one_of(
 
 
 @pytest.mark.filterwarnings("error::RuntimeWarning")  # an overflow is a bug here too
+def pulled_in(points: list[list[float]], eps: float) -> list[list[float]]:
+    """Point 3 moved toward the line through points 2 and 4, leaving a fraction eps of its
+    distance: eps 0 puts three points on a line, small eps nearly so."""
+    (x2, y2), (x3, y3), (x4, y4) = points[1], points[2], points[3]
+    dx, dy = x4 - x2, y4 - y2
+    t = ((x3 - x2) * dx + (y3 - y2) * dy) / (dx * dx + dy * dy)
+    fx, fy = x2 + t * dx, y2 + t * dy
+    return [points[0], points[1], [fx + eps * (x3 - fx), fy + eps * (y3 - fy)], points[3]]
+
+
+NEARLY_COLLINEAR = st.tuples(
+    st.sampled_from(["pixels", "floor_m"]),
+    st.one_of(st.sampled_from([0.0, 1e-12, 1e-6, 1e-3, 2e-3, 5e-3]), st.floats(0, 0.1)),
+).map(lambda c: (c[0], pulled_in(PIXELS_OF_FLOOR if c[0] == "pixels" else FLOOR, c[1])))
+
+
 @settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(POINT_SETS)
+@given(POINT_SETS | NEARLY_COLLINEAR)
 @example(("pixels", scaled(PIXELS_OF_FLOOR, 1e200)))  # broke: OverflowError, a traceback
 @example(("floor_m", scaled(FLOOR, 1e300)))
 def test_a_calibration_that_cannot_be_trusted_is_one_line_or_a_sound_homography(
@@ -530,12 +546,14 @@ def test_a_calibration_that_cannot_be_trusted_is_one_line_or_a_sound_homography(
 ) -> None:
     """Hostile calibration points (huge, tiny, bool, nearly collinear, duplicated, crossed,
     too few): `fencekit validate` gives one line per problem naming the YAML path, never a
-    traceback; a set it accepts maps every pixel back to its floor point."""
+    traceback; a set it accepts is well conditioned and maps every pixel back to its floor
+    point."""
     key, points = case
     calibration = {"pixels": PIXELS_OF_FLOOR, "floor_m": FLOOR, key: points}
     lines = config_lines({"source": SOURCE, "zoner": separation(calibration=calibration)})
     if lines is None:
         z = SeparationZoner(_separation_settings(calibration))
+        assert z.calibration.condition <= 1e3
         for (u, v), (x, y) in zip(calibration["pixels"], calibration["floor_m"], strict=True):
             fx, fy, w = z.map.to_floor(u, v)
             assert w > 0 and math.hypot(fx - x, fy - y) <= 1e-6 * max(1.0, abs(x), abs(y))
@@ -1278,3 +1296,113 @@ def test_a_fault_injected_on_a_camera_happens_or_the_config_says_why_not(
     results: list[Any] = []
     Pipeline(parse_config(data, real_registry()), on_frame=results.append).run()
     assert results[at].faults, f"the {stage} drill on camera {camera} never happened"
+
+
+# ================================================================ configs as YAML text
+CAMERA_KEYS = st.sampled_from(
+    ["door", "ü", "x" * 10_000, "1", "1.5", "null", "true", "[a]", "'a b'", "''", "'a:b'",
+     "'\\t'", "\"\\u202e\"", "!!binary aGk=", "? [1, 2]", "&a door", "*a"]
+)  # fmt: skip
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(CAMERA_KEYS, min_size=1, max_size=3))
+@example(["door", "door"])  # a duplicated camera
+@example(["? [1, 2]", "door"])  # a key that is a list
+def test_a_hostile_camera_name_in_yaml_is_one_line_per_problem_naming_it(
+    tmp_path_factory: Any, keys: list[str]
+) -> None:
+    """A camera name that is unicode, 10,000 characters, a number, null, a bool, a list, an
+    alias or duplicated, written in YAML: `load_config` gives bounded error lines, each a
+    path under cameras (or the reader's own line for a duplicate or a non-scalar key), or
+    accepts a config whose every camera name is plain."""
+    from fencekit.config import load_config
+
+    source = "{source: {plugin: scenario, people: [], duration: 1.0}}"
+    lines = ["cameras:"]
+    for key in keys:
+        sep = "\n  : " if key.startswith("?") else ": "
+        lines.append(f"  {key}{sep}{source}")
+    path = tmp_path_factory.mktemp("yaml") / "config.yaml"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    try:
+        config = load_config(path, real_registry())
+    except ConfigError as exc:
+        assert exc.errors and all("\n" not in e and len(e) <= 400 for e in exc.errors), exc
+        return
+    assert all(name.isascii() and 1 <= len(name) <= 32 for name in config.cameras), config.cameras
+
+
+# ================================================================ speed scaling, end of the chain
+SPEEDS = st.sampled_from(
+    [1.0, math.nextafter(1.0, 0.0), 0.95, 0.9499999999999999, 0.5, 0.06, 1e-9, 5e-324]
+)
+LEVELS = st.sampled_from([Mode.NORMAL, Mode.NORMAL, Mode.SLOW, Mode.STOP])
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from([0.0, 1 / 30, 0.5, 3.0, 1e6]),
+            st.lists(st.tuples(LEVELS, SPEEDS), max_size=3),
+            st.booleans(),
+        ),
+        min_size=1,
+        max_size=25,
+    ),
+    st.sampled_from(["per_move", "per_frame"]),
+    st.sampled_from([0.0, 1.0, 3.0]),
+)
+def test_speed_limits_apply_at_once_and_every_command_stays_in_its_bounds(
+    frames: list[tuple[float, list[tuple[Mode, float]], bool]],
+    update: str,
+    t_buffer: float,
+) -> None:
+    """The paper policy and the controller under hostile speed limits (5e-324, one float
+    below 1, exactly one SPEED_STEP below the last): the mode is at least the strictest
+    hit's on the same frame (escalation is never delayed), a move's speed is at most the
+    slowest hit's, a speed that falls by more than SPEED_STEP re-issues the move on that
+    frame, and every command's duration is finite and within [d_min, d_max] (None for STOP).
+    """
+    from fencekit_plugins.optimizers.closed_form import ClosedFormSolver, QPWeights
+    from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
+
+    from fencekit.config import MotionConfig
+    from fencekit.contracts import check_decision
+    from fencekit.controller import SPEED_STEP, MotionController
+    from fencekit.types import RobotState, ZoneHit
+
+    motion = MotionConfig(d_prev_update=update)
+    policy = PaperPolicy(PaperPolicySettings(t_buffer_s=t_buffer, stop_release_s=0.0))
+    controller = MotionController(ClosedFormSolver(QPWeights()), motion)
+    now, solved = 0.0, 1.0
+    person = Detection(0.0, 0.0, 1.0, 1.0, 0.9)
+    for i, (dt, limits, awaiting) in enumerate(frames):
+        now += dt
+        hits = [ZoneHit(person, f"z{k}", level, speed) for k, (level, speed) in enumerate(limits)]
+        decision = check_decision(policy.decide(hits, now, None))
+        assert decision.mode >= max((h.level for h in hits), default=Mode.NORMAL)
+        if decision.mode != Mode.STOP:
+            assert decision.speed <= min((h.speed for h in hits), default=1.0)
+        last = controller.last
+        command = controller.step(decision, RobotState(t=now, awaiting_move=awaiting), i, now)
+        if command is None:
+            assert decision.mode != Mode.STOP or (last is not None and last.mode == Mode.STOP)
+            continue
+        if command.mode == Mode.STOP:
+            assert command.duration is None
+            continue
+        assert command.duration is not None and math.isfinite(command.duration)
+        assert motion.d_min <= command.duration <= motion.d_max
+        solved = controller._speed
+        assert solved == decision.speed
+    # a fall by more than SPEED_STEP while moving in one mode is re-issued at once
+    moving = controller.last is not None and controller.last.mode != Mode.STOP
+    if moving:
+        assert controller.last is not None
+        mode = controller.last.mode
+        low = Decision(mode, "lower", max(solved - SPEED_STEP - 1e-9, 5e-324))
+        if low.speed < solved - SPEED_STEP:
+            state = RobotState(t=now, awaiting_move=False)
+            assert controller.step(low, state, len(frames), now) is not None
