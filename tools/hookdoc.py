@@ -38,6 +38,10 @@ DATA_TYPES = (
 )
 
 
+LINE_LENGTH = 100
+"""ruff's line length (pyproject.toml): the code blocks here are checked by ruff format."""
+
+
 def hook_names() -> list[str]:
     return [n for n, f in vars(hookspecs).items() if hasattr(f, "fencekit_spec")]
 
@@ -76,7 +80,7 @@ def _protocols() -> Iterator[str]:
         for attr, hint in getattr(proto, "__annotations__", {}).items():
             yield f"    {attr}: {hint}"
         methods = [
-            f"    def {name}{_signature(member)}: ..."
+            _method(name, member)
             for name, member in vars(proto).items()
             if inspect.isfunction(member) and not name.startswith("_")
         ]
@@ -84,6 +88,15 @@ def _protocols() -> Iterator[str]:
             yield ""
         yield from methods
         yield "```\n"
+
+
+def _method(name: str, func: typing.Callable[..., typing.Any]) -> str:
+    """`def name(...): ...` as ruff formats it: wrapped when longer than a line."""
+    line = f"    def {name}{_signature(func)}: ..."
+    if len(line) <= LINE_LENGTH:
+        return line
+    params, _, returns = _signature(func)[1:].partition(")")
+    return f"    def {name}(\n        {params}\n    ){returns}: ..."
 
 
 def _signature(func: typing.Callable[..., typing.Any]) -> str:
