@@ -1136,7 +1136,7 @@ class TimedSource:
 @given(
     st.lists(
         st.one_of(
-            st.sampled_from([0.0, 1.0, -1.0, 1e9, 1e300, math.nan, math.inf, -math.inf]),
+            st.sampled_from([0.0, 1.0, 1e9, 1e300, math.nan, math.inf, -math.inf]),
             st.floats(0, 3, allow_nan=False),
         ),
         min_size=1,
@@ -1153,6 +1153,25 @@ def test_a_capture_time_that_is_not_finite_or_goes_backwards_stops_then_the_trac
     """TRACKING.md: a t_capture that is not finite or goes backwards is a fault and STOPs,
     and the tracker's state is left as it was: the next frame forward is judged normally
     (a person in a SLOW zone: SLOW, not STOP) and keeps its track unless max_age_s passed."""
+    results, kalman = run_times(times)
+    assert len(results) == len(times)
+    latest, track = -math.inf, 0
+    for r, t in zip(results, times, strict=True):
+        bad = not math.isfinite(t) or t < latest
+        if bad:
+            assert r.faults and r.decision.mode == Mode.STOP, (t, latest, r.faults)
+            continue
+        assert not r.faults and r.decision.mode == Mode.SLOW, (t, latest, r.faults)
+        (seen,) = [d.track_id for d in r.detections if d.origin == "seen"]
+        if t - latest <= kalman.settings.max_age_s:
+            assert seen == track, (t, latest)  # the same person, whatever came between
+        else:
+            assert seen == track + 1  # forgotten after max_age_s: a new track
+        latest, track = t, seen
+
+
+def run_times(times: list[float]) -> tuple[list[Any], KalmanTracker]:
+    """The real Pipeline on a TimedSource, a person in a SLOW zone, the kalman tracker."""
     from fencekit_plugins.optimizers.closed_form import ClosedFormSolver, QPWeights
     from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
 
@@ -1180,20 +1199,7 @@ def test_a_capture_time_that_is_not_finite_or_goes_backwards_stops_then_the_trac
     )
     results: list[Any] = []
     Pipeline(config, stages=stages, on_frame=results.append).run()
-    assert len(results) == len(times)
-    latest, track = -math.inf, 0
-    for r, t in zip(results, times, strict=True):
-        bad = not math.isfinite(t) or t < latest
-        if bad:
-            assert r.faults and r.decision.mode == Mode.STOP, (t, latest, r.faults)
-            continue
-        assert not r.faults and r.decision.mode == Mode.SLOW, (t, latest, r.faults)
-        (seen,) = [d.track_id for d in r.detections if d.origin == "seen"]
-        if t - latest <= kalman.settings.max_age_s:
-            assert seen == track, (t, latest)  # the same person, whatever came between
-        else:
-            assert seen == track + 1  # forgotten after max_age_s: a new track
-        latest, track = t, seen
+    return results, kalman
 
 
 class _Robot:
@@ -1406,3 +1412,21 @@ def test_speed_limits_apply_at_once_and_every_command_stays_in_its_bounds(
         if low.speed < solved - SPEED_STEP:
             state = RobotState(t=now, awaiting_move=False)
             assert controller.step(low, state, len(frames), now) is not None
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="core bug: fencekit/pipeline.py Pipeline._clock returns 0.0 while no frame has "
+    "had a finite t_capture, then max(-inf, stamps) = -1.0 for the first finite one: the "
+    "replay clock its docstring says never goes back steps from 0.0 to -1.0, and the "
+    "policy holds the fault's STOP until the timeline reaches 0 ('critical clear -1.00 s')",
+)
+def test_the_replay_clock_never_goes_back_after_a_frame_without_a_time() -> None:
+    """[NaN, -1.0, -0.9]: the NaN frame is a fault (STOP); the next frames are judged on
+    their own (a person in a SLOW zone, stop_release_s 0: SLOW), not held in STOP because
+    the fault was stamped at a made-up 0.0."""
+    results, _ = run_times([math.nan, -1.0, -0.9])
+    assert results[0].faults and results[0].decision.mode == Mode.STOP
+    assert [r.decision.mode for r in results[1:]] == [Mode.SLOW, Mode.SLOW], [
+        r.decision.reason for r in results
+    ]
