@@ -199,8 +199,6 @@ class Checked:
         if not math.isfinite(self.now + dt):
             return
         self.now += dt
-        if not math.isfinite(s.horizon(latency)):
-            latency = 0.03  # latency + stopping_time overflowing is another test
         out = t.track(list(dets), Frame(PIXELS, self.i, self.now), latency)
         self.i += 1
         check_tracks(out, dets)
@@ -284,6 +282,25 @@ def test_a_person_standing_still_keeps_one_track_whatever_the_box(
     assert ids == {1}
 
 
+@pytest.mark.parametrize("chunk", ["dense", "groups"])
+def test_at_iou_min_1_the_same_box_still_continues_its_track(chunk: str) -> None:
+    """The gate is `IoU >= iou_min`: at iou_min 1 a box that stays exactly put (IoU exactly
+    1) is the same person, in the dense problem and in the overlap groups alike (mutated to
+    `>`, either gate makes a new track every frame and this fails)."""
+    import fencekit_plugins.trackers.kalman as kalman
+
+    saved = kalman.CHUNK
+    kalman.CHUNK = saved if chunk == "dense" else 0
+    try:
+        t = tracker(iou_min=1.0)
+        person = Detection(100.0, 100.0, 164.0, 228.0, 0.9)  # sides of powers of two: exact
+        for i in range(5):
+            out = t.track([person], Frame(PIXELS, i, 0.0), 0.03)
+            assert out[0].track_id == 1, i
+    finally:
+        kalman.CHUNK = saved
+
+
 def test_a_tracker_fed_the_same_box_10000_times_keeps_one_track_and_bounded_state() -> None:
     """Time not moving for 5,000 frames, then moving for 5,000: one ID, one track, one held
     state, a finite filter, and the box comes back unchanged every time."""
@@ -344,11 +361,11 @@ def test_a_crowd_is_associated_as_well_in_groups_as_in_one_dense_problem(
 ) -> None:
     """The association of a crowd past CHUNK pairs (overlap groups solved one by one) finds
     the same total IoU as the dense tracks x detections problem: forced here by a CHUNK of
-    1 pair. iou_min is tiny so that every overlapping pair counts."""
+    0 pairs. iou_min is tiny so that every overlapping pair counts."""
     import fencekit_plugins.trackers.kalman as kalman
 
     totals = []
-    for chunk in (kalman.CHUNK, 1):
+    for chunk in (kalman.CHUNK, 0):
         t = tracker(iou_min=1e-12)
         t.track(before, Frame(PIXELS, 0, 0.0), 0.03)
         for tr in t.tracks.values():
