@@ -1447,3 +1447,20 @@ def test_the_replay_clock_never_goes_back_after_a_frame_without_a_time() -> None
     assert [r.decision.mode for r in results[1:]] == [Mode.SLOW, Mode.SLOW], [
         r.decision.reason for r in results
     ]
+
+
+@pytest.mark.parametrize("margin", [0.0, 1.0, 2.5])
+def test_feet_exactly_at_the_cut_off_line_are_stop_and_just_above_it_are_placed(
+    margin: float,
+) -> None:
+    """`feet_cut_off: stop`: a box whose bottom is at height - edge_margin_px exactly (or
+    below) hides the feet: STOP; one float above it is placed on the floor like anyone
+    (guards `det.y2 >= height - edge_margin_px`; mutated to `>`, the first assert fails)."""
+    z = SeparationZoner(
+        _separation_settings({"pixels": PIXELS_OF_FLOOR, "floor_m": FLOOR}, edge_margin_px=margin)
+    )
+    line = H - margin
+    at = Detection(600.0, line - 100, 680.0, line, 0.9)
+    assert z.place(at, W, H).fault == z.cut_zone
+    above = replace(at, y2=math.nextafter(line, 0.0))
+    assert z.place(above, W, H).fault is None
