@@ -23,7 +23,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,8 +40,9 @@ FLOOR = 0.25
 THRESHOLDS = (0.65, 0.5)
 MATCH_IOU = 0.5
 REFERENCE = "onnxruntime f32"
-ACCURATE = (REFERENCE, "openvino f32", "openvino f16")
-"""Settings that lost no person on any shared frame (docs/DETECTOR.md, 2026-12-16)."""
+ACCURATE = (REFERENCE, "openvino f32", "openvino f16", "openvino bf16 + f32 check")
+"""Settings that lost no person on any shared frame at 0.65 or 0.5 (docs/DETECTOR.md,
+2026-12-16); 384x640 lost one."""
 
 
 @dataclass(frozen=True)
@@ -89,9 +90,6 @@ SETTINGS = (
     Setting("openvino bf16 384x640", "yolov8n_f32.onnx", "openvino", "bf16", RECT),
     Setting("openvino f16 384x640", "yolov8n_f32.onnx", "openvino", "f16", RECT),
     Setting("openvino bf16 + f32 check", "yolov8n_f32.onnx", "openvino", "bf16", None, CHECK),
-    Setting(
-        "openvino bf16 384x640 + f32 check", "yolov8n_f32.onnx", "openvino", "bf16", RECT, CHECK
-    ),
 )
 
 
@@ -165,9 +163,19 @@ def chosen(names: list[str] | None) -> tuple[Setting, ...]:
     return tuple(s for s in SETTINGS if s.name == REFERENCE or s.name in names)
 
 
+def _checked_at(name: str, tau: float) -> str:
+    return f"{name} @ {tau}"
+
+
 def record(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, Any]:
-    """Per clip, per frame, per setting: the person boxes above FLOOR."""
-    dets = build(settings, shared, tau=FLOOR)
+    """Per clip, per frame, per setting: the person boxes above FLOOR. An f32-checked setting
+    checks near its own tau, so it runs once per threshold, at that threshold."""
+    plain = tuple(s for s in settings if not s.check_margin)
+    dets = build(plain, shared, tau=FLOOR)
+    for s in settings:
+        if s.check_margin:
+            for tau in THRESHOLDS:
+                dets.update(build((replace(s, name=_checked_at(s.name, tau)),), shared, tau=tau))
     ref = dets[REFERENCE]
     out: dict[str, Any] = {}
     for clip, frames in clips(shared):
@@ -178,7 +186,9 @@ def record(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, 
                 own = tensor if det.input_size == ref.input_size else det.preprocess(px)
                 per[name].append(people(det, own, px.shape))
         out[clip] = per
-        print(f"{clip}: {len(per[REFERENCE])} frames", file=sys.stderr, flush=True)
+        checked = {n: d.checked_frames for n, d in dets.items() if d.check_runtime is not None}
+        out.setdefault("checked_frames", {})[clip] = checked
+        print(f"{clip}: {len(per[REFERENCE])} frames, re-run in f32: {checked}", file=sys.stderr)
     return out
 
 
@@ -221,14 +231,19 @@ def compare(frames: dict[str, list[Any]], name: str, tau: float) -> dict[str, An
 
 def accuracy(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, Any]:
     raw = record(shared, settings)
-    table = {
-        str(tau): {
-            clip: {name: compare(frames, name, tau) for name in frames}
-            for clip, frames in raw.items()
-        }
-        for tau in THRESHOLDS
-    }
-    return {"table": table, "raw": raw}
+    checked = raw.pop("checked_frames")
+    table: dict[str, Any] = {}
+    for tau in THRESHOLDS:
+        for clip, frames in raw.items():
+            rows = table.setdefault(str(tau), {}).setdefault(clip, {})
+            for s in settings:
+                key = _checked_at(s.name, tau) if s.check_margin else s.name
+                if key in frames:
+                    view = {REFERENCE: frames[REFERENCE], s.name: frames[key]}
+                    rows[s.name] = compare(view, s.name, tau)
+                    if s.check_margin:
+                        rows[s.name]["rerun_f32"] = checked[clip][key]
+    return {"table": table, "raw": raw, "checked_frames": checked}
 
 
 def lossless(path: Path) -> set[str]:
@@ -525,10 +540,11 @@ LOST = {
     "openvino f32 384x640": 1,
     "openvino bf16 384x640": 4,
     "openvino f16 384x640": 1,
+    "openvino bf16 + f32 check": 0,
 }
 """Frames of the shared footage (1498) where the setting has no person above 0.65 and the
-reference has one (`--accuracy`, docs/DETECTOR.md); the f32-checked ones are filled in
-from their own run below."""
+reference has one (`--accuracy`, 2026-12-16, docs/DETECTOR.md); an f32-checked setting
+checks at the threshold it runs at."""
 
 
 def speed(
