@@ -164,6 +164,10 @@ FAULT_KINDS: dict[str, tuple[str, ...]] = {
 }
 
 
+CAMERA_FAULT_STAGES = ("source", "detector")
+"""The stages each camera has its own of; the others (optimizer, robot, events) are shared."""
+
+
 class FaultSpec(Section):
     """One injected fault (see fencekit.faults)."""
 
@@ -175,7 +179,9 @@ class FaultSpec(Section):
     frames: int = Field(1, ge=1, description="how many frames are affected")
     seconds: float = Field(0.5, gt=0, le=60, description="duration of a stall / slow call")
     camera: str | None = Field(
-        None, description="with `cameras:`, the one camera affected; null = every camera"
+        None,
+        description="with `cameras:`, the one camera affected (source and detector faults: the "
+        "other stages are the cell's); null = every camera",
     )
 
     @model_validator(mode="after")
@@ -472,12 +478,23 @@ def _shared(
 
 
 def _fault_cameras(faults: FaultsConfig, cameras: dict[str, Any]) -> list[str]:
-    return [
-        f"faults.inject[{i}].camera: unknown camera {show(spec.camera, 40)}; "
-        f"cameras: {', '.join(cameras) or 'none (no cameras: section)'}"
-        for i, spec in enumerate(faults.inject)
-        if spec.camera is not None and spec.camera not in cameras
-    ]
+    """A fault that names a camera must name one of them, and be of a stage it has."""
+    errors = []
+    for i, spec in enumerate(faults.inject):
+        where = f"faults.inject.{i}.camera"
+        if spec.camera is None:
+            continue
+        if spec.stage not in CAMERA_FAULT_STAGES:
+            errors.append(
+                f"{where}: a {spec.stage} fault is the cell's, not one camera's; only "
+                f"{' and '.join(CAMERA_FAULT_STAGES)} faults name a camera"
+            )
+        elif spec.camera not in cameras:
+            errors.append(
+                f"{where}: unknown camera {show(spec.camera, 40)}; "
+                f"cameras: {', '.join(cameras) or 'none (no cameras: section)'}"
+            )
+    return errors
 
 
 def _resolve(
@@ -505,6 +522,14 @@ def _resolve(
         settings = info.settings_model.model_validate(options)
     except ValidationError as exc:
         errors.extend(format_errors(exc, path))
+        return None
+    except Exception as exc:  # a plugin's own validator failed: its fault, said in one line
+        errors.append(
+            _one_line(
+                f"{section}: the settings of {noun} {show(name)} could not be checked: "
+                f"{type(exc).__name__}: {show(str(exc), 200)}"
+            )
+        )
         return None
     return StageChoice(info, settings)
 

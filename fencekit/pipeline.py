@@ -781,7 +781,9 @@ class Pipeline:
         stamps = [t for f in frames if (t := _capture_time(f)) is not None]
         if stamps:
             self._replay_now = max(self._replay_now, *stamps)
-        return self._replay_now if math.isfinite(self._replay_now) else 0.0
+        elif not math.isfinite(self._replay_now):
+            self._replay_now = 0.0  # a first frame without a time: the timeline starts here
+        return self._replay_now
 
     def _note_mode(self, decision: Decision, now: float, index: int) -> None:
         if decision.mode != self.mode:

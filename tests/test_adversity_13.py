@@ -5,7 +5,8 @@ Each test states one guarantee as an invariant and feeds it generated adversity 
 config values, boxes and times at and past their edges, crowds, long runs), with the edges
 as explicit examples. The real parts are used: settings through `parse_config` with the
 real registry, runs through the real Pipeline, `fencekit calibrate` through its CLI.
-Tests marked xfail(strict) are bugs in the core (fencekit/*) for the lead to fix.
+The three core bugs it found (a plugin validator's crash, a drill on a camera's shared stage, the
+replay clock after a frame without a time) are fixed; their tests are plain tests now.
 """
 
 from __future__ import annotations
@@ -1232,13 +1233,6 @@ class _Robot:
 
 
 # ================================================================ core bugs for the lead
-@pytest.mark.xfail(
-    strict=True,
-    reason="core bug: fencekit/config.py _resolve catches only pydantic's ValidationError "
-    "around info.settings_model.model_validate(options); an OverflowError/TypeError/"
-    "ZeroDivisionError a plugin's validator raises escapes parse_config as a traceback "
-    "(kalman's horizon_s: <400 digits> did, before this session's fix)",
-)
 @pytest.mark.parametrize("error", [OverflowError, TypeError, ZeroDivisionError, KeyError])
 def test_a_plugin_settings_validator_that_crashes_is_one_line_naming_the_section(
     error: type[Exception],
@@ -1277,23 +1271,14 @@ def test_a_plugin_settings_validator_that_crashes_is_one_line_naming_the_section
         raise AssertionError("accepted")
 
 
-DRILL_BUG = pytest.mark.xfail(
-    strict=True,
-    reason="core bug: fencekit/config.py accepts faults.inject[i].camera on the shared stages "
-    "(optimizer, robot, events), but fencekit/faults.py wrap() applies a spec only where "
-    "s.camera in (None, camera), and the shared stages are wrapped with camera=None "
-    "(pipeline.build_stages -> _build(config.stages, ..., '')): the drill never happens",
-)
-
-
 @pytest.mark.parametrize(
     "stage, kind, at, camera",
     [
         ("robot", "disconnect", 3, None),
         ("optimizer", "raise", 0, None),
         ("detector", "raise", 3, "door"),
-        pytest.param("robot", "disconnect", 3, "door", marks=DRILL_BUG),
-        pytest.param("optimizer", "raise", 0, "door", marks=DRILL_BUG),
+        ("robot", "disconnect", 3, "door"),
+        ("optimizer", "raise", 0, "door"),
     ],
 )
 def test_a_fault_injected_on_a_camera_happens_or_the_config_says_why_not(
@@ -1314,7 +1299,7 @@ def test_a_fault_injected_on_a_camera_happens_or_the_config_says_why_not(
     }
     lines = config_lines(data)
     if lines is not None:
-        assert_one_clear_line(lines, "faults.inject")
+        assert_one_clear_line(lines, "faults.inject.0.camera")
         return
     results: list[Any] = []
     Pipeline(parse_config(data, real_registry()), on_frame=results.append).run()
@@ -1431,13 +1416,6 @@ def test_speed_limits_apply_at_once_and_every_command_stays_in_its_bounds(
             assert controller.step(low, state, len(frames), now) is not None
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="core bug: fencekit/pipeline.py Pipeline._clock returns 0.0 while no frame has "
-    "had a finite t_capture, then max(-inf, stamps) = -1.0 for the first finite one: the "
-    "replay clock its docstring says never goes back steps from 0.0 to -1.0, and the "
-    "policy holds the fault's STOP until the timeline reaches 0 ('critical clear -1.00 s')",
-)
 def test_the_replay_clock_never_goes_back_after_a_frame_without_a_time() -> None:
     """[NaN, -1.0, -0.9]: the NaN frame is a fault (STOP); the next frames are judged on
     their own (a person in a SLOW zone, stop_release_s 0: SLOW), not held in STOP because

@@ -212,7 +212,7 @@ def test_cameras_config_errors_name_their_path(registry, image_dir):
                 }
             }
         },
-        "faults.inject[0].camera: unknown camera 'c'": {
+        "faults.inject.0.camera: unknown camera 'c'": {
             "cameras": {"a": {"source": video}},
             "faults": {"inject": [{"stage": "detector", "kind": "raise", "camera": "c"}]},
         },

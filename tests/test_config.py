@@ -116,7 +116,10 @@ def test_schema_covers_plugins(registry):
     assert schema["title"] == "fencekit configuration"
     for name in ("vertical-three", "whole-frame", "closed-form", "images", "log"):
         assert f'"const": "{name}"' in text
-    assert "source" in schema["required"]
+    assert {"required": ["source"]} in schema["oneOf"]  # one camera, or several
+    assert {"required": ["cameras"]} in schema["oneOf"]
+    camera = schema["$defs"]["Camera"]
+    assert camera["required"] == ["source"] and "tracker" in camera["properties"]
 
 
 def run_cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
