@@ -557,6 +557,29 @@ def test_every_runtime_finds_the_reference_people_on_the_shared_images(
 
 
 @needs_shared
+@pytest.mark.parametrize("tau", [0.65, 0.5])
+def test_bf16_checked_in_f32_decides_as_the_reference_on_the_shared_images(
+    found: Callable[[str], dict[str, list[list[float]]]], tau: float
+) -> None:
+    """check_margin checks near its own tau, so it runs at the threshold under test."""
+    setting = next(s for s in SETTINGS if s.check_margin)
+    try:
+        det = YoloV8Detector(YoloV8Settings(**setting.options(SHARED, tau=tau)))
+    except FencekitError as exc:
+        pytest.skip(str(exc))
+    reference = found(REFERENCE)
+    for image in reference:
+        kept = det.detect(Frame(cv2.imread(str(IMAGES / image)), 0, 0.0))
+        scores = [b[4] for b in reference[image]]
+        margin = MARGIN["yolov8n_f32.onnx"]  # f32's own decision, up to another CPU's rounding
+        sure, maybe = any(v > tau + margin for v in scores), any(v > tau - margin for v in scores)
+        assert sure <= bool(kept) <= maybe, (image, scores, kept)
+        for d in kept:
+            box = [d.x1, d.y1, d.x2, d.y2]
+            assert max(iou(box, b) for b in reference[image]) >= 0.9, (image, box)
+
+
+@needs_shared
 def test_auto_on_the_shared_models() -> None:
     f32 = detector(SHARED / "models" / "yolov8n_f32.onnx")
     int8 = detector(SHARED / "models" / "yolov8n_int8.onnx")
