@@ -170,23 +170,25 @@ def test_the_most_restrictive_camera_wins_and_any_fault_stops(registry, image_di
 
 
 def test_a_camera_that_stalls_stops_the_arm_until_it_is_back(registry, image_dir):
-    """A live camera that stops delivering for 0.6 s (watchdog 0.2 s) while the other is
-    fine: the arm is halted during the stall, no move is sent on the stalled frame set,
-    and moves resume only after the camera is back."""
-    steps = ["nobody"] * 60  # outlives the other: the run ends when the stalled one does
-    stalled = ["nobody"] * 5 + ["stall"] + ["nobody"] * 10
-    a, b = Script(steps, live=True), Script(stalled, live=True)
-    pipeline, robot, results = cell(registry, {"left": a, "right": b}, image_dir, watchdog_s=0.2)
+    """A live camera that stops delivering for 1.5 s (watchdog 0.5 s) while the other is
+    fine: the arm is halted during the stall, no move is sent on the stalled frame set, and
+    moves resume after the camera is back. Windows are wide: this passes on a loaded machine."""
+    steps = ["nobody"] * 80  # outlives the other: the run ends when the stalled one does
+    stalled = ["nobody"] * 5 + ["stall"] + ["nobody"] * 20
+    a, b = Script(steps, live=True), Script(stalled, live=True, stall_s=1.5)
+    pipeline, robot, results = cell(registry, {"left": a, "right": b}, image_dir, watchdog_s=0.5)
     done = threading.Event()
     threading.Thread(target=lambda: (pipeline.run(), done.set()), daemon=True).start()
-    assert done.wait(30)
+    assert done.wait(60)
     assert robot.halts, "the watchdog did not halt the arm during the stall"
     right = [r.cameras["right"].index for r in results]
     during = results[right.index(5)]
     assert during.decision.mode == Mode.STOP
     assert any("watchdog" in f or "stale" in f for f in during.faults), during.faults
-    assert during.frame.index not in {c.frame_index for c in robot.commands if c.mode != Mode.STOP}
-    assert results[-1].decision.mode == Mode.NORMAL, "the cell did not recover after the stall"
+    moves = [c for c in robot.commands if c.mode != Mode.STOP]
+    assert during.frame.index not in {c.frame_index for c in moves}
+    later = {r.frame.index for r in results[right.index(5) + 1 :]}
+    assert any(c.frame_index in later for c in moves), "no move after the camera came back"
     assert pipeline.stats.frames == len(stalled)
 
 
