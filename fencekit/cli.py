@@ -129,11 +129,17 @@ def view(ctx: click.Context, config_path: str, max_frames: int | None) -> None:
 )
 @user_errors
 def validate(config_path: str, show: bool) -> None:
-    """Check CONFIG: prints OK, or one line per error and exits 2."""
+    """Check CONFIG: prints OK, or one line per error and exits 2.
+
+    With --print the output is itself a config (the OK line a comment): saved, it
+    validates to the same sha256.
+    """
     _, config = load(config_path)
+    ok = f"OK {config_path} (sha256 {config.sha256[:12]})"
     if show:
         click.echo(yaml.safe_dump(config.as_dict(), sort_keys=False).rstrip())
-    click.echo(f"OK {config_path} (sha256 {config.sha256[:12]})")
+        ok = f"# {ok}"
+    click.echo(ok)
 
 
 @cli.command()

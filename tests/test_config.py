@@ -163,9 +163,27 @@ def test_cli_validate_ok_and_print(tmp_path):
     )
     proc = run_cli("validate", "--print", str(good))
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip().splitlines()[-1].startswith(f"OK {good}")
-    shown = yaml.safe_load("\n".join(proc.stdout.strip().splitlines()[:-1]))
+    assert proc.stdout.strip().splitlines()[-1].startswith(f"# OK {good}")
+    shown = yaml.safe_load(proc.stdout)
     assert shown["policy"] == {"plugin": "paper", "t_buffer_s": 3.0, "stop_release_s": 1.0}
+
+
+def test_the_printed_config_validates_to_the_same_digest(tmp_path):
+    """`validate --print` is a config: saved and validated again, the same sha256 (one
+    camera and several)."""
+    one = {"source": SCENE, "detector": {"plugin": "yolov8-onnx", "model": __file__}}
+    several = {"cameras": {"a": {"source": SCENE}, "b": {"source": SCENE, "tracker": "kalman"}}}
+    for data in (one, {**several, "detector": one["detector"]}):
+        first = tmp_path / "first.yaml"
+        first.write_text(yaml.safe_dump(data))
+        printed = run_cli("validate", "--print", str(first))
+        assert printed.returncode == 0, printed.stderr
+        again = tmp_path / "again.yaml"
+        again.write_text(printed.stdout)
+        check = run_cli("validate", str(again))
+        assert check.returncode == 0, check.stderr
+        digest = printed.stdout.strip().splitlines()[-1].split("sha256 ")[1]
+        assert check.stdout.strip().endswith(f"(sha256 {digest}")
 
 
 def test_cli_run_validates_before_opening(tmp_path):
