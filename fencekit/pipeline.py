@@ -594,7 +594,8 @@ class Pipeline:
         timings: dict[str, float],
     ) -> list[Seen]:
         """Every camera's chain, started together and collected in camera order."""
-        latency = statistics.median(self._latencies) if self._latencies else 0.0
+        tracked = self._latencies and any(lane.camera.tracker for lane in self.lanes)
+        latency = statistics.median(self._latencies) if tracked else 0.0
         t0 = time.perf_counter()
         tickets = [lane.start(f, latency) for lane, f in zip(self.lanes, frames, strict=True)]
         seen = [

@@ -56,13 +56,15 @@ def start(config: Path) -> subprocess.Popen[str]:
     )
 
 
-def wait_for_lines(path: Path, count: int, timeout: float = 60.0) -> None:
+def wait_until(condition, timeout: float = 60.0) -> None:
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if path.exists() and len(path.read_text().splitlines()) >= count:
-            return
+    while not condition():
+        assert time.monotonic() < deadline, "the run never got that far"
         time.sleep(0.05)
-    raise AssertionError(f"{path} never reached {count} lines")
+
+
+def wait_for_lines(path: Path, count: int) -> None:
+    wait_until(lambda: path.exists() and len(path.read_text().splitlines()) >= count)
 
 
 def received(robot_log: Path) -> list[dict]:
@@ -75,7 +77,7 @@ def test_sigkill_every_received_command_is_in_the_log(busy_run):
     config, robot_log, audit_log = busy_run
     proc = start(config)
     try:
-        wait_for_lines(robot_log, 12)
+        wait_until(lambda: robot_log.exists() and len(received(robot_log)) >= 12)
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
