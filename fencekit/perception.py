@@ -16,7 +16,13 @@ from dataclasses import dataclass, field, replace
 from typing import TypeVar
 
 from fencekit.capture import CaptureThread
-from fencekit.contracts import ContractViolation, check_detections, check_tracks, check_zone_hits
+from fencekit.contracts import (
+    ContractViolation,
+    check_detections,
+    check_tracks,
+    check_zone_hits,
+    show,
+)
 from fencekit.errors import StageFault
 from fencekit.types import Detection, Detector, Frame, Source, Tracker, ZoneHit, Zoner
 from fencekit.worker import StageHung, StageWorker
@@ -155,8 +161,6 @@ class Lane:
 
 def what(exc: BaseException) -> str:
     """`Type: message` of an exception, the message cut to a few hundred characters."""
-    from fencekit.contracts import show
-
     try:
         text = str(exc)
     except Exception:
