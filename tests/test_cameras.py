@@ -313,3 +313,24 @@ def test_replays_at_different_frame_rates_are_refused_not_misaligned(registry, i
     with pytest.raises(FencekitError, match="left 10 fps, right 30 fps"):
         pipeline.run()
     assert not results and not robot.commands
+
+
+def test_a_stop_request_during_one_cameras_stall_halts_and_ends_the_run(registry, image_dir):
+    """A signal (request_stop) while a live camera is stalled for 20 s: the arm is halted at
+    once and the run ends without waiting for the camera; the last command is the final STOP."""
+    a = Script(["nobody"] * 400, live=True)
+    b = Script(["nobody"] * 3 + ["stall"] + ["nobody"] * 3, live=True, stall_s=20.0)
+    pipeline, robot, results = cell(registry, {"left": a, "right": b}, image_dir, watchdog_s=0.5)
+    done = threading.Event()
+    threading.Thread(target=lambda: (pipeline.run(), done.set()), daemon=True).start()
+    deadline = time.monotonic() + 30
+    while not (results and results[-1].cameras["right"].index >= 2):
+        assert time.monotonic() < deadline, "the cell never ran"
+        time.sleep(0.01)
+    time.sleep(0.5)  # camera b is now stalled
+    asked = time.monotonic()
+    pipeline.request_stop("signal SIGTERM")
+    assert done.wait(10), "the run waited for the stalled camera"
+    assert time.monotonic() - asked < 5
+    assert any("signal SIGTERM" in h or "watchdog" in h for h in robot.halts)
+    assert robot.commands[-1].mode == Mode.STOP and robot.commands[-1].frame_index == -1
