@@ -28,7 +28,7 @@ from pydantic import (
     model_validator,
 )
 
-from fencekit.contracts import show
+from fencekit.contracts import show, what
 from fencekit.errors import ConfigError
 from fencekit.registry import STAGE_KINDS, PluginInfo, Registry
 from fencekit.yamlfile import key_text, read_yaml_file
@@ -526,8 +526,7 @@ def _resolve(
     except Exception as exc:  # a plugin's own validator failed: its fault, said in one line
         errors.append(
             _one_line(
-                f"{section}: the settings of {noun} {show(name)} could not be checked: "
-                f"{type(exc).__name__}: {show(str(exc), 200)}"
+                f"{section}: the settings of {noun} {show(name)} could not be checked: {what(exc)}"
             )
         )
         return None

@@ -64,6 +64,15 @@ def show(value: object, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: max(limit - 3, 0)] + "..."
 
 
+def what(exc: BaseException) -> str:
+    """`Type: message` of an exception, the message cut to a few hundred characters."""
+    try:
+        text = str(exc)
+    except Exception:
+        text = show(exc.args)
+    return f"{type(exc).__name__}: {text if len(text) <= 200 else text[:197] + '...'}"
+
+
 def _violation(what: str, value: object) -> ContractViolation:
     return ContractViolation(f"{what}: {show(value)}")
 

@@ -21,7 +21,7 @@ from fencekit.contracts import (
     check_detections,
     check_tracks,
     check_zone_hits,
-    show,
+    what,
 )
 from fencekit.errors import StageFault
 from fencekit.types import Detection, Detector, Frame, Source, Tracker, ZoneHit, Zoner
@@ -157,15 +157,6 @@ class Lane:
             return fn()
         finally:
             seen.timings[self.key(TIMING_KEYS[stage])] = (time.perf_counter() - t0) * 1e3
-
-
-def what(exc: BaseException) -> str:
-    """`Type: message` of an exception, the message cut to a few hundred characters."""
-    try:
-        text = str(exc)
-    except Exception:
-        text = show(exc.args)
-    return f"{type(exc).__name__}: {text if len(text) <= 200 else text[:197] + '...'}"
 
 
 def _detect(detector: Detector, frame: Frame) -> list[Detection]:

@@ -36,10 +36,11 @@ from fencekit.contracts import (
     check_decision,
     check_robot_state,
     show,
+    what,
 )
 from fencekit.controller import MotionController
 from fencekit.fault_records import FaultRecords, cause_key
-from fencekit.perception import Camera, Lane, Seen, what
+from fencekit.perception import Camera, Lane, Seen
 from fencekit.telemetry import EventSink, RunStats
 from fencekit.types import (
     Command,
