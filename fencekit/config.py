@@ -291,6 +291,12 @@ class Config:
         canonical = json.dumps(self.as_dict(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canonical.encode()).hexdigest()
 
+    def perception(self) -> dict[str, dict[str, StageChoice]]:
+        """Each camera's source, detector, tracker and zoner: `cameras`, or the one camera
+        of a `source:` config (named "main")."""
+        one = {k: c for k, c in self.stages.items() if k in CAMERA_SECTIONS}
+        return self.cameras or {"main": one}
+
     def with_telemetry(self, events: str | None = None, every: str | None = None) -> Config:
         """A copy with command-line overrides of the telemetry section."""
         updates = {k: v for k, v in (("events", events), ("events_every", every)) if v}

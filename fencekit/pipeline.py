@@ -30,7 +30,7 @@ import numpy as np
 from fencekit import faults
 from fencekit.audit import AuditLog
 from fencekit.capture import CaptureThread
-from fencekit.config import Config
+from fencekit.config import CAMERA_SECTIONS, Config
 from fencekit.contracts import (
     ContractViolation,
     check_decision,
@@ -106,36 +106,44 @@ class Stages:
 def build_stages(config: Config) -> Stages:
     """Construct every plugin (this loads the models) before any device is opened."""
     counter = faults.FrameCounter()
-    built = _build(config.stages, config, counter, "")
-    cameras = [
-        Camera(
-            name,
-            (b := _build(sections, config, counter, f"cameras.{name}."))["source"],
-            b["detector"],
-            b["zoner"],
-            b.get("tracker"),
-        )
-        for name, sections in config.cameras.items()
-    ]
-    first = cameras.pop(0) if cameras else None
+    shared = {k: c for k, c in config.stages.items() if k not in CAMERA_SECTIONS}
+    built = _build(shared, config, counter, None)
+    several = bool(config.cameras)
+    first, *more = (
+        _camera(name, sections, config, counter, several)
+        for name, sections in config.perception().items()
+    )
     return Stages(
-        source=first.source if first else built["source"],
-        detector=first.detector if first else built["detector"],
-        zoner=first.zoner if first else built["zoner"],
+        source=first.source,
+        detector=first.detector,
+        zoner=first.zoner,
         policy=built["policy"],
         controller=MotionController(built["optimizer"], config.motion),
         robot=built["robot"],
         frame_counter=counter,
-        tracker=first.tracker if first else built.get("tracker"),
-        camera_name=first.name if first else "main",
-        more_cameras=cameras,
+        tracker=first.tracker,
+        camera_name=first.name,
+        more_cameras=more,
     )
 
 
+def _camera(
+    name: str,
+    sections: dict[str, Any],
+    config: Config,
+    counter: faults.FrameCounter,
+    several: bool,
+) -> Camera:
+    built = _build(sections, config, counter, name if several else None)
+    return Camera(name, built["source"], built["detector"], built["zoner"], built.get("tracker"))
+
+
 def _build(
-    choices: dict[str, Any], config: Config, counter: faults.FrameCounter, path: str
+    choices: dict[str, Any], config: Config, counter: faults.FrameCounter, camera: str | None
 ) -> dict[str, Any]:
-    """Each plugin of `choices` built (faults wrapped in as planned); a failure names it."""
+    """Each plugin of `choices` built (faults wrapped in as planned); a failure names it,
+    under `cameras.NAME.` for one of several cameras."""
+    path = f"cameras.{camera}." if camera is not None else ""
     built: dict[str, Any] = {}
     for section, choice in choices.items():
         try:
@@ -147,7 +155,6 @@ def _build(
                 f"{path}{section}: plugin {choice.plugin.name!r} failed to start: "
                 f"{type(exc).__name__}: {exc}"
             ) from exc
-    camera = path.removeprefix("cameras.").rstrip(".") or None
     return faults.wrap(built, config.faults, counter, camera)
 
 
@@ -232,7 +239,7 @@ class Pipeline:
 
     def _camera_labels(self, camera: Camera) -> dict[str, str]:
         """`detector 'yolov8-onnx'`: each perception stage by the plugin the config chose."""
-        choices = self.config.cameras.get(camera.name) or self.config.stages
+        choices = self.config.perception().get(camera.name, {})
         return {
             stage: f"{stage} {choices[stage].plugin.name!r}"
             if stage in choices
