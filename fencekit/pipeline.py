@@ -218,6 +218,8 @@ class Pipeline:
         self.lanes = self._lanes(clock)
         self.policy_worker = StageWorker("policy", clock)
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self._tracking = any(lane.camera.tracker is not None for lane in self.lanes)
+        """A tracker is handed the latency; without one it is not kept."""
         self._solver_worker = StageWorker("optimizer", clock)
         self._stop_at: float | None = None
         self._send_lock = threading.Lock()
@@ -576,7 +578,8 @@ class Pipeline:
                 for _ in one.detections
             ]
         self._record(result)
-        self._latencies.append(self._latency(frames, t_step))
+        if self._tracking:
+            self._latencies.append(self._latency(frames, t_step))
         if self.watchdog is not None:
             self.watchdog.beat()
         return result
@@ -602,8 +605,7 @@ class Pipeline:
         timings: dict[str, float],
     ) -> list[Seen]:
         """Every camera's chain, started together and collected in camera order."""
-        tracked = self._latencies and any(lane.camera.tracker for lane in self.lanes)
-        latency = statistics.median(self._latencies) if tracked else 0.0
+        latency = statistics.median(self._latencies) if self._latencies else 0.0
         t0 = time.perf_counter()
         tickets = [lane.start(f, latency) for lane, f in zip(self.lanes, frames, strict=True)]
         seen = [
