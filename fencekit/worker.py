@@ -5,10 +5,15 @@ called from two threads at once. The loop waits for the answer until a deadline
 and, past it, abandons the call: the late answer is discarded by its generation
 number, and until the plugin returns the stage is busy, so every new call is a
 fault at once instead of a second call into a stuck plugin.
+
+Calls and answers travel on two `queue.SimpleQueue`s (C-implemented, one lock each): a
+round trip costs about half of what a `threading.Condition` does (35 against 72 us on
+2 cores), and the loop makes two every frame.
 """
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -40,17 +45,18 @@ class StageWorker:
     def __init__(self, name: str, clock: Callable[[], float] = time.monotonic):
         self.name = name
         self.clock = clock
-        self._cond = threading.Condition()
+        self._lock = threading.Lock()
+        """Guards the generation, `_started` and the thread; a call is queued under it."""
+        self._jobs: queue.SimpleQueue[tuple[int, Callable[[], object]]] = queue.SimpleQueue()
+        self._outcomes: queue.SimpleQueue[_Outcome] = queue.SimpleQueue()
         self._generation = 0
-        self._job: tuple[int, Callable[[], object]] | None = None
-        self._outcome: _Outcome | None = None
         self._started: float | None = None
         """Clock time the running call started; None when the worker is free."""
         self._thread: threading.Thread | None = None
 
     @property
     def busy(self) -> bool:
-        with self._cond:
+        with self._lock:
             return self._started is not None
 
     def call(
@@ -68,25 +74,29 @@ class StageWorker:
 
         Raises StageHung when the worker is still busy with an abandoned call.
         """
-        with self._cond:
+        with self._lock:
             if self._started is not None:
                 busy = self.clock() - self._started
                 raise StageHung(f"still busy with an abandoned call ({busy:.3f} s)")
             self._generation += 1
-            self._job, self._outcome, self._started = (self._generation, fn), None, self.clock()
-            self._ensure_thread()
-            self._cond.notify_all()
+            self._started = self.clock()
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._serve, name=f"fencekit-{self.name}", daemon=True
+                )
+                self._thread.start()
+            self._jobs.put((self._generation, fn))  # under the lock: an idle exit sees it
             return self._generation
 
     def wait(self, ticket: int, deadline: float | None, keep_waiting: Callable[[], None]) -> object:
         """The answer of the call `ticket` named; past `deadline` it is abandoned."""
-        with self._cond:
-            try:
-                outcome = self._wait(ticket, deadline, keep_waiting)
-            except BaseException:
+        try:
+            outcome = self._wait(ticket, deadline, keep_waiting)
+        except BaseException:
+            with self._lock:
                 if self._generation == ticket:
                     self._generation += 1  # the late answer, if it ever comes, is discarded
-                raise
+            raise
         if outcome.error is None:
             return outcome.value
         if isinstance(outcome.error, Exception):
@@ -96,32 +106,38 @@ class StageWorker:
     def _wait(
         self, generation: int, deadline: float | None, keep_waiting: Callable[[], None]
     ) -> _Outcome:
+        """The outcome of `generation`; outcomes of abandoned calls are dropped on the way."""
         started = self._started or self.clock()
-        while self._outcome is None or self._outcome.generation != generation:
-            keep_waiting()
-            left = POLL_S if deadline is None else deadline - self.clock()
-            if left <= 0:
-                raise StageHung(f"gave no answer within {deadline - started:.3f} s")  # type: ignore[operator]
-            self._cond.wait(min(left, POLL_S))
-        outcome, self._outcome = self._outcome, None
-        return outcome
+        timeout = 0.0
+        while True:
+            outcome = self._next(timeout)
+            if outcome is None:
+                keep_waiting()
+                left = POLL_S if deadline is None else deadline - self.clock()
+                if left <= 0:
+                    raise StageHung(f"gave no answer within {deadline - started:.3f} s")  # type: ignore[operator]
+                timeout = min(left, POLL_S)
+            elif outcome.generation == generation:
+                return outcome
 
-    def _ensure_thread(self) -> None:
-        if self._thread is None:
-            self._thread = threading.Thread(
-                target=self._serve, name=f"fencekit-{self.name}", daemon=True
-            )
-            self._thread.start()
+    def _next(self, timeout: float) -> _Outcome | None:
+        """The next outcome, waiting at most `timeout` (0: only one already there)."""
+        try:
+            return self._outcomes.get(timeout=timeout) if timeout else self._outcomes.get_nowait()
+        except queue.Empty:
+            return None
 
     def _serve(self) -> None:
         while True:
-            with self._cond:
-                if not self._cond.wait_for(lambda: self._job is not None, IDLE_S):
-                    self._thread = None
-                    return
-                assert self._job is not None
-                generation, fn = self._job
-                self._job = None
+            try:
+                generation, fn = self._jobs.get(timeout=IDLE_S)
+            except queue.Empty:
+                with self._lock:
+                    if self._jobs.empty():
+                        self._thread = None
+                        return
+                continue
+            with self._lock:
                 if generation != self._generation:  # abandoned before it started
                     self._started = None
                     continue
@@ -131,8 +147,8 @@ class StageWorker:
                 value = fn()
             except BaseException as exc:  # handed to the loop, which decides
                 error = exc
-            with self._cond:
+            with self._lock:
                 self._started = None
-                if generation == self._generation:
-                    self._outcome = _Outcome(generation, value, error)
-                self._cond.notify_all()
+                current = generation == self._generation
+            if current:
+                self._outcomes.put(_Outcome(generation, value, error))
