@@ -79,6 +79,8 @@ def _violation(what: str, value: object) -> ContractViolation:
 
 def _number(value: object, what: str) -> float:
     """`value` as a finite float; bools, strings and None are not numbers here."""
+    if type(value) is float and math.isfinite(value):  # the common case, without the ABC check
+        return value
     if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
         raise _violation(f"{what} is not a number", value)
     try:
@@ -91,6 +93,8 @@ def _number(value: object, what: str) -> float:
 
 
 def _integer(value: object, what: str) -> int:
+    if type(value) is int and abs(value) <= 2**63:  # the common case, without the ABC check
+        return value
     if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Integral):
         raise _violation(f"{what} is not an integer", value)
     if abs(int(value)) > 2**63:

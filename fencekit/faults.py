@@ -124,6 +124,10 @@ class FaultyRobot(_Wrapper):
 
 
 class FaultyEvents(_Wrapper):
+    def wants(self, changed: bool) -> bool:
+        """Every event is built, so a drill fires whether or not the sink keeps it."""
+        return True
+
     def emit(self, event: dict[str, Any], changed: bool) -> None:
         if self._active(event["frame"]) is not None:
             raise OSError(errno.ENOSPC, "injected: No space left on device")

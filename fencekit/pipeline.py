@@ -873,7 +873,8 @@ class Pipeline:
         self.stats.record_frame(r.now, r.decision.mode, r.timings_ms)
         t0 = time.perf_counter()
         try:
-            self.events.emit(frame_event(r), changed)
+            if self.events.wants(changed):
+                self.events.emit(frame_event(r), changed)
         except OSError as exc:
             cause = f"event sink failed: {exc}"
             log.critical("%s; stopping", cause)

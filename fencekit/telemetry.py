@@ -30,8 +30,12 @@ class EventSink:
             self._out = open(target, "w", encoding="utf-8")  # noqa: SIM115 - closed in close()
             self._owned = True
 
+    def wants(self, changed: bool) -> bool:
+        """Whether a frame's event would be written: the loop builds it only then."""
+        return self._out is not None and (self.every == "frame" or changed)
+
     def emit(self, event: dict[str, Any], changed: bool) -> None:
-        if self._out is None or (self.every == "change" and not changed):
+        if not self.wants(changed):
             return
         self._out.write(json.dumps(event, separators=(",", ":")) + "\n")
 

@@ -165,6 +165,29 @@ def test_events_disk_full_halts_and_exits_cleanly(tmp_path, model, empty_scene, 
     assert any(c.startswith("event sink failed") for c in audit_causes(tmp_path))
 
 
+@pytest.mark.parametrize("every", ["frame", "change"])
+def test_events_disk_full_drill_fires_without_an_events_file(
+    tmp_path, model, empty_scene, registry, every
+):
+    """The loop builds a frame's event only when the sink keeps it, but a drill always runs."""
+    faults = {"inject": [{"stage": "events", "kind": "disk_full", "at_frame": 6}]}
+    telemetry = {"events": None, "events_every": every, "audit": str(tmp_path / "audit.jsonl")}
+    config = make_config(tmp_path, model, empty_scene, registry, faults=faults, telemetry=telemetry)
+    _, summary = run(config)
+    assert summary["end"].startswith("event sink failed: [Errno 28]")
+    assert robot_log(tmp_path)[-1]["command"]["mode"] == "stop"
+
+
+def test_event_sink_wants_only_what_it_writes(tmp_path):
+    from fencekit.telemetry import EventSink
+
+    assert not EventSink(None).wants(True)
+    every_frame = EventSink(str(tmp_path / "a.jsonl"))
+    assert every_frame.wants(False) and every_frame.wants(True)
+    changes = EventSink(str(tmp_path / "b.jsonl"), "change")
+    assert changes.wants(True) and not changes.wants(False)
+
+
 class LiveImages(ImagesSource):
     """The images source, timestamped as a live camera would be."""
 
