@@ -210,7 +210,7 @@ def audit(log_path: str, as_json: bool) -> None:
 
     read = read_audit(log_path)
     records, damage, torn = read.records, read.damage, read.torn_last_line
-    summary = summarise(records) | {
+    summary: dict[str, Any] = summarise(records) | {
         "records": len(records),
         "torn_last_line": torn,
         "damage": [d.as_dict() for d in damage],

@@ -35,7 +35,7 @@ class EventSink:
         return self._out is not None and (self.every == "frame" or changed)
 
     def emit(self, event: dict[str, Any], changed: bool) -> None:
-        if not self.wants(changed):
+        if self._out is None or not self.wants(changed):
             return
         self._out.write(json.dumps(event, separators=(",", ":")) + "\n")
 
