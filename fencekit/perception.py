@@ -1,7 +1,9 @@
 """One camera's perception: its frames become person boxes and zone hits.
 
 detect -> (track) -> zone run as one job on the camera's own worker thread: one thread
-hand-off per frame instead of one per stage, and several cameras work side by side.
+hand-off per frame instead of one per stage, and several cameras work side by side. With
+one camera the job ends with the policy's decision too (`decide`): the policy then lives
+on the camera's worker, and a frame costs one hand-off in all.
 Each answer is checked against its contract (fencekit.contracts) inside the job; a
 failure, or a job that does not answer by the frame's deadline, is a fault naming the
 camera (when there are several), the stage and the plugin.
@@ -24,11 +26,11 @@ from fencekit.contracts import (
     what,
 )
 from fencekit.errors import StageFault
-from fencekit.types import Detection, Detector, Frame, Source, Tracker, ZoneHit, Zoner
+from fencekit.types import Decision, Detection, Detector, Frame, Source, Tracker, ZoneHit, Zoner
 from fencekit.worker import StageHung, StageWorker
 
 T = TypeVar("T")
-TIMING_KEYS = {"detector": "detect", "tracker": "track", "zoner": "zone"}
+TIMING_KEYS = {"detector": "detect", "tracker": "track", "zoner": "zone", "policy": "policy"}
 """Stage -> its key in a frame's `timings_ms` (prefixed `NAME.` for each of several cameras)."""
 
 
@@ -51,6 +53,10 @@ class Seen:
     hits: list[ZoneHit] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     fault: str | None = None
+    decision: Decision | None = None
+    """The policy's decision on these hits, when the job was asked for it and got one."""
+    policy_fault: str | None = None
+    """Why the policy gave no decision (it raised or broke its contract)."""
 
 
 class Lane:
@@ -71,6 +77,8 @@ class Lane:
         self.stage = "detector"
         """The stage the chain is in (or was in, when it hung)."""
         self.capture: CaptureThread | None = None
+        self._abandoned = [False]
+        """The running job's flag: set when the loop stopped waiting for it."""
         self.last_live_capture = -math.inf
         self.frames = 0
         self.faults = 0
@@ -83,10 +91,20 @@ class Lane:
     def key(self, stage_key: str) -> str:
         return f"{self.camera.name}.{stage_key}" if self.several else stage_key
 
-    def start(self, frame: Frame, latency_s: float) -> int | Seen:
-        """Hand the frame to the worker; a ticket, or the fault if the worker is stuck."""
+    def start(
+        self,
+        frame: Frame,
+        latency_s: float,
+        decide: Callable[[list[ZoneHit]], Decision] | None = None,
+    ) -> int | Seen:
+        """Hand the frame to the worker; a ticket, or the fault if the worker is stuck.
+
+        `decide` (the policy on the hits) runs at the end of the job when no stage failed,
+        unless the job was abandoned by then: a late answer must not feed the policy.
+        """
+        self._abandoned = abandoned = [False]
         try:
-            return self.worker.start(lambda: self._chain(frame, latency_s))
+            return self.worker.start(lambda: self._chain(frame, latency_s, decide, abandoned))
         except StageHung as exc:
             return Seen(fault=f"{self.labels[self.stage]} {exc}")
 
@@ -103,13 +121,27 @@ class Lane:
         try:
             seen = self.worker.wait(ticket, deadline, keep_waiting)
         except StageHung as exc:
+            self._abandoned[0] = True
             stage = self.stage
             waited = {self.key(TIMING_KEYS[stage]): (time.perf_counter() - t0) * 1e3}
             return self._count(Seen(timings=waited, fault=f"{self.labels[stage]} {exc}"))
         except StageFault as exc:  # a BaseException the plugin raised, handed over
             return self._count(Seen(fault=f"{self.labels[self.stage]} raised {what(exc)}"))
+        except BaseException:
+            self._abandoned[0] = True  # a stop request: the wait is over
+            raise
         assert isinstance(seen, Seen)
         return self._count(seen)
+
+    def policy_job(self, decide: Callable[[], Decision]) -> Callable[[], Decision]:
+        """A policy call on this camera's worker outside a frame's job (on a fault), so that
+        a hang in it is named as the policy's."""
+
+        def job() -> Decision:
+            self.stage = "policy"
+            return decide()
+
+        return job
 
     def _count(self, seen: Seen) -> Seen:
         self.frames += 1
@@ -117,8 +149,15 @@ class Lane:
         self.people += any(d.origin == "seen" for d in seen.detections)
         return seen
 
-    def _chain(self, frame: Frame, latency_s: float) -> Seen:
-        """detect -> track -> zone, on the worker; every answer checked, every stage timed."""
+    def _chain(
+        self,
+        frame: Frame,
+        latency_s: float,
+        decide: Callable[[list[ZoneHit]], Decision] | None,
+        abandoned: list[bool],
+    ) -> Seen:
+        """detect -> track -> zone (-> policy), on the worker; every answer checked, every
+        stage timed."""
         cam, seen = self.camera, Seen()
         w, h = frame.width, frame.height
         try:
@@ -145,12 +184,24 @@ class Lane:
             seen.fault = f"{self.labels[self.stage]} returned {exc}"
         except Exception as exc:
             seen.fault = f"{self.labels[self.stage]} raised {what(exc)}"
+        if decide is not None and seen.fault is None and not abandoned[0]:
+            self._decide(decide, seen)
         return seen
+
+    def _decide(self, decide: Callable[[list[ZoneHit]], Decision], seen: Seen) -> None:
+        """The policy's decision on the hits, or why there is none (never a perception
+        fault: the camera saw the frame)."""
+        try:
+            seen.decision = self._timed("policy", seen, lambda: decide(seen.hits))
+        except ContractViolation as exc:
+            seen.policy_fault = f"{self.labels['policy']} returned {exc}"
+        except Exception as exc:
+            seen.policy_fault = f"{self.labels['policy']} raised {what(exc)}"
 
     def _named_zone(self, zone: str) -> str:
         return f"{self.camera.name}:{zone}"
 
-    def _timed(self, stage: str, seen: Seen, fn: Callable[[], list[T]]) -> list[T]:
+    def _timed(self, stage: str, seen: Seen, fn: Callable[[], T]) -> T:
         self.stage = stage
         t0 = time.perf_counter()
         try:

@@ -62,7 +62,7 @@ from fencekit.types import (
     Zoner,
 )
 from fencekit.watchdog import Watchdog
-from fencekit.worker import StageHung, StageWorker
+from fencekit.worker import StageBusy, StageHung, StageWorker
 
 if TYPE_CHECKING:
     from fencekit.views.hub import Views
@@ -216,7 +216,10 @@ class Pipeline:
         self.dropped_frames = 0
         self._labels = {name: f"{name} {c.plugin.name!r}" for name, c in config.stages.items()}
         self.lanes = self._lanes(clock)
-        self.policy_worker = StageWorker("policy", clock)
+        self.policy_worker = (
+            self.lanes[0].worker if len(self.lanes) == 1 else StageWorker("policy", clock)
+        )
+        """With one camera the policy lives on its worker (its job ends with the decision)."""
         self._latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)
         self._tracking = any(lane.camera.tracker is not None for lane in self.lanes)
         """A tracker is handed the latency; without one it is not kept."""
@@ -237,7 +240,8 @@ class Pipeline:
         if len({bool(c.source.live) for c in cameras}) > 1:
             raise FencekitError("cameras: all live or all replays (a replay's clock is its file)")
         several = len(cameras) > 1
-        return [Lane(c, self._camera_labels(c), several, clock) for c in cameras]
+        policy = {"policy": self._labels["policy"]}
+        return [Lane(c, self._camera_labels(c) | policy, several, clock) for c in cameras]
 
     def _camera_labels(self, camera: Camera) -> dict[str, str]:
         """`detector 'yolov8-onnx'`: each perception stage by the plugin the config chose."""
@@ -540,10 +544,11 @@ class Pipeline:
         seen: list[Seen] = []
         faults.extend(problems)
         if faults == ([latched] if latched else []):  # any other fault means STOP anyway
-            seen = self._perceive(frames, deadline, faults, timings)
+            seen = self._perceive(frames, deadline, faults, timings, now)
         hits = [h for one in seen for h in one.hits]
         self._guard_solver()
-        decision, command = self._decide(index, now, hits, faults, timings, deadline, bound)
+        decision = self._policy_decision(seen, hits, now, faults, timings, deadline, bound)
+        decision, command = self._control(decision, index, now, faults, timings)
         self.fault_records.note(faults, now, index)
         if command is not None:
             decided = len(faults)
@@ -603,11 +608,19 @@ class Pipeline:
         deadline: float | None,
         faults: list[str],
         timings: dict[str, float],
+        now: float,
     ) -> list[Seen]:
-        """Every camera's chain, started together and collected in camera order."""
+        """Every camera's chain, started together and collected in camera order; one
+        camera's chain ends with the policy's decision (`faults` is [] or the latch here)."""
         latency = statistics.median(self._latencies) if self._latencies else 0.0
+        decide = None
+        if len(self.lanes) == 1:
+            policy, cause = self.stages.policy, "; ".join(faults) or None
+            decide = lambda hits: _policy_decision(policy, hits, now, cause)  # noqa: E731
         t0 = time.perf_counter()
-        tickets = [lane.start(f, latency) for lane, f in zip(self.lanes, frames, strict=True)]
+        tickets = [
+            lane.start(f, latency, decide) for lane, f in zip(self.lanes, frames, strict=True)
+        ]
         seen = [
             lane.finish(t, deadline, self._keep_waiting)
             for lane, t in zip(self.lanes, tickets, strict=True)
@@ -644,13 +657,23 @@ class Pipeline:
         faults: list[str],
         timings: dict[str, float],
     ) -> Decision | None:
-        """fn() on the policy's worker, guarded: any failure is a fault naming the plugin."""
+        """fn() on the policy's worker, guarded: any failure is a fault naming the plugin
+        (or, when the policy shares a busy camera worker, the stage that worker is stuck in,
+        unless the camera has said so this frame)."""
         label = self._labels["policy"]
+        lane = self.lanes[0]
+        shared = self.policy_worker is lane.worker
         t0 = time.perf_counter()
         try:
-            return self.policy_worker.call(fn, deadline, self._keep_waiting)
+            return self.policy_worker.call(
+                lane.policy_job(fn) if shared else fn, deadline, self._keep_waiting
+            )
         except RunEnded:
             raise
+        except StageBusy as exc:
+            stuck = lane.labels[lane.stage] if shared else label
+            if not any(f.startswith(f"{stuck} still busy") for f in faults):
+                faults.append(f"{stuck} {exc}")
         except StageHung as exc:
             faults.append(f"{label} {exc}")
         except ContractViolation as exc:
@@ -661,31 +684,45 @@ class Pipeline:
             timings["policy"] = (time.perf_counter() - t0) * 1e3
         return None
 
-    def _decide(
+    def _policy_decision(
         self,
-        index: int,
-        now: float,
+        seen: list[Seen],
         hits: list[ZoneHit],
+        now: float,
         faults: list[str],
         timings: dict[str, float],
         deadline: float | None,
         bound: float | None,
-    ) -> tuple[Decision, Command | None]:
-        s = self.stages
-        cause = "; ".join(faults) if faults else None
-        if cause is not None and bound is not None:
-            deadline = self.clock() + bound  # the policy must hear of the fault: its holds
-        decision = self._call_policy(
-            lambda: _policy_decision(s.policy, hits, now, cause),
-            deadline,
-            faults,
-            timings,
-        )
+    ) -> Decision:
+        """The policy's decision: the one the camera's job made, else asked now (with the
+        faults as the cause); STOP when it gives none, and it hears the faults later."""
+        decision = seen[0].decision if len(seen) == 1 else None
+        if decision is None and len(seen) == 1 and seen[0].policy_fault is not None:
+            faults.append(seen[0].policy_fault)
+        elif decision is None:
+            cause = "; ".join(faults) if faults else None
+            if cause is not None and bound is not None:
+                deadline = self.clock() + bound  # the policy must hear of the fault: its holds
+            policy = self.stages.policy
+            decision = self._call_policy(
+                lambda: _policy_decision(policy, hits, now, cause), deadline, faults, timings
+            )
         if decision is None:
             self._hear_later(faults)
-            decision = Decision(Mode.STOP, f"fault: {'; '.join(faults)}")
-        else:
-            self._unheard.clear()
+            return Decision(Mode.STOP, f"fault: {'; '.join(faults)}")
+        self._unheard.clear()
+        return decision
+
+    def _control(
+        self,
+        decision: Decision,
+        index: int,
+        now: float,
+        faults: list[str],
+        timings: dict[str, float],
+    ) -> tuple[Decision, Command | None]:
+        """The controller's command for the decision; a controller failure is a STOP."""
+        s = self.stages
         t1 = time.perf_counter()
         try:
             command = s.controller.step(decision, self.robot_state, index, now)

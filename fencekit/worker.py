@@ -34,6 +34,10 @@ class StageHung(StageFault):
     """The stage gave no answer by the deadline, or is still busy with an abandoned call."""
 
 
+class StageBusy(StageHung):
+    """The worker is still busy with an abandoned call: this one was not made."""
+
+
 @dataclass(slots=True)
 class _Outcome:
     generation: int
@@ -77,7 +81,7 @@ class StageWorker:
         with self._lock:
             if self._started is not None:
                 busy = self.clock() - self._started
-                raise StageHung(f"still busy with an abandoned call ({busy:.3f} s)")
+                raise StageBusy(f"still busy with an abandoned call ({busy:.3f} s)")
             self._generation += 1
             self._started = self.clock()
             if self._thread is None:

@@ -185,6 +185,10 @@ class Policy(PaperPolicy):
 
     def decide(self, hits: list[ZoneHit], now: float, fault: str | None) -> Any:
         action = self.script.policy.get(self.script.frame)
+        if action == "stall":
+            self.script.stalling.set()
+            self.script.stall.wait()
+            return Decision(Mode.NORMAL, "late")  # the dangerous late answer: discarded
         decision = super().decide(hits, now, fault)
         if action == "raise":
             raise ValueError("adversarial policy")
@@ -397,15 +401,17 @@ class FailSafe(RuleBasedStateMachine):
         self._push(self.clock(), True, detector="raise", policy="normal_always")
 
     @precondition(lambda self: not self.stopped and not self.stalled)
-    @rule()
-    def detector_hangs_past_the_bound(self) -> None:
+    @rule(stage=st.sampled_from(["detector", "policy"]))
+    def stage_hangs_past_the_bound(self, stage: str) -> None:
+        """With one camera the policy runs at the end of the camera's job: a hang there
+        is caught by the same deadline, and the policy hears of it once it is back."""
         self.script.stall.clear()
         self.script.stalling.clear()
         self.stalled = True
         self.starved = False
         index = self.index
         self.index += 1
-        self.script.detector[index] = "stall"
+        getattr(self.script, stage)[index] = "stall"
         self.in_order = self.clock()
         self.feed.items.put(Frame(PIXELS, index, self.clock()))
         wait_for(lambda: self.script.stalling.is_set() or not self.done.empty())
@@ -418,6 +424,7 @@ class FailSafe(RuleBasedStateMachine):
         assert result.decision.mode == Mode.STOP and self.robot.stopped
         if self.stalled:
             assert any("gave no answer" in f or "watchdog" in f for f in result.faults)
+            assert any(f.startswith(stage) for f in result.faults), result.faults
 
     @precondition(lambda self: not self.stopped)
     @rule()
@@ -447,7 +454,7 @@ class FailSafe(RuleBasedStateMachine):
 
     @precondition(lambda self: self.stalled and not self.stopped)
     @rule()
-    def hung_detector_comes_back(self) -> None:
+    def hung_stage_comes_back(self) -> None:
         self.script.stall.set()
         wait_for(lambda: not self.pipeline.lanes[0].worker.busy)
         self.stalled = False
