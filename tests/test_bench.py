@@ -181,3 +181,19 @@ def test_runtimes_section_is_every_setting_side_by_side_with_machine_and_load():
     assert "**18.0** / 36.0 ms | 2 of 60 |" in rows[0]
     assert "below the paper's 31.4 ms (Jetson Orin Nano GPU) in this run: " in text
     assert "in this run: openvino bf16 + f32 check." in text.replace("\n", " ")
+
+
+def test_runtimes_section_names_the_settings_this_cpu_cannot_run_and_the_extra_cpu():
+    from fencekit_tools.bench.report import runtimes_section
+
+    result = _runtime_result()
+    result["inference"]["skipped"] = ["openvino bf16", "openvino f16"]
+    result["machine"]["openvino_cpu"] = ["FP32", "INT8"]
+    e2e = result["end_to_end"]["openvino bf16 + f32 check"]["throughput"]
+    e2e["thread"] = {**e2e["thread"], "extra_cpu_ms_median": 2.5}
+    text = "\n".join(runtimes_section(result))
+    assert (
+        "Not run: openvino bf16, openvino f16 (this CPU's OpenVINO capabilities: FP32, INT8)"
+        in text
+    )
+    assert "| 2.5 / ? ms |" in text

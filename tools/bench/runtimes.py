@@ -76,6 +76,10 @@ CHECK = 0.1
 RECT = (384, 640)
 """Ultralytics' rect letterbox for a 16:9 frame (640x360 plus 2 x 12 pad rows): every shared
 clip is 16:9; 5040 anchors instead of 8400."""
+SMALL = (224, 384)
+"""A 16:9 frame at 384x216 (4 pad rows): about 20 ms per inference on a 2-core AVX2 CPU with no
+bf16, where nothing accurate is that fast; it is here to load the framework at the frame rate
+issue 11 names (~18 ms), and it is not offered as accurate."""
 
 
 SETTINGS = (
@@ -90,6 +94,7 @@ SETTINGS = (
     Setting("openvino bf16 384x640", "yolov8n_f32.onnx", "openvino", "bf16", RECT),
     Setting("openvino f16 384x640", "yolov8n_f32.onnx", "openvino", "f16", RECT),
     Setting("openvino bf16 + f32 check", "yolov8n_f32.onnx", "openvino", "bf16", None, CHECK),
+    Setting("openvino f32 224x384", "yolov8n_f32.onnx", "openvino", "f32", SMALL),
 )
 
 
@@ -314,6 +319,12 @@ def read_frames(
     return frames
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process so far, every thread (the runtime's included)."""
+    t = os.times()
+    return t.user + t.system
+
+
 def _median_ms(seconds: list[float]) -> float:
     return round(statistics.median(seconds) * 1e3, 2)
 
@@ -382,9 +393,9 @@ class EndToEnd:
         }
         return parse_config(data, load_registry())
 
-    def bare(self, frames: int) -> float:
+    def bare(self, frames: int) -> tuple[float, float]:
         """Frames per second of the runtime alone on pre-made tensors of the frames the
-        pipeline replays (the video from its start)."""
+        pipeline replays (the video from its start), and its CPU ms per frame."""
         from fencekit.pipeline import build_stages
 
         det: Any = build_stages(self.config()).detector
@@ -392,46 +403,52 @@ class EndToEnd:
         tensors = [det.preprocess(px).copy() for px in pixels]
         for tensor in tensors[:3]:  # warmed up, as the pipeline is
             det.run(tensor)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), _cpu_s()
         for tensor in tensors:
             det.run(tensor)
-        return len(tensors) / (time.perf_counter() - t0)
+        return len(tensors) / (time.perf_counter() - t0), (_cpu_s() - c0) / len(tensors) * 1e3
 
-    def pipeline(self, frames: int, capture_thread: bool) -> float:
+    def pipeline(self, frames: int, capture_thread: bool) -> tuple[float, float]:
         """Frames per second of the whole pipeline on the same video, decoding inline or in
-        the capture thread (which then also runs the detector's prepare step); timed from
-        the first frame's result to the last, so start-up is not counted."""
+        the capture thread (which then also runs the detector's prepare step), and its CPU
+        ms per frame (every thread); timed from the first frame's result to the last, so
+        start-up is not counted."""
         from fencekit.pipeline import Pipeline
 
-        done: list[float] = []
+        done: list[tuple[float, float]] = []
         pipeline = Pipeline(
             self.config(capture_thread),
             max_frames=frames + 1,
-            on_frame=lambda _: done.append(time.perf_counter()),
+            on_frame=lambda _: done.append((time.perf_counter(), _cpu_s())),
         )
         pipeline.stages.detector.detect(Frame(read_frames(self.shared, 1)[0], 0, 0.0))
         pipeline.run()
-        return (len(done) - 1) / (done[-1] - done[0])
+        (w0, c0), (w1, c1) = done[0], done[-1]
+        return (len(done) - 1) / (w1 - w0), (c1 - c0) / (len(done) - 1) * 1e3
 
     def throughput(self, rounds: int, frames: int) -> dict[str, Any]:
         """Bare loop, pipeline decoding inline, pipeline with the capture thread: in turn,
         in short rounds, because the shared machine's speed drifts within seconds."""
         rows = []
         for _ in range(rounds):
-            rows.append(
-                {
-                    "bare_fps": round(self.bare(frames), 2),
-                    "inline_fps": round(self.pipeline(frames, capture_thread=False), 2),
-                    "thread_fps": round(self.pipeline(frames, capture_thread=True), 2),
-                }
-            )
+            row = {}
+            for mode, run in (
+                ("bare", lambda: self.bare(frames)),
+                ("inline", lambda: self.pipeline(frames, capture_thread=False)),
+                ("thread", lambda: self.pipeline(frames, capture_thread=True)),
+            ):
+                fps, cpu_ms = run()
+                row[f"{mode}_fps"], row[f"{mode}_cpu_ms"] = round(fps, 2), round(cpu_ms, 3)
+            rows.append(row)
         out: dict[str, Any] = {"rounds": rows, "frames_per_round": frames}
         for mode in ("inline", "thread"):
             ratios = [r[f"{mode}_fps"] / r["bare_fps"] for r in rows]
+            extra = [r[f"{mode}_cpu_ms"] - r["bare_cpu_ms"] for r in rows]
             out[mode] = {
                 "ratio_median": round(statistics.median(ratios), 3),
                 "ratio_min": round(min(ratios), 3),
                 "ratio_max": round(max(ratios), 3),
+                "extra_cpu_ms_median": round(statistics.median(extra), 3),
             }
         out["bare_fps_median"] = round(statistics.median(r["bare_fps"] for r in rows), 2)
         return out
@@ -598,8 +615,9 @@ def speed_markdown(result: dict[str, Any]) -> str:
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "| setting | bare loop fps | pipeline / bare: capture thread + prepare | decode inline |",
-        "|---|---|---|---|",
+        "| setting | bare loop fps | pipeline / bare: capture thread + prepare | decode inline "
+        "| CPU per frame beyond the bare loop: capture thread / inline |",
+        "|---|---|---|---|---|",
     ]
     for name, e in result.get("end_to_end", {}).items():
         t = e["throughput"]
@@ -607,8 +625,16 @@ def speed_markdown(result: dict[str, Any]) -> str:
         lines.append(
             f"| {name} | {t['bare_fps_median']} | {th['ratio_median']} "
             f"({th['ratio_min']}–{th['ratio_max']}) | {il['ratio_median']} "
-            f"({il['ratio_min']}–{il['ratio_max']}) |"
+            f"({il['ratio_min']}–{il['ratio_max']}) | {th.get('extra_cpu_ms_median', '?')} / "
+            f"{il.get('extra_cpu_ms_median', '?')} ms |"
         )
+    skipped = result["inference"].get("skipped") or []
+    if skipped:
+        capabilities = ", ".join(result.get("machine", {}).get("openvino_cpu") or ["?"])
+        lines += [
+            "",
+            f"Not run: {', '.join(skipped)} (this CPU's OpenVINO capabilities: {capabilities}).",
+        ]
     return "\n".join(lines)
 
 
