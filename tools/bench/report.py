@@ -8,7 +8,9 @@ from typing import Any
 
 SECTION_DAY = "## 8. Memory over a simulated day"
 SECTION_RUNTIMES = "## 9. Runtimes side by side: onnxruntime and OpenVINO"
-KEPT_SECTIONS = {"day": SECTION_DAY, "runtimes": SECTION_RUNTIMES}
+SECTION_XEON = "## 10. Runtimes on a 2-core Xeon with AMX (2026-12-16)"
+"""Section 9 as measured where bf16 runs in hardware: a record, never re-measured."""
+KEPT_SECTIONS = {"day": SECTION_DAY, "runtimes": SECTION_RUNTIMES, "xeon": SECTION_XEON}
 """Sections a run without them keeps from the previous report (key in the results: heading)."""
 PAPER_SL_MS = {"immediate stop": 31.4, "zone-based": 32.7, "zone-based + SQP": 33.2}
 
