@@ -306,6 +306,47 @@ def nms(boxes: F32, scores: F32, classes: npt.NDArray[np.intp], iou: float) -> l
     return keep
 
 
+FEW_BOXES = 16
+"""Up to this many boxes of one class go back to the frame and through NMS as float32
+scalars in Python, which costs less than numpy calls right after an inference."""
+_ZERO, _TWO, _EPSILON = np.float32(0), np.float32(2), np.float32(1e-9)
+
+
+_Box32 = tuple[np.float32, np.float32, np.float32, np.float32]
+
+
+def _nms_one_class(boxes: list[_Box32], scores: list[float], iou: np.float32) -> list[int]:
+    """`nms` of a few boxes of one class in numpy float32 scalars, op for op (`scores` are
+    float32 values, `iou` the threshold as float32, as numpy compares it with a float32
+    array): a few boxes cost less this way than in numpy calls."""
+    areas = [_positive(x2 - x1) * _positive(y2 - y1) for x1, y1, x2, y2 in boxes]
+    order = sorted(range(len(boxes)), key=lambda i: -scores[i])
+    keep: list[int] = []
+    while order:
+        i, rest = order[0], order[1:]
+        keep.append(i)
+        x1, y1, x2, y2 = boxes[i]
+        order = []
+        for r in rest:
+            rx1, ry1, rx2, ry2 = boxes[r]
+            iw = (x2 if x2 < rx2 else rx2) - (x1 if x1 > rx1 else rx1)
+            ih = (y2 if y2 < ry2 else ry2) - (y1 if y1 > ry1 else ry1)
+            inter = _positive(iw) * _positive(ih)
+            union = areas[i] + areas[r] - inter
+            if inter / (union if union > _EPSILON else _EPSILON) <= iou:
+                order.append(r)
+    return keep
+
+
+def _positive(value: np.float32) -> np.float32:
+    return value if value > _ZERO else _ZERO
+
+
+def _clip(value: np.float32, limit: np.float32) -> np.float32:
+    value = value if value > _ZERO else _ZERO
+    return value if value < limit else limit
+
+
 # --- model inspection ---
 
 
@@ -367,6 +408,11 @@ def _frame_error(pixels: object) -> str | None:
     if pixels.shape[0] == 0 or pixels.shape[1] == 0:
         return f"empty frame {pixels.shape}"
     return None
+
+
+def _float32(values: list[float]) -> list[float]:
+    """Rounded to float32, as `astype(np.float32)` rounds them."""
+    return np.array(values, np.float32).tolist()
 
 
 def _raw_threshold(tau: float, logits: bool) -> float:
@@ -456,7 +502,9 @@ class YoloV8Detector:
         first = 4 + settings.classes[0]
         self._wanted_rows: Any = first if self._single_class else np.unique(self._classes) + 4
         """A row index (a view, no copy) for one class, else the rows of every wanted class."""
+        self._nms_iou = np.float32(settings.nms_iou)
         self._unmaps: dict[tuple[int, int], tuple[F32, F32, F32]] = {}
+        self._unmap_scalar_cache: dict[tuple[int, int], tuple[tuple[np.float32, ...], ...]] = {}
         self._log_start()
 
     # --- start-up ---
@@ -705,8 +753,11 @@ class YoloV8Detector:
         propagate into it; +Inf passes the threshold), the candidates' columns in full.
 
         It runs right after the inference has evicted the caches, where each numpy call costs
-        10-100 us, so it makes as few as it can: the wanted row is a view (one class) and is
-        read twice (min, threshold), the candidates' columns are gathered once.
+        20-40 us, so it makes as few as it can: the wanted row is a view (one class) and is
+        read twice (min, threshold) and the candidates' columns are gathered once. A few
+        float32 candidates of one class (the usual frame) then go on as Python floats and
+        float32 scalars (`_decode_few`), any others in numpy (`_decode_arrays`); both give bit
+        for bit the decode before them (tests/test_decode_speed_exact.py).
         """
         return self._decode(raw_output, frame_shape, self._tau_raw)
 
@@ -714,42 +765,122 @@ class YoloV8Detector:
         self, raw_output: object, frame_shape: tuple[int, ...], tau_raw: float
     ) -> list[Detection]:
         out = self._checked(raw_output)
+        idx = self._candidate_columns(out, tau_raw)
+        if idx.size == 0:
+            return []
+        columns = out.take(idx, axis=1)
+        if self._single_class and idx.size <= FEW_BOXES and columns.dtype == np.float32:
+            return self._decode_few(out, columns, frame_shape)
+        return self._decode_arrays(out, columns, frame_shape)
+
+    def _candidate_columns(self, out: F32, tau_raw: float) -> npt.NDArray[np.intp]:
+        """Columns where a wanted class scores > tau_raw, after the wanted rows' NaN/Inf check
+        (their minimum: NaN and -Inf propagate into it; +Inf becomes a candidate)."""
         wanted = out[self._wanted_rows]
         if not math.isfinite(wanted.min()):
             raise self._non_finite(out)
         above = wanted > tau_raw
-        idx = np.flatnonzero(above if self._single_class else above.any(axis=0))
-        if idx.size == 0:
-            return []
-        columns = out[:, idx]
+        return (above if self._single_class else above.any(axis=0)).nonzero()[0]
+
+    def _decode_arrays(
+        self, out: F32, columns: F32, frame_shape: tuple[int, ...]
+    ) -> list[Detection]:
+        """Any candidates, in numpy. A kept candidate's best score is > tau_raw without
+        comparing again: it is at least the wanted score that made the column a candidate."""
         if not np.isfinite(columns).all():
             raise self._non_finite(out)
         candidates = columns[4:]
         if self.score_mode == "probabilities" and (
             candidates.max() > 1.0 or candidates.min() < 0.0
         ):
-            raise StageFault(
-                f"yolov8-onnx: scores outside [0, 1] ({candidates.min():.3g}.."
-                f"{candidates.max():.3g}) from a model whose scores are probabilities"
-            )
+            raise self._out_of_range(candidates)
         cls = candidates.argmax(axis=0)
-        best = candidates[cls, np.arange(idx.size)]
-        keep = self._class_mask[cls] & (best > tau_raw)
+        best = candidates[cls, np.arange(cls.size)]
+        keep = self._class_mask[cls]
         if not keep.any():
             return []
-        cls, best = cls[keep], best[keep]
-        conf = best.astype(np.float64)
-        if self.score_mode == "logits":
-            conf = 1.0 / (1.0 + np.exp(-conf))
+        cls, conf = cls[keep], self._confidences(best[keep].tolist())
         boxes = self._to_frame(columns[:4, keep].astype(np.float32, copy=False), frame_shape)
-        kept = nms(boxes, conf.astype(np.float32), cls, self.settings.nms_iou)
-        return [self._detection(boxes[i], float(conf[i]), int(cls[i])) for i in kept]
+        kept = nms(boxes, np.array(conf, np.float32), cls, self.settings.nms_iou)
+        return [self._detection(boxes[i].tolist(), conf[i], int(cls[i])) for i in kept]
+
+    def _decode_few(self, out: F32, columns: F32, frame_shape: tuple[int, ...]) -> list[Detection]:
+        """A few float32 candidates of one wanted class, the usual frame: as few numpy calls
+        as `_decode_arrays` gives the same answer with, then Python floats (exact copies of
+        float32 values) and float32 scalars.
+
+        The scores' minimum and per-column maximum are NaN/Inf checks as well (NaN
+        propagates into both, -Inf shows in the minimum, +Inf in a maximum); the box rows
+        are summed as Python floats, which cannot overflow from float32 values. The best
+        class is c when c's score is its column's maximum and every class before c scores
+        less: argmax takes the first of tied maxima.
+        """
+        scores = columns[4:]
+        low, top = scores.min(), scores.max(axis=0).tolist()
+        cxcywh = columns[:4].T.tolist()
+        high = max(top) if math.isfinite(low) else math.nan
+        if not (math.isfinite(high) and math.isfinite(sum(map(sum, cxcywh)))):
+            raise self._non_finite(out)
+        if self.score_mode == "probabilities" and (high > 1.0 or low < 0.0):
+            raise self._out_of_range(scores)
+        c = self._wanted_rows - 4
+        wanted = columns[self._wanted_rows].tolist()
+        earlier = scores[:c].max(axis=0).tolist() if c else [-math.inf] * len(top)
+        keep = [
+            j for j, (w, t, e) in enumerate(zip(wanted, top, earlier, strict=True)) if w == t > e
+        ]
+        if not keep:
+            return []
+        conf = self._confidences([wanted[j] for j in keep])
+        boxes = self._few_to_frame([cxcywh[j] for j in keep], frame_shape)
+        nms_scores = conf if self.score_mode == "probabilities" else _float32(conf)
+        kept = _nms_one_class(boxes, nms_scores, self._nms_iou)
+        return [self._detection([float(v) for v in boxes[i]], conf[i], c) for i in kept]
+
+    @staticmethod
+    def _out_of_range(candidates: F32) -> StageFault:
+        return StageFault(
+            f"yolov8-onnx: scores outside [0, 1] ({candidates.min():.3g}.."
+            f"{candidates.max():.3g}) from a model whose scores are probabilities"
+        )
+
+    def _confidences(self, best: list[float]) -> list[float]:
+        """The kept scores as probabilities; logits go through the same float64 numpy sigmoid
+        as ever (math.exp need not round as np.exp does)."""
+        if self.score_mode != "logits":
+            return best
+        conf = np.array(best, np.float64)
+        return (1.0 / (1.0 + np.exp(-conf))).tolist()
+
+    def _few_to_frame(
+        self, cxcywh: list[list[float]], frame_shape: tuple[int, ...]
+    ) -> list[_Box32]:
+        """`_to_frame` of a few boxes in numpy float32 scalars, op for op: cheaper than its
+        numpy calls. The clip returns the bound when equal to it, as np.clip's vector loop
+        does (+0.0 for -0.0)."""
+        h, w = int(frame_shape[0]), int(frame_shape[1])
+        (left, top, _, _), (scale_x, scale_y, _, _), (right, bottom, _, _) = self._unmap_scalars(
+            h, w
+        )
+        boxes = []
+        for cx_, cy_, w_, h_ in cxcywh:
+            cx, cy = np.float32(cx_), np.float32(cy_)
+            half_w, half_h = np.float32(w_) / _TWO, np.float32(h_) / _TWO
+            boxes.append(
+                (
+                    _clip((cx - half_w - left) / scale_x, right),
+                    _clip((cy - half_h - top) / scale_y, bottom),
+                    _clip((cx + half_w - left) / scale_x, right),
+                    _clip((cy + half_h - top) / scale_y, bottom),
+                )
+            )
+        return boxes
 
     def _to_frame(self, cxcywh: F32, frame_shape: tuple[int, ...]) -> F32:
         """(4, k) cx, cy, w, h in input pixels -> (k, 4) x1, y1, x2, y2 in frame pixels."""
         h, w = int(frame_shape[0]), int(frame_shape[1])
         offset, scale, limit = self._unmap(h, w)
-        centre, half = cxcywh[:2], cxcywh[2:] / 2
+        centre, half = cxcywh[:2], cxcywh[2:] / np.float32(2)
         corners = np.concatenate([centre - half, centre + half])
         corners -= offset
         corners /= scale
@@ -769,9 +900,18 @@ class YoloV8Detector:
             )
         return maps
 
-    def _detection(self, box: F32, score: float, class_id: int) -> Detection:
+    def _unmap_scalars(self, h: int, w: int) -> tuple[tuple[np.float32, ...], ...]:
+        """`_unmap`'s columns as float32 scalars, for `_few_to_frame`."""
+        maps = self._unmap_scalar_cache.get((h, w))
+        if maps is None:
+            maps = self._unmap_scalar_cache[(h, w)] = tuple(
+                tuple(column[:, 0]) for column in self._unmap(h, w)
+            )
+        return maps
+
+    def _detection(self, box: list[float], score: float, class_id: int) -> Detection:
         label = (self.names or {}).get(class_id, f"class{class_id}")
-        x1, y1, x2, y2 = (float(v) for v in box)
+        x1, y1, x2, y2 = box
         return Detection(x1, y1, x2, y2, score, class_id, label)
 
     def detect(self, frame: Frame) -> list[Detection]:
