@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import errno
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
 
@@ -128,10 +129,10 @@ class FaultyEvents(_Wrapper):
         """Every event is built, so a drill fires whether or not the sink keeps it."""
         return True
 
-    def emit(self, event: dict[str, Any], changed: bool) -> None:
-        if self._active(event["frame"]) is not None:
+    def emit(self, event: Callable[[], dict[str, Any]], changed: bool, frame: int) -> None:
+        if self._active(frame) is not None:
             raise OSError(errno.ENOSPC, "injected: No space left on device")
-        self._inner.emit(event, changed)
+        self._inner.emit(event, changed, frame)
 
 
 WRAPPERS: dict[str, type[_Wrapper]] = {

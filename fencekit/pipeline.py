@@ -294,7 +294,7 @@ class Pipeline:
                 self._close_sources()
         finally:
             self._ended = True
-            self.events.close()
+            self._close_events()
             self._end_records(end_reason)
             self.audit.close()
             if self.views is not None:
@@ -312,6 +312,15 @@ class Pipeline:
                 for lane in self.lanes
             }
         return summary
+
+    def _close_events(self) -> None:
+        """The last events are written; a failure now (the robot is stopped) is recorded."""
+        try:
+            self.events.close()
+        except OSError as exc:
+            cause = f"event sink failed: {exc}"
+            log.critical("%s (at the end of the run)", cause)
+            self._audit_or_log("fault", cause=cause, t=self.robot_state.t, frame=-1)
 
     def _stop_halter(self, halter: threading.Thread) -> None:
         """The loop is over: the stop thread ends (a halt it is sending finishes first), so
@@ -911,7 +920,8 @@ class Pipeline:
         t0 = time.perf_counter()
         try:
             if self.events.wants(changed):
-                self.events.emit(frame_event(r), changed)
+                timings = dict(r.timings_ms)  # the event's own: "events" is added below
+                self.events.emit(lambda: frame_event(r, timings), changed, r.frame.index)
         except OSError as exc:
             cause = f"event sink failed: {exc}"
             log.critical("%s; stopping", cause)
@@ -921,7 +931,9 @@ class Pipeline:
         r.timings_ms["events"] = (time.perf_counter() - t0) * 1e3
 
 
-def frame_event(r: FrameResult) -> dict[str, Any]:
+def frame_event(r: FrameResult, timings_ms: dict[str, float] | None = None) -> dict[str, Any]:
+    """The frame's JSON event; `timings_ms` stands for r.timings_ms when given."""
+    timings_ms = r.timings_ms if timings_ms is None else timings_ms
     index = {id(d): i for i, d in enumerate(r.detections)}
     detections = [d.as_dict() for d in r.detections]
     for d, camera in zip(detections, r.camera_of, strict=False):
@@ -938,7 +950,7 @@ def frame_event(r: FrameResult) -> dict[str, Any]:
         "command": r.command.as_dict() if r.command else None,
         "robot": r.robot.as_dict(),
         "faults": r.faults,
-        "timings_ms": {k: round(v, 3) for k, v in r.timings_ms.items()},
+        "timings_ms": {k: round(v, 3) for k, v in (timings_ms or {}).items()},
     }
     if r.cameras:
         event["cameras"] = {

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import json
 import math
+import queue
 import sys
+import threading
 from array import array
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
@@ -14,10 +17,19 @@ import numpy as np
 
 from fencekit.types import Mode
 
+EVENT_BACKLOG = 16
+"""Events the writer may be behind by; the loop then waits for it (an event is never
+dropped), so a slow disk holds at most this many frames' results in memory."""
+
 
 class EventSink:
-    """Writes JSON lines to a file or stdout; `every='change'` keeps only mode changes,
-    commands and faults."""
+    """Writes JSON lines to a file or stdout on a thread of its own; `every='change'` keeps
+    only mode changes, commands and faults.
+
+    The loop hands each frame's event over as a function that builds it, so building and
+    encoding it is off the loop (about 0.1 ms a frame after an inference). A write that
+    failed is raised by the next `emit`, and by `close` when no emit came after it.
+    """
 
     def __init__(self, target: str | None, every: str = "frame"):
         self.every = every
@@ -29,22 +41,59 @@ class EventSink:
             Path(target).parent.mkdir(parents=True, exist_ok=True)
             self._out = open(target, "w", encoding="utf-8")  # noqa: SIM115 - closed in close()
             self._owned = True
+        self._events: queue.Queue[Callable[[], dict[str, Any]] | None] = queue.Queue(EVENT_BACKLOG)
+        self._failure: BaseException | None = None
+        self._failed = False
+        self._writer: threading.Thread | None = None
 
     def wants(self, changed: bool) -> bool:
         """Whether a frame's event would be written: the loop builds it only then."""
         return self._out is not None and (self.every == "frame" or changed)
 
-    def emit(self, event: dict[str, Any], changed: bool) -> None:
+    def emit(self, event: Callable[[], dict[str, Any]], changed: bool, frame: int) -> None:
+        """Queue `event()` for writing; raises (OSError) what an earlier write raised."""
         if self._out is None or not self.wants(changed):
             return
-        self._out.write(json.dumps(event, separators=(",", ":")) + "\n")
+        self._raise_failure()
+        if self._writer is None:
+            self._writer = threading.Thread(
+                target=self._write, args=(self._out,), name="fencekit-events", daemon=True
+            )
+            self._writer.start()
+        self._events.put(event)
+
+    def _write(self, out: IO[str]) -> None:
+        while (event := self._events.get()) is not None:
+            if self._failure is None and not self._failed:
+                try:
+                    out.write(json.dumps(event(), separators=(",", ":")) + "\n")
+                except BaseException as exc:  # the loop raises it at its next emit
+                    self._failure = exc
+
+    def _raise_failure(self) -> None:
+        """Raise a write failure, once."""
+        failure, self._failure = self._failure, None
+        if failure is None:
+            return
+        self._failed = True  # the writer goes on draining without writing
+        if isinstance(failure, OSError):
+            raise failure
+        raise OSError(f"event writer failed: {type(failure).__name__}: {failure}") from failure
 
     def close(self) -> None:
+        """Write what is queued, then flush and close; raises a write failure no emit raised."""
+        if self._writer is not None:
+            self._events.put(None)
+            self._writer.join()
+            self._writer = None
         if self._out is not None:
-            self._out.flush()
-            if self._owned:
-                self._out.close()
-            self._out = None
+            out, self._out = self._out, None
+            try:
+                out.flush()
+            finally:
+                if self._owned:
+                    out.close()
+        self._raise_failure()
 
 
 class TimingHistogram:

@@ -86,7 +86,14 @@ def test_pipeline_slows_stops_and_resumes_the_emulated_arm(emu: EmulatorProcess,
     normal, slow = speed(0.5, 3.0), speed(3.6, 5.0)
     assert normal > 0.2 and slow < 0.75 * normal, (normal, slow)
     assert speed(5.4, 7.4) < 1e-3, "the arm is at standstill while the person is in critical"
-    assert speed(7.6, 9.0) > 0.05, "it resumes toward the same target"
+    moves = [e for e in emu.history()["events"] if e[1] in ("movej", "stopj")]
+    stops = [i for i, e in enumerate(moves) if e[1] == "stopj" and 0 < i < len(moves) - 1]
+    assert stops, moves
+    before, after = moves[stops[0] - 1], moves[stops[0] + 1]  # around the critical STOP
+    assert after[1] == "movej" and after[2]["q"] == before[2]["q"], (
+        "it resumes toward the same target (on order and state: on a loaded machine the "
+        "emulator's clock lags, and the leg may have ended before the STOP)"
+    )
     assert speed(9.5, 12.5) > slow, "and returns to normal speed"
     programs = emu.history()["programs"]
     texts = " ".join(str(p) for p in programs)

@@ -558,10 +558,11 @@ LOST = {
     "openvino bf16 384x640": 4,
     "openvino f16 384x640": 1,
     "openvino bf16 + f32 check": 0,
+    "openvino f32 224x384": 21,
 }
 """Frames of the shared footage (1498) where the setting has no person above 0.65 and the
-reference has one (`--accuracy`, 2026-12-16, docs/DETECTOR.md); an f32-checked setting
-checks at the threshold it runs at."""
+reference has one (`--accuracy`, 2026-12-16, and 2026-12-19 for 224x384, docs/DETECTOR.md);
+an f32-checked setting checks at the threshold it runs at."""
 
 
 def speed(
