@@ -107,29 +107,35 @@ def test_a_policy_failure_is_the_policys_not_the_cameras(answer: Any, says: str)
     assert seen.policy_fault is not None and seen.policy_fault.startswith(f"policy 'test' {says}")
 
 
-def test_a_job_the_loop_stopped_waiting_for_never_asks_the_policy() -> None:
+def hung_job() -> tuple[Lane, Policy, threading.Event, int]:
+    """A lane whose job is stuck in the detector until the gate opens, and its ticket."""
     gate = threading.Event()
     detector = Detector(gate=gate)
     one, decide = lane(detector), Policy()
     ticket = one.start(Frame(PIXELS, 0, 0.0), 0.0, decide)
-    assert detector.started.wait(FAR)
-    seen = one.finish(ticket, time.monotonic() + 0.05, never)
-    assert seen.fault is not None and "gave no answer" in seen.fault
-    assert seen.fault.startswith("detector 'test'")
-    gate.set()
+    assert isinstance(ticket, int) and detector.started.wait(FAR)
+    return one, decide, gate, ticket
+
+
+def wait_idle(one: Lane) -> None:
     deadline = time.monotonic() + FAR
     while one.worker.busy and time.monotonic() < deadline:
         time.sleep(0.002)
     assert not one.worker.busy
+
+
+def test_a_job_the_loop_stopped_waiting_for_never_asks_the_policy() -> None:
+    one, decide, gate, ticket = hung_job()
+    seen = one.finish(ticket, time.monotonic() + 0.05, never)
+    assert seen.fault is not None and "gave no answer" in seen.fault
+    assert seen.fault.startswith("detector 'test'")
+    gate.set()
+    wait_idle(one)
     assert decide.calls == [], "the late answer reached the policy"
 
 
 def test_a_stop_request_while_waiting_also_keeps_the_late_answer_from_the_policy() -> None:
-    gate = threading.Event()
-    detector = Detector(gate=gate)
-    one, decide = lane(detector), Policy()
-    ticket = one.start(Frame(PIXELS, 0, 0.0), 0.0, decide)
-    assert detector.started.wait(FAR)
+    one, decide, gate, ticket = hung_job()
 
     def stop() -> None:
         raise KeyboardInterrupt("stop requested")
@@ -137,7 +143,5 @@ def test_a_stop_request_while_waiting_also_keeps_the_late_answer_from_the_policy
     with pytest.raises(KeyboardInterrupt):
         one.finish(ticket, None, stop)
     gate.set()
-    deadline = time.monotonic() + FAR
-    while one.worker.busy and time.monotonic() < deadline:
-        time.sleep(0.002)
+    wait_idle(one)
     assert decide.calls == []
