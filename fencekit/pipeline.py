@@ -950,7 +950,7 @@ def frame_event(r: FrameResult, timings_ms: dict[str, float] | None = None) -> d
         "command": r.command.as_dict() if r.command else None,
         "robot": r.robot.as_dict(),
         "faults": r.faults,
-        "timings_ms": {k: round(v, 3) for k, v in (timings_ms or {}).items()},
+        "timings_ms": {k: round(v, 3) for k, v in timings_ms.items()},
     }
     if r.cameras:
         event["cameras"] = {
