@@ -129,10 +129,16 @@ class FaultyEvents(_Wrapper):
         """Every event is built, so a drill fires whether or not the sink keeps it."""
         return True
 
-    def emit(self, event: Callable[[], dict[str, Any]], changed: bool, frame: int) -> None:
+    def emit(
+        self,
+        event: Callable[[], dict[str, Any]],
+        changed: bool,
+        frame: int,
+        keep_waiting: Callable[[], None],
+    ) -> None:
         if self._active(frame) is not None:
             raise OSError(errno.ENOSPC, "injected: No space left on device")
-        self._inner.emit(event, changed, frame)
+        self._inner.emit(event, changed, frame, keep_waiting)
 
 
 WRAPPERS: dict[str, type[_Wrapper]] = {

@@ -921,7 +921,8 @@ class Pipeline:
         try:
             if self.events.wants(changed):
                 timings = dict(r.timings_ms)  # the event's own: "events" is added below
-                self.events.emit(lambda: frame_event(r, timings), changed, r.frame.index)
+                build = lambda: frame_event(r, timings)  # noqa: E731
+                self.events.emit(build, changed, r.frame.index, self._keep_waiting)
         except OSError as exc:
             cause = f"event sink failed: {exc}"
             log.critical("%s; stopping", cause)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import queue
@@ -20,6 +21,14 @@ from fencekit.types import Mode
 EVENT_BACKLOG = 16
 """Events the writer may be behind by; the loop then waits for it (an event is never
 dropped), so a slow disk holds at most this many frames' results in memory."""
+WAIT_S = 0.1
+"""How often a loop waiting on a full backlog looks for a stop request."""
+CLOSE_WAIT_S = 2.0
+"""How long closing waits for the writer: a hung disk must not keep a stopped run alive."""
+
+
+def _go_on() -> None:
+    return None
 
 
 class EventSink:
@@ -28,7 +37,10 @@ class EventSink:
 
     The loop hands each frame's event over as a function that builds it, so building and
     encoding it is off the loop (about 0.1 ms a frame after an inference). A write that
-    failed is raised by the next `emit`, and by `close` when no emit came after it.
+    failed is raised by the next `emit`, and by `close` when no emit came after it. A write
+    that hangs holds the loop once the backlog is full (the watchdog then halts the arm);
+    a stop request ends that wait, and `close` gives up on the writer after CLOSE_WAIT_S,
+    raising how many events were not written.
     """
 
     def __init__(self, target: str | None, every: str = "frame"):
@@ -50,8 +62,17 @@ class EventSink:
         """Whether a frame's event would be written: the loop builds it only then."""
         return self._out is not None and (self.every == "frame" or changed)
 
-    def emit(self, event: Callable[[], dict[str, Any]], changed: bool, frame: int) -> None:
-        """Queue `event()` for writing; raises (OSError) what an earlier write raised."""
+    def emit(
+        self,
+        event: Callable[[], dict[str, Any]],
+        changed: bool,
+        frame: int,
+        keep_waiting: Callable[[], None] = _go_on,
+    ) -> None:
+        """Queue `event()` for writing; raises (OSError) what an earlier write raised.
+
+        On a full backlog it waits, calling `keep_waiting` every WAIT_S (it may raise: a
+        stop request)."""
         if self._out is None or not self.wants(changed):
             return
         self._raise_failure()
@@ -60,7 +81,12 @@ class EventSink:
                 target=self._write, args=(self._out,), name="fencekit-events", daemon=True
             )
             self._writer.start()
-        self._events.put(event)
+        while True:
+            try:
+                self._events.put(event, timeout=WAIT_S)
+                return
+            except queue.Full:
+                keep_waiting()
 
     def _write(self, out: IO[str]) -> None:
         while (event := self._events.get()) is not None:
@@ -81,11 +107,19 @@ class EventSink:
         raise OSError(f"event writer failed: {type(failure).__name__}: {failure}") from failure
 
     def close(self) -> None:
-        """Write what is queued, then flush and close; raises a write failure no emit raised."""
+        """Write what is queued, then flush and close; raises a write failure no emit raised,
+        or, when the writer hangs, how many events it did not write."""
         if self._writer is not None:
-            self._events.put(None)
-            self._writer.join()
-            self._writer = None
+            writer, self._writer = self._writer, None
+            with contextlib.suppress(queue.Full):
+                self._events.put(None, timeout=CLOSE_WAIT_S)
+            writer.join(timeout=CLOSE_WAIT_S)
+            if writer.is_alive():  # stuck in a write: its file is left to it
+                self._out = None
+                raise OSError(
+                    f"event writer hung for {CLOSE_WAIT_S:g} s at the end; "
+                    f"{self._events.qsize()} queued events not written"
+                )
         if self._out is not None:
             out, self._out = self._out, None
             try:

@@ -146,3 +146,97 @@ def test_a_pipeline_writing_to_a_full_disk_halts_and_ends(tmp_path: Path) -> Non
     robot = [json.loads(line) for line in (tmp_path / "robot.jsonl").read_text().splitlines()]
     assert any(r.get("halt", "").startswith("event sink failed") for r in robot)
     assert robot[-1]["command"]["mode"] == "stop"
+
+
+class StuckDisk:
+    """A FIFO whose reader opens it and never reads: once the pipe's buffer is full, every
+    write blocks, as on a hung network disk. `release` drains it so the writer can end."""
+
+    def __init__(self, tmp_path: Path):
+        self.path = tmp_path / "stuck.fifo"
+        os.mkfifo(self.path)
+        self.opened = threading.Event()
+        self.go = threading.Event()
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self) -> None:
+        with open(self.path, "rb") as f:
+            self.opened.set()
+            self.go.wait(120)
+            while f.read(65536):
+                pass
+
+    def release(self) -> None:
+        self.go.set()
+        self.reader.join(timeout=1)  # it reads on until the writer ends (a daemon)
+
+
+def test_a_hung_disk_holds_the_loop_until_a_stop_and_close_gives_up(tmp_path: Path) -> None:
+    from fencekit import telemetry
+
+    disk = StuckDisk(tmp_path)
+    sink = EventSink(str(disk.path))
+    stop = threading.Event()
+
+    def keep_waiting() -> None:
+        if stop.is_set():
+            raise RuntimeError("stop requested")
+
+    try:
+        stop.set()  # keep_waiting is only called once the backlog is full
+        with pytest.raises(RuntimeError, match="stop requested"):
+            for frame in range(100_000):
+                event = lambda frame=frame: {"frame": frame, "pad": "x" * 1000}  # noqa: E731
+                sink.emit(event, False, frame, keep_waiting)
+        assert sink._events.full() and frame < 1000, frame
+        t0 = time.monotonic()
+        with pytest.raises(OSError, match=r"event writer hung .* queued events not written"):
+            sink.close()
+        assert time.monotonic() - t0 < 2 * telemetry.CLOSE_WAIT_S + 5
+    finally:
+        disk.release()
+
+
+def test_a_stop_during_a_hung_event_write_ends_the_run(tmp_path: Path) -> None:
+    from fencekit.audit import read_audit
+    from fencekit.config import parse_config
+    from fencekit.pipeline import Pipeline
+    from fencekit.registry import load_registry
+
+    disk = StuckDisk(tmp_path)
+    config = parse_config(
+        {
+            "source": {"plugin": "scenario", "path": str(SCENARIO), "duration": 3600},
+            "detector": "simulated",
+            "robot": {"plugin": "log", "output": str(tmp_path / "robot.jsonl")},
+            "telemetry": {
+                "events": str(disk.path),
+                "summary": False,
+                "audit": str(tmp_path / "audit.jsonl"),
+            },
+        },
+        load_registry(),
+    )
+    pipeline = Pipeline(config)
+    summaries: list[dict[str, Any]] = []
+    run = threading.Thread(target=lambda: summaries.append(pipeline.run()), daemon=True)
+    try:
+        run.start()
+        deadline = time.monotonic() + 60
+        while not pipeline.events._events.full() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert pipeline.events._events.full(), "the loop never filled the backlog"
+        frames = pipeline.stats.frames
+        time.sleep(0.3)
+        assert pipeline.stats.frames - frames <= 1, "the loop went on past a full backlog"
+        pipeline.request_stop("operator")
+        run.join(timeout=30)
+        assert not run.is_alive(), "the run did not end"
+    finally:
+        disk.release()
+    assert summaries and summaries[0]["end"] == "operator"
+    robot = [json.loads(line) for line in (tmp_path / "robot.jsonl").read_text().splitlines()]
+    assert robot[-1]["command"]["mode"] == "stop"
+    records, _ = read_audit(tmp_path / "audit.jsonl")
+    assert any("event writer hung" in str(r.get("cause", "")) for r in records)
