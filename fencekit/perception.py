@@ -77,8 +77,6 @@ class Lane:
         self.stage = "detector"
         """The stage the chain is in (or was in, when it hung)."""
         self.capture: CaptureThread | None = None
-        self._abandoned = [False]
-        """The running job's flag: set when the loop stopped waiting for it."""
         self.last_live_capture = -math.inf
         self.frames = 0
         self.faults = 0
@@ -100,11 +98,11 @@ class Lane:
         """Hand the frame to the worker; a ticket, or the fault if the worker is stuck.
 
         `decide` (the policy on the hits) runs at the end of the job when no stage failed,
-        unless the job was abandoned by then: a late answer must not feed the policy.
+        unless the loop has stopped waiting for the job: a late answer must not feed the
+        policy.
         """
-        self._abandoned = abandoned = [False]
         try:
-            return self.worker.start(lambda: self._chain(frame, latency_s, decide, abandoned))
+            return self.worker.start(lambda: self._chain(frame, latency_s, decide))
         except StageHung as exc:
             return Seen(fault=f"{self.labels[self.stage]} {exc}")
 
@@ -121,15 +119,11 @@ class Lane:
         try:
             seen = self.worker.wait(ticket, deadline, keep_waiting)
         except StageHung as exc:
-            self._abandoned[0] = True
             stage = self.stage
             waited = {self.key(TIMING_KEYS[stage]): (time.perf_counter() - t0) * 1e3}
             return self._count(Seen(timings=waited, fault=f"{self.labels[stage]} {exc}"))
         except StageFault as exc:  # a BaseException the plugin raised, handed over
             return self._count(Seen(fault=f"{self.labels[self.stage]} raised {what(exc)}"))
-        except BaseException:
-            self._abandoned[0] = True  # a stop request: the wait is over
-            raise
         assert isinstance(seen, Seen)
         return self._count(seen)
 
@@ -154,7 +148,6 @@ class Lane:
         frame: Frame,
         latency_s: float,
         decide: Callable[[list[ZoneHit]], Decision] | None,
-        abandoned: list[bool],
     ) -> Seen:
         """detect -> track -> zone (-> policy), on the worker; every answer checked, every
         stage timed."""
@@ -184,7 +177,7 @@ class Lane:
             seen.fault = f"{self.labels[self.stage]} returned {exc}"
         except Exception as exc:
             seen.fault = f"{self.labels[self.stage]} raised {what(exc)}"
-        if decide is not None and seen.fault is None and not abandoned[0]:
+        if decide is not None and seen.fault is None and self.worker.still_wanted():
             self._decide(decide, seen)
         return seen
 

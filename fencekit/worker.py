@@ -56,7 +56,15 @@ class StageWorker:
         self._generation = 0
         self._started: float | None = None
         """Clock time the running call started; None when the worker is free."""
+        self._running = 0
+        """The generation of the call running now (0: none yet)."""
         self._thread: threading.Thread | None = None
+
+    def still_wanted(self) -> bool:
+        """Called from inside a running call: whether the loop still waits for its answer
+        (False once the call was abandoned), so a job can skip work nobody will use."""
+        with self._lock:
+            return self._running == self._generation
 
     @property
     def busy(self) -> bool:
@@ -145,6 +153,7 @@ class StageWorker:
                 if generation != self._generation:  # abandoned before it started
                     self._started = None
                     continue
+                self._running = generation
             value: object = None
             error: BaseException | None = None
             try:
