@@ -243,3 +243,41 @@ def test_source_plugins_import_no_cv2_until_used():
         "fencekit_plugins.sources.scenario"
     )
     assert "cv2" not in modules_loaded_by(code)
+
+
+@pytest.mark.parametrize("value", [True, "2", 1.0, -1, 65, None])
+def test_decode_threads_that_is_not_a_count_in_range_is_one_line(tmp_path, registry, value):
+    path = write_video(tmp_path / "v.avi", "MJPG", (64, 48))
+    errors = source_errors(
+        registry, {"plugin": "video", "path": str(path), "decode_threads": value}
+    )
+    assert len(errors) == 1 and errors[0].startswith("source.decode_threads: "), errors
+
+
+def test_the_capture_decodes_on_the_threads_it_is_given(tmp_path):
+    """One decoding thread by default: the detector owns the cores (PERFORMANCE.md)."""
+    path = write_video(tmp_path / "v.mp4", "mp4v", (64, 48))
+    assert VideoSettings(path=path).decode_threads == 1
+    for threads in (1, 3):
+        source = VideoSource(VideoSettings(path=path, decode_threads=threads))
+        source.open()
+        try:
+            assert source.cap is not None
+            assert source.cap.get(cv2.CAP_PROP_N_THREADS) == threads
+        finally:
+            source.close()
+
+
+def test_one_decoding_thread_gives_the_same_frames_as_ffmpegs_choice():
+    video = shared_path("video", "one-by-one-person-detection.mp4")
+    frames = {}
+    for threads in (1, 0):
+        source = VideoSource(VideoSettings(path=video, decode_threads=threads))
+        source.open()
+        try:
+            frames[threads] = [source.read() for _ in range(40)]
+        finally:
+            source.close()
+    for one, auto in zip(frames[1], frames[0], strict=True):
+        assert one is not None and auto is not None and one.t_capture == auto.t_capture
+        assert np.array_equal(one.pixels, auto.pixels)

@@ -17,8 +17,16 @@ class CaptureSource:
 
     live = False
 
-    def __init__(self, target: str | int, description: str, fps: float | None, loop: bool = False):
+    def __init__(
+        self,
+        target: str | int,
+        description: str,
+        fps: float | None,
+        loop: bool = False,
+        decode_threads: int | None = None,
+    ):
         self.target = target
+        self.decode_threads = decode_threads
         self.description = description
         self.fps = fps or 0.0
         self._fps_override = fps
@@ -29,7 +37,11 @@ class CaptureSource:
     def open(self) -> None:
         import cv2
 
-        cap = cv2.VideoCapture(self.target)
+        if self.decode_threads is None:
+            cap = cv2.VideoCapture(self.target)
+        else:
+            params = [cv2.CAP_PROP_N_THREADS, self.decode_threads]
+            cap = cv2.VideoCapture(self.target, cv2.CAP_FFMPEG, params)
         if not cap.isOpened():
             raise FencekitError(f"source: cannot open {self.description}")
         ok, first = cap.read()

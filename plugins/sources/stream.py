@@ -14,6 +14,14 @@ from ._capture import CaptureSource
 class StreamSettings(PluginSettings):
     url: str = Field(pattern=r"^(rtsp|rtsps|http|https|udp|tcp)://", description="stream URL")
     fps: float | None = Field(None, gt=0)
+    decode_threads: int = Field(
+        1,
+        ge=0,
+        le=64,
+        strict=True,
+        description="FFmpeg decoding threads (0: FFmpeg's choice, one per core); 1 leaves the "
+        "cores to the detector, and costs less CPU per frame than 2 (docs/PERFORMANCE.md)",
+    )
 
 
 class StreamSource(CaptureSource):
@@ -22,7 +30,12 @@ class StreamSource(CaptureSource):
     live = True
 
     def __init__(self, settings: StreamSettings):
-        super().__init__(settings.url, f"stream {settings.url}", settings.fps)
+        super().__init__(
+            settings.url,
+            f"stream {settings.url}",
+            settings.fps,
+            decode_threads=settings.decode_threads,
+        )
 
 
 @hookimpl

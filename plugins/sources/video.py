@@ -23,6 +23,14 @@ class VideoSettings(PluginSettings):
     )
     path: Path = Field(description="video file: MP4/MOV, AVI, Matroska/WebM, MPEG-TS/PS, GIF, ...")
     loop: bool = Field(False, description="start over at the end (soak tests)")
+    decode_threads: int = Field(
+        1,
+        ge=0,
+        le=64,
+        strict=True,
+        description="FFmpeg decoding threads (0: FFmpeg's choice, one per core); 1 leaves the "
+        "cores to the detector, and costs less CPU per frame than 2 (docs/PERFORMANCE.md)",
+    )
     start_s: float = Field(
         0.0,
         ge=0,
@@ -44,7 +52,11 @@ class VideoSource(CaptureSource):
 
     def __init__(self, settings: VideoSettings):
         super().__init__(
-            str(settings.path), f"video file {settings.path}", settings.fps, settings.loop
+            str(settings.path),
+            f"video file {settings.path}",
+            settings.fps,
+            settings.loop,
+            settings.decode_threads,
         )
         self.item = settings.path.name
         self.start_s = settings.start_s
