@@ -143,7 +143,7 @@ def _runtime_result() -> dict:
         }
 
     rows = {"onnxruntime f32": 47.0, "openvino f32": 38.6, "openvino bf16 + f32 check": 15.9}
-    ratio = {"ratio_median": 1.0, "ratio_min": 0.9, "ratio_max": 1.1}
+    ratio = {"ratio_median": 1.0, "ratio_min": 0.9, "ratio_max": 1.1, "extra_cpu_ms_median": 0.5}
     return {
         "machine": {"cpu": "Test CPU", "cores": 2, "onnxruntime": "1", "openvino": "2"},
         "inference": {
@@ -159,7 +159,13 @@ def _runtime_result() -> dict:
         },
         "end_to_end": {
             "openvino bf16 + f32 check": {
-                "throughput": {"bare_fps_median": 60.0, "thread": ratio, "inline": ratio}
+                "throughput": {
+                    "bare_fps_median": 60.0,
+                    "video_fps_median": 57.0,
+                    **dict.fromkeys(
+                        ["video", "thread", "inline", "thread_vs_video", "inline_vs_video"], ratio
+                    ),
+                }
             }
         },
         "lost": {"onnxruntime f32": 0, "openvino f32": 0, "openvino bf16 + f32 check": 0},
@@ -190,10 +196,19 @@ def test_runtimes_section_names_the_settings_this_cpu_cannot_run_and_the_extra_c
     result["inference"]["skipped"] = ["openvino bf16", "openvino f16"]
     result["machine"]["openvino_cpu"] = ["FP32", "INT8"]
     e2e = result["end_to_end"]["openvino bf16 + f32 check"]["throughput"]
+    e2e["video"] = {**e2e["video"], "extra_cpu_ms_median": 1.5}
     e2e["thread"] = {**e2e["thread"], "extra_cpu_ms_median": 2.5}
+    e2e["inline"] = {**e2e["inline"], "extra_cpu_ms_median": 3.5}
+    e2e["thread_vs_video"] = {**e2e["thread"], "ratio_median": 0.97}
     text = "\n".join(runtimes_section(result))
     assert (
         "Not run: openvino bf16, openvino f16 (this CPU's OpenVINO capabilities: FP32, INT8)"
         in text
     )
-    assert "| 2.5 / ? ms |" in text
+    (row,) = [
+        line for line in text.splitlines() if line.startswith("| openvino bf16 + f32 check | 60.0")
+    ]
+    assert row == (
+        "| openvino bf16 + f32 check | 60.0 / 57.0 | 1.0 (0.9–1.1) | 1.0 (0.9–1.1); 1.0 (0.9–1.1) "
+        "| 0.97 (0.9–1.1); 1.0 (0.9–1.1) | 1.5; 2.5; 3.5 |"
+    )

@@ -408,6 +408,31 @@ class EndToEnd:
             det.run(tensor)
         return len(tensors) / (time.perf_counter() - t0), (_cpu_s() - c0) / len(tensors) * 1e3
 
+    def video_loop(self, frames: int) -> tuple[float, float]:
+        """The loop an application writes without fencekit, on the same video and runtime:
+        read a frame (one FFmpeg thread, as the video source), letterbox, run, decode, in
+        one thread. Its fps and CPU ms per frame, timed from the first result to the last."""
+        import cv2
+
+        from fencekit.pipeline import build_stages
+
+        det: Any = build_stages(self.config()).detector
+        path = str(self.shared / "video" / VIDEO)
+        cap = cv2.VideoCapture(path, cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
+        try:
+            done: list[tuple[float, float]] = []
+            while len(done) <= frames:
+                ok, px = cap.read()
+                if not ok:
+                    cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                    continue
+                det.postprocess(det.run(det.preprocess(px)), px.shape)
+                done.append((time.perf_counter(), _cpu_s()))
+        finally:
+            cap.release()
+        (w0, c0), (w1, c1) = done[0], done[-1]
+        return frames / (w1 - w0), (c1 - c0) / frames * 1e3
+
     def pipeline(self, frames: int, capture_thread: bool) -> tuple[float, float]:
         """Frames per second of the whole pipeline on the same video, decoding inline or in
         the capture thread (which then also runs the detector's prepare step), and its CPU
@@ -427,13 +452,15 @@ class EndToEnd:
         return (len(done) - 1) / (w1 - w0), (c1 - c0) / (len(done) - 1) * 1e3
 
     def throughput(self, rounds: int, frames: int) -> dict[str, Any]:
-        """Bare loop, pipeline decoding inline, pipeline with the capture thread: in turn,
-        in short rounds, because the shared machine's speed drifts within seconds."""
+        """Bare loop, video loop, pipeline decoding inline, pipeline with the capture thread:
+        in turn, in short rounds, because the shared machine's speed drifts within seconds.
+        Each pipeline is compared with both loops of the same round."""
         rows = []
         for _ in range(rounds):
             row = {}
             for mode, run in (
                 ("bare", lambda: self.bare(frames)),
+                ("video", lambda: self.video_loop(frames)),
                 ("inline", lambda: self.pipeline(frames, capture_thread=False)),
                 ("thread", lambda: self.pipeline(frames, capture_thread=True)),
             ):
@@ -441,17 +468,25 @@ class EndToEnd:
                 row[f"{mode}_fps"], row[f"{mode}_cpu_ms"] = round(fps, 2), round(cpu_ms, 3)
             rows.append(row)
         out: dict[str, Any] = {"rounds": rows, "frames_per_round": frames}
-        for mode in ("inline", "thread"):
-            ratios = [r[f"{mode}_fps"] / r["bare_fps"] for r in rows]
-            extra = [r[f"{mode}_cpu_ms"] - r["bare_cpu_ms"] for r in rows]
-            out[mode] = {
-                "ratio_median": round(statistics.median(ratios), 3),
-                "ratio_min": round(min(ratios), 3),
-                "ratio_max": round(max(ratios), 3),
-                "extra_cpu_ms_median": round(statistics.median(extra), 3),
-            }
+        for mode in ("video", "inline", "thread"):
+            out[mode] = _against(rows, mode, "bare")
+            if mode != "video":
+                out[f"{mode}_vs_video"] = _against(rows, mode, "video")
         out["bare_fps_median"] = round(statistics.median(r["bare_fps"] for r in rows), 2)
+        out["video_fps_median"] = round(statistics.median(r["video_fps"] for r in rows), 2)
         return out
+
+
+def _against(rows: list[dict[str, float]], mode: str, base: str) -> dict[str, float]:
+    """`mode`'s fps over `base`'s, round by round, and its CPU ms per frame beyond `base`."""
+    ratios = [r[f"{mode}_fps"] / r[f"{base}_fps"] for r in rows]
+    extra = [r[f"{mode}_cpu_ms"] - r[f"{base}_cpu_ms"] for r in rows]
+    return {
+        "ratio_median": round(statistics.median(ratios), 3),
+        "ratio_min": round(min(ratios), 3),
+        "ratio_max": round(max(ratios), 3),
+        "extra_cpu_ms_median": round(statistics.median(extra), 3),
+    }
 
 
 class Latency:
@@ -566,7 +601,7 @@ an f32-checked setting checks at the threshold it runs at."""
 
 
 def speed(
-    shared: Path, rounds: int, accurate: set[str], pipeline_frames: int, pipeline_rounds: int = 10
+    shared: Path, rounds: int, accurate: set[str], pipeline_frames: int, pipeline_rounds: int = 16
 ) -> dict[str, Any]:
     """Every setting side by side (ms per inference, then capture-to-command and overhead in
     the pipeline, in alternating rounds), then the pipeline's throughput against a bare loop
@@ -614,21 +649,7 @@ def speed_markdown(result: dict[str, Any]) -> str:
         else:
             cells += ["—"] * 5
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += [
-        "",
-        "| setting | bare loop fps | pipeline / bare: capture thread + prepare | decode inline "
-        "| CPU per frame beyond the bare loop: capture thread / inline |",
-        "|---|---|---|---|---|",
-    ]
-    for name, e in result.get("end_to_end", {}).items():
-        t = e["throughput"]
-        th, il = t["thread"], t["inline"]
-        lines.append(
-            f"| {name} | {t['bare_fps_median']} | {th['ratio_median']} "
-            f"({th['ratio_min']}–{th['ratio_max']}) | {il['ratio_median']} "
-            f"({il['ratio_min']}–{il['ratio_max']}) | {th.get('extra_cpu_ms_median', '?')} / "
-            f"{il.get('extra_cpu_ms_median', '?')} ms |"
-        )
+    lines += ["", *throughput_markdown(result.get("end_to_end", {}))]
     skipped = result["inference"].get("skipped") or []
     if skipped:
         capabilities = ", ".join(result.get("machine", {}).get("openvino_cpu") or ["?"])
@@ -637,6 +658,31 @@ def speed_markdown(result: dict[str, Any]) -> str:
             f"Not run: {', '.join(skipped)} (this CPU's OpenVINO capabilities: {capabilities}).",
         ]
     return "\n".join(lines)
+
+
+def throughput_markdown(end_to_end: dict[str, Any]) -> list[str]:
+    """Each pipeline (capture thread + prepare, decoding inline) over the bare loop and over
+    the video loop of the same rounds: median (min–max), then CPU ms per frame beyond."""
+
+    def cell(r: dict[str, float]) -> str:
+        return f"{r['ratio_median']} ({r['ratio_min']}–{r['ratio_max']})"
+
+    lines = [
+        "| setting | fps: bare loop / video loop | video loop / bare | pipeline / bare: "
+        "capture thread; inline | pipeline / video loop: capture thread; inline | CPU ms per "
+        "frame beyond the bare loop: video loop; capture thread; inline |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, e in end_to_end.items():
+        t = e["throughput"]
+        v, th, il = t["video"], t["thread"], t["inline"]
+        cpu = "; ".join(str(r["extra_cpu_ms_median"]) for r in (v, th, il))
+        lines.append(
+            f"| {name} | {t['bare_fps_median']} / {t['video_fps_median']} | {cell(v)} | "
+            f"{cell(th)}; {cell(il)} | {cell(t['thread_vs_video'])}; "
+            f"{cell(t['inline_vs_video'])} | {cpu} |"
+        )
+    return lines
 
 
 def machine() -> dict[str, Any]:
