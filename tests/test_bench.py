@@ -143,7 +143,14 @@ def _runtime_result() -> dict:
         }
 
     rows = {"onnxruntime f32": 47.0, "openvino f32": 38.6, "openvino bf16 + f32 check": 15.9}
-    ratio = {"ratio_median": 1.0, "ratio_min": 0.9, "ratio_max": 1.1, "extra_cpu_ms_median": 0.5}
+    ratio = {
+        "ratio_median": 1.0,
+        "ratio_min": 0.9,
+        "ratio_max": 1.1,
+        "extra_cpu_ms_median": 0.5,
+        "run_ms_median": 16.0,
+        "gap_ms_median": 0.8,
+    }
     return {
         "machine": {"cpu": "Test CPU", "cores": 2, "onnxruntime": "1", "openvino": "2"},
         "inference": {
@@ -210,5 +217,5 @@ def test_runtimes_section_names_the_settings_this_cpu_cannot_run_and_the_extra_c
     ]
     assert row == (
         "| openvino bf16 + f32 check | 60.0 / 57.0 | 1.0 (0.9–1.1) | 1.0 (0.9–1.1); 1.0 (0.9–1.1) "
-        "| 0.97 (0.9–1.1); 1.0 (0.9–1.1) | 1.5; 2.5; 3.5 |"
+        "| 0.97 (0.9–1.1); 1.0 (0.9–1.1) | 1.5; 2.5; 3.5 | 16.0; 0.8 ms (5.0%); 16.0; 0.8 ms |"
     )

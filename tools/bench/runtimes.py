@@ -16,13 +16,14 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import itertools
 import json
 import os
 import statistics
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -433,11 +434,12 @@ class EndToEnd:
         (w0, c0), (w1, c1) = done[0], done[-1]
         return frames / (w1 - w0), (c1 - c0) / frames * 1e3
 
-    def pipeline(self, frames: int, capture_thread: bool) -> tuple[float, float]:
+    def pipeline(self, frames: int, capture_thread: bool) -> tuple[float, ...]:
         """Frames per second of the whole pipeline on the same video, decoding inline or in
         the capture thread (which then also runs the detector's prepare step), and its CPU
         ms per frame (every thread); timed from the first frame's result to the last, so
-        start-up is not counted."""
+        start-up is not counted. Then the medians of the gap from one inference's end to the
+        next one's start (the pipeline's serial share of a frame) and of the inference."""
         from fencekit.pipeline import Pipeline
 
         done: list[tuple[float, float]] = []
@@ -446,34 +448,60 @@ class EndToEnd:
             max_frames=frames + 1,
             on_frame=lambda _: done.append((time.perf_counter(), _cpu_s())),
         )
-        pipeline.stages.detector.detect(Frame(read_frames(self.shared, 1)[0], 0, 0.0))
+        detector: Any = pipeline.stages.detector
+        detector.detect(Frame(read_frames(self.shared, 1)[0], 0, 0.0))
+        runs: list[tuple[float, float]] = []
+        run = detector.runtime.run
+
+        def timed_run(tensor: Any) -> Any:
+            t0 = time.perf_counter()
+            out = run(tensor)
+            runs.append((t0, time.perf_counter()))
+            return out
+
+        detector.runtime.run = timed_run
         pipeline.run()
         (w0, c0), (w1, c1) = done[0], done[-1]
-        return (len(done) - 1) / (w1 - w0), (c1 - c0) / (len(done) - 1) * 1e3
+        runs = runs[3:]  # warmed up
+        gap = statistics.median(b[0] - a[1] for a, b in itertools.pairwise(runs))
+        inference = statistics.median(b - a for a, b in runs)
+        return (
+            (len(done) - 1) / (w1 - w0),
+            (c1 - c0) / (len(done) - 1) * 1e3,
+            gap * 1e3,
+            inference * 1e3,
+        )
 
     def throughput(self, rounds: int, frames: int) -> dict[str, Any]:
-        """Bare loop, video loop, pipeline decoding inline, pipeline with the capture thread:
-        in turn, in short rounds, because the shared machine's speed drifts within seconds.
-        Each pipeline is compared with both loops of the same round."""
+        """Bare loop, video loop, pipeline decoding inline, pipeline with the capture thread,
+        in short rounds (the shared machine's speed drifts within seconds), each round
+        starting one mode later. Each pipeline is compared with both loops of its round."""
+        modes: list[tuple[str, Callable[[], tuple[float, ...]]]] = [
+            ("bare", lambda: self.bare(frames)),
+            ("video", lambda: self.video_loop(frames)),
+            ("inline", lambda: self.pipeline(frames, capture_thread=False)),
+            ("thread", lambda: self.pipeline(frames, capture_thread=True)),
+        ]
         rows = []
-        for _ in range(rounds):
+        for r in range(rounds):
             row = {}
-            for mode, run in (
-                ("bare", lambda: self.bare(frames)),
-                ("video", lambda: self.video_loop(frames)),
-                ("inline", lambda: self.pipeline(frames, capture_thread=False)),
-                ("thread", lambda: self.pipeline(frames, capture_thread=True)),
-            ):
-                fps, cpu_ms = run()
+            for mode, run in modes[r % 4 :] + modes[: r % 4]:
+                fps, cpu_ms, *serial = run()
                 row[f"{mode}_fps"], row[f"{mode}_cpu_ms"] = round(fps, 2), round(cpu_ms, 3)
+                if serial:
+                    row[f"{mode}_gap_ms"], row[f"{mode}_run_ms"] = (round(v, 3) for v in serial)
             rows.append(row)
         out: dict[str, Any] = {"rounds": rows, "frames_per_round": frames}
         for mode in ("video", "inline", "thread"):
             out[mode] = _against(rows, mode, "bare")
             if mode != "video":
                 out[f"{mode}_vs_video"] = _against(rows, mode, "video")
-        out["bare_fps_median"] = round(statistics.median(r["bare_fps"] for r in rows), 2)
-        out["video_fps_median"] = round(statistics.median(r["video_fps"] for r in rows), 2)
+                for key in ("gap_ms", "run_ms"):
+                    out[mode][f"{key}_median"] = round(
+                        statistics.median(r[f"{mode}_{key}"] for r in rows), 3
+                    )
+        for mode in ("bare", "video"):
+            out[f"{mode}_fps_median"] = round(statistics.median(r[f"{mode}_fps"] for r in rows), 2)
         return out
 
 
@@ -670,8 +698,9 @@ def throughput_markdown(end_to_end: dict[str, Any]) -> list[str]:
     lines = [
         "| setting | fps: bare loop / video loop | video loop / bare | pipeline / bare: "
         "capture thread; inline | pipeline / video loop: capture thread; inline | CPU ms per "
-        "frame beyond the bare loop: video loop; capture thread; inline |",
-        "|---|---|---|---|---|---|",
+        "frame beyond the bare loop: video loop; capture thread; inline | in the pipeline: "
+        "inference p50; gap between inferences p50 (capture thread; inline) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, e in end_to_end.items():
         t = e["throughput"]
@@ -680,7 +709,9 @@ def throughput_markdown(end_to_end: dict[str, Any]) -> list[str]:
         lines.append(
             f"| {name} | {t['bare_fps_median']} / {t['video_fps_median']} | {cell(v)} | "
             f"{cell(th)}; {cell(il)} | {cell(t['thread_vs_video'])}; "
-            f"{cell(t['inline_vs_video'])} | {cpu} |"
+            f"{cell(t['inline_vs_video'])} | {cpu} | {th['run_ms_median']}; "
+            f"{th['gap_ms_median']} ms ({th['gap_ms_median'] / th['run_ms_median']:.1%}); "
+            f"{il['run_ms_median']}; {il['gap_ms_median']} ms |"
         )
     return lines
 
