@@ -8,7 +8,8 @@ import sys
 
 import cv2
 import numpy as np
-from conftest import modules_loaded_by
+import pytest
+from conftest import modules_loaded_by, shared_path
 from scene_model import build_scene_model
 
 
@@ -219,3 +220,23 @@ def test_runtimes_section_names_the_settings_this_cpu_cannot_run_and_the_extra_c
         "| openvino bf16 + f32 check | 60.0 / 57.0 | 1.0 (0.9–1.1) | 1.0 (0.9–1.1); 1.0 (0.9–1.1) "
         "| 0.97 (0.9–1.1); 1.0 (0.9–1.1) | 1.5; 2.5; 3.5 | 16.0; 0.8 ms (5.0%); 16.0; 0.8 ms |"
     )
+
+
+def test_throughput_rounds_time_every_mode_and_the_gap_between_inferences(tmp_path):
+    """A real (tiny) run of the section 9 throughput: four modes a round, each round starting
+    one mode later, and the pipeline's serial gap measured between real inferences."""
+    pytest.importorskip("openvino", reason="needs the openvino extra (CI installs it)")
+    shared = shared_path("models", "yolov8n_f32.onnx").parents[1]
+    shared_path("video", "one-by-one-person-detection.mp4")
+    from fencekit_tools.bench import runtimes
+
+    setting = next(s for s in runtimes.SETTINGS if s.name == "openvino f32 224x384")
+    t = runtimes.EndToEnd(setting, shared, tmp_path).throughput(rounds=2, frames=12)
+    assert list(t["rounds"][0])[:2] == ["bare_fps", "bare_cpu_ms"]
+    assert list(t["rounds"][1])[:2] == ["video_fps", "video_cpu_ms"]  # the next mode first
+    for r in t["rounds"]:
+        assert all(r[f"{m}_fps"] > 0 for m in ("bare", "video", "inline", "thread"))
+        for mode in ("inline", "thread"):
+            assert 0 < r[f"{mode}_gap_ms"] < r[f"{mode}_run_ms"]
+    (row,) = runtimes.throughput_markdown({setting.name: {"throughput": t}})[2:]
+    assert row.startswith(f"| {setting.name} | {t['bare_fps_median']} / ")
