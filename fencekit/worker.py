@@ -28,6 +28,13 @@ POLL_S = 0.02
 """How often a waiting loop looks at its deadline and at stop requests."""
 IDLE_S = 1.0
 """An idle worker thread ends after this; the next call starts a new one."""
+SPIN_S = 0.001
+"""After a call, the worker looks for the next one this long before it sleeps.
+
+The loop hands a camera's next frame over within a millisecond of the last answer; a worker
+that slept in between takes up to 0.2 ms to wake on a loaded VM, and its runtime's threads
+start cold: OpenVINO f32 224x384 ran at 0.890x a bare loop sleeping and 0.966x looking
+(median of 10 alternating runs, DETECTOR.md). It gives the GIL back on every look."""
 
 
 class StageHung(StageFault):
@@ -139,10 +146,20 @@ class StageWorker:
         except queue.Empty:
             return None
 
+    def _next_job(self) -> tuple[int, Callable[[], object]]:
+        """The next call: looked for during SPIN_S, then waited for up to IDLE_S."""
+        until = time.perf_counter() + SPIN_S
+        while time.perf_counter() < until:
+            try:
+                return self._jobs.get_nowait()
+            except queue.Empty:
+                time.sleep(0)  # lets the loop, which is making that call, run
+        return self._jobs.get(timeout=IDLE_S)
+
     def _serve(self) -> None:
         while True:
             try:
-                generation, fn = self._jobs.get(timeout=IDLE_S)
+                generation, fn = self._next_job()
             except queue.Empty:
                 with self._lock:
                     if self._jobs.empty():

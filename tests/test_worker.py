@@ -182,3 +182,17 @@ def test_an_answer_ready_at_the_deadline_is_taken() -> None:
     ticket = worker.start(lambda: "done")
     assert wait_until(lambda: not worker.busy)
     assert worker.wait(ticket, time.monotonic() - 1.0, never) == "done"
+
+
+@pytest.mark.parametrize("gap_spins", [0.0, 0.5, 2.0, 10.0])
+def test_a_call_handed_over_while_the_worker_looks_or_sleeps_runs_on_the_same_thread(
+    gap_spins: float,
+) -> None:
+    """After a call the worker looks for the next one for SPIN_S, then sleeps (up to IDLE_S):
+    a call arriving in either phase is answered, by the same thread."""
+    worker = StageWorker("spin")
+    first = worker.call(threading.get_ident, time.monotonic() + FAR, never)
+    for _ in range(5):
+        time.sleep(worker_module.SPIN_S * gap_spins)
+        assert worker.call(threading.get_ident, time.monotonic() + FAR, never) == first
+    assert worker_module.SPIN_S * 10 < worker_module.IDLE_S
