@@ -31,10 +31,11 @@ IDLE_S = 1.0
 SPIN_S = 0.001
 """After a call, the worker looks for the next one this long before it sleeps.
 
-The loop hands a camera's next frame over within a millisecond of the last answer; a worker
-that slept in between takes up to 0.2 ms to wake on a loaded VM, and its runtime's threads
-start cold: OpenVINO f32 224x384 ran at 0.890x a bare loop sleeping and 0.966x looking
-(median of 10 alternating runs, DETECTOR.md). It gives the GIL back on every look."""
+The loop hands a camera's next frame over within a millisecond of the last answer. A worker
+that sleeps in between lets its core go idle between frames, and on this VM the runtime's
+next inference then ran slower: OpenVINO f32 224x384 against a bare loop 0.890 sleeping and
+0.966 looking, 0.970 and 1.030 in a second set (medians of 10 and 8 alternating runs;
+DETECTOR.md). Each look gives the GIL back, so the loop making that call is not held up."""
 
 
 class StageHung(StageFault):
