@@ -3,13 +3,27 @@
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
+
+from pydantic import Field
 
 from fencekit.types import FencekitError, Frame, StageFault
 
 if TYPE_CHECKING:
     import cv2
     import numpy as np
+
+
+def decode_threads_field() -> Any:
+    """The `decode_threads` setting of the sources that decode with FFmpeg."""
+    return Field(
+        1,
+        ge=0,
+        le=64,
+        strict=True,
+        description="FFmpeg decoding threads (0: FFmpeg's choice, one per core); 1 leaves the "
+        "cores to the detector and costs less CPU per frame (docs/DETECTOR.md)",
+    )
 
 
 class CaptureSource:

@@ -8,20 +8,13 @@ from fencekit import hookimpl
 from fencekit.registry import PluginSettings
 from fencekit.types import Register, Source
 
-from ._capture import CaptureSource
+from ._capture import CaptureSource, decode_threads_field
 
 
 class StreamSettings(PluginSettings):
     url: str = Field(pattern=r"^(rtsp|rtsps|http|https|udp|tcp)://", description="stream URL")
     fps: float | None = Field(None, gt=0)
-    decode_threads: int = Field(
-        1,
-        ge=0,
-        le=64,
-        strict=True,
-        description="FFmpeg decoding threads (0: FFmpeg's choice, one per core); 1 leaves the "
-        "cores to the detector, and costs less CPU per frame than 2 (docs/PERFORMANCE.md)",
-    )
+    decode_threads: int = decode_threads_field()
 
 
 class StreamSource(CaptureSource):

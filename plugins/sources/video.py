@@ -11,7 +11,7 @@ from fencekit import hookimpl
 from fencekit.registry import PluginSettings
 from fencekit.types import FencekitError, Frame, Register, Source
 
-from ._capture import CaptureSource
+from ._capture import CaptureSource, decode_threads_field
 from ._probe import MAX_FPS, check_video
 
 
@@ -23,14 +23,7 @@ class VideoSettings(PluginSettings):
     )
     path: Path = Field(description="video file: MP4/MOV, AVI, Matroska/WebM, MPEG-TS/PS, GIF, ...")
     loop: bool = Field(False, description="start over at the end (soak tests)")
-    decode_threads: int = Field(
-        1,
-        ge=0,
-        le=64,
-        strict=True,
-        description="FFmpeg decoding threads (0: FFmpeg's choice, one per core); 1 leaves the "
-        "cores to the detector, and costs less CPU per frame than 2 (docs/PERFORMANCE.md)",
-    )
+    decode_threads: int = decode_threads_field()
     start_s: float = Field(
         0.0,
         ge=0,
