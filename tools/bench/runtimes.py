@@ -431,8 +431,7 @@ class EndToEnd:
                 done.append((time.perf_counter(), _cpu_s()))
         finally:
             cap.release()
-        (w0, c0), (w1, c1) = done[0], done[-1]
-        return frames / (w1 - w0), (c1 - c0) / frames * 1e3
+        return _per_frame(done)
 
     def pipeline(self, frames: int, capture_thread: bool) -> tuple[float, ...]:
         """Frames per second of the whole pipeline on the same video, decoding inline or in
@@ -461,16 +460,10 @@ class EndToEnd:
 
         detector.runtime.run = timed_run
         pipeline.run()
-        (w0, c0), (w1, c1) = done[0], done[-1]
         runs = runs[3:]  # warmed up
         gap = statistics.median(b[0] - a[1] for a, b in itertools.pairwise(runs))
         inference = statistics.median(b - a for a, b in runs)
-        return (
-            (len(done) - 1) / (w1 - w0),
-            (c1 - c0) / (len(done) - 1) * 1e3,
-            gap * 1e3,
-            inference * 1e3,
-        )
+        return (*_per_frame(done), gap * 1e3, inference * 1e3)
 
     def throughput(self, rounds: int, frames: int) -> dict[str, Any]:
         """Bare loop, video loop, pipeline decoding inline, pipeline with the capture thread,
@@ -503,6 +496,14 @@ class EndToEnd:
         for mode in ("bare", "video"):
             out[f"{mode}_fps_median"] = round(statistics.median(r[f"{mode}_fps"] for r in rows), 2)
         return out
+
+
+def _per_frame(done: list[tuple[float, float]]) -> tuple[float, float]:
+    """Frames per second and CPU ms per frame between the first and the last of `done`
+    (wall and CPU seconds at each frame's result), so start-up is not counted."""
+    (w0, c0), (w1, c1) = done[0], done[-1]
+    frames = len(done) - 1
+    return frames / (w1 - w0), (c1 - c0) / frames * 1e3
 
 
 def _against(rows: list[dict[str, float]], mode: str, base: str) -> dict[str, float]:
