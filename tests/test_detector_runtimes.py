@@ -282,8 +282,8 @@ def test_check_margin_keeps_a_sure_frame_in_the_lower_precision(
     models: Any, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     det = _checked(models, monkeypatch, 0.9)
-    assert det.check_runtime is not None
-    assert det.check_runtime.precision == "f32"  # type: ignore[attr-defined]
+    assert det.reference is not None and det.reference.input_size == det.input_size
+    assert det.reference.runtime.precision == "f32"  # type: ignore[attr-defined]
     (d,) = det.detect(_frame())
     assert d.score == pytest.approx(0.9, abs=2e-3) and det.checked_frames == 0
 
@@ -314,11 +314,20 @@ def test_check_margin_leaves_an_empty_frame_alone(
 
 
 @pytest.mark.parametrize(
-    "kw", [{"runtime": "onnxruntime"}, {"runtime": "openvino", "precision": "f32"}]
+    "kw",
+    [
+        {"runtime": "onnxruntime"},
+        {"runtime": "openvino", "precision": "f32"},
+        {"runtime": "openvino", "precision": "f32", "input_size": [640, 640]},
+    ],
 )
-def test_check_margin_needs_a_lower_precision_on_openvino(models: Any, kw: dict[str, Any]) -> None:
+def test_check_margin_needs_something_to_check_on_openvino(
+    tmp_path: Path, kw: dict[str, Any]
+) -> None:
+    """f32 at the model's own size is the reference itself: there is nothing to check."""
+    square = anchor_head_model(tmp_path / "square.onnx", 640, 640)
     with pytest.raises(FencekitError, match=r"detector.check_margin: .* needs runtime openvino"):
-        detector(models(), check_margin=0.1, **kw)
+        detector(square, check_margin=0.1, **kw)
 
 
 # --- the OpenVINO path decodes like the reference ----------------------------------------
@@ -470,6 +479,67 @@ def test_input_size_of_the_model_itself_changes_nothing(tmp_path: Path) -> None:
     assert same.detect(frame) == plain.detect(frame) != []
 
 
+def _gray_block(value: int, h: int = 720, w: int = 1280) -> Frame:
+    px = np.zeros((h, w, 3), np.uint8)
+    px[200:520, 300:700] = value
+    return Frame(px, 0, 0.0)
+
+
+def _smaller_checked(tmp_path: Path, tau: float = 0.65) -> YoloV8Detector:
+    """f32 at 384x640 of a 640x640 export, its unsure frames checked at 640x640."""
+    square = anchor_head_model(tmp_path / "square.onnx", 640, 640)
+    return detector(
+        square,
+        runtime="openvino",
+        precision="f32",
+        input_size=[384, 640],
+        check_margin=0.1,
+        tau=tau,
+    )
+
+
+def _run_shapes(det: YoloV8Detector) -> list[tuple[int, ...]]:
+    """The shapes of the tensors `det` runs."""
+    shapes: list[tuple[int, ...]] = []
+    run = det.run
+
+    def spied(tensor: Any) -> Any:
+        shapes.append(tensor.shape)
+        return run(tensor)
+
+    det.run = spied  # type: ignore[method-assign]
+    return shapes
+
+
+def test_check_margin_of_a_smaller_input_asks_the_model_at_its_own_size(tmp_path: Path) -> None:
+    det = _smaller_checked(tmp_path)
+    assert det.input_size == (384, 640) and det.reference is not None
+    assert det.reference.input_size == (640, 640) and det.reference.reference is None
+    assert det.reference.runtime.precision == "f32"  # type: ignore[attr-defined]
+    shapes = _run_shapes(det.reference)
+    assert det.detect(_bright_block()) != [] and det.checked_frames == 0 and shapes == []
+    assert det.detect(_gray_block(0)) == [] and det.checked_frames == 0 and shapes == []
+
+
+@pytest.mark.parametrize(("tau", "found"), [(0.6, 1), (0.7, 0)])
+def test_check_margin_of_a_smaller_input_answers_with_the_reference_near_tau(
+    tmp_path: Path, tau: float, found: int
+) -> None:
+    """The block scores 0.643 at either size. The smaller input is made to err towards the
+    other side of tau, within the margin, so alone it would decide otherwise: the frame is run
+    at 640x640 (letterboxed for it) and the reference's detections are the answer."""
+    det = _smaller_checked(tmp_path, tau)
+    assert det.reference is not None
+    frame = _gray_block(135)
+    expected = det.reference.detect(frame)
+    _shifted(det, -0.06 if found else +0.08)
+    shapes = _run_shapes(det.reference)
+    got = det.detect(frame)
+    assert shapes == [(1, 3, 640, 640)] and det.checked_frames == 1
+    assert len(got) == len(expected) > 0 if found else got == expected == []
+    assert got == expected
+
+
 def test_input_size_without_an_anchor_grid_is_refused(models: Any) -> None:
     with pytest.raises(FencekitError, match=r"detector.input_size: \[384, 640\].*no YOLOv8 anchor"):
         detector(models(), runtime="openvino", input_size=[384, 640])
@@ -558,11 +628,14 @@ def test_every_runtime_finds_the_reference_people_on_the_shared_images(
 
 @needs_shared
 @pytest.mark.parametrize("tau", [0.65, 0.5])
-def test_bf16_checked_in_f32_decides_as_the_reference_on_the_shared_images(
-    found: Callable[[str], dict[str, list[list[float]]]], tau: float
+@pytest.mark.parametrize("setting", [s for s in SETTINGS if s.check_margin], ids=str)
+def test_a_checked_setting_decides_as_the_reference_on_the_shared_images(
+    found: Callable[[str], dict[str, list[list[float]]]], setting: Any, tau: float
 ) -> None:
-    """check_margin checks near its own tau, so it runs at the threshold under test."""
-    setting = next(s for s in SETTINGS if s.check_margin)
+    """check_margin checks near its own tau, so it runs at the threshold under test. A frame
+    it is sure of keeps its own boxes: another input size places them a little differently
+    (IoU >= 0.843 with the reference's on every shared frame, docs/DETECTOR.md)."""
+    least_iou = 0.9 if setting.input_size is None else 0.8
     try:
         det = YoloV8Detector(YoloV8Settings(**setting.options(SHARED, tau=tau)))
     except FencekitError as exc:
@@ -576,7 +649,7 @@ def test_bf16_checked_in_f32_decides_as_the_reference_on_the_shared_images(
         assert sure <= bool(kept) <= maybe, (image, scores, kept)
         for d in kept:
             box = [d.x1, d.y1, d.x2, d.y2]
-            assert max(iou(box, b) for b in reference[image]) >= 0.9, (image, box)
+            assert max(iou(box, b) for b in reference[image]) >= least_iou, (image, box)
 
 
 @needs_shared

@@ -91,10 +91,11 @@ class YoloV8Settings(PluginSettings):
         default=0.0,
         ge=0,
         lt=1,
-        description="openvino bf16/f16 only: a frame with a person score within this margin of "
-        "tau is run again in f32 and the f32 result is used, so the person decision is f32's "
-        "whenever the lower precision errs by less (bf16 errs <= 0.057 on the shared footage); "
-        "0 = off",
+        description="openvino, with bf16/f16 or an input_size other than the model's own: a "
+        "frame with a person score within this margin of tau is run again on the reference "
+        "(f32 at the model's own input size) and its result is used, so the person decision is "
+        "the reference's whenever this setting errs by less (bf16 <= 0.057, 384x640 <= 0.08 "
+        "near tau on the shared footage); 0 = off",
     )
     providers: list[str] = Field(
         default_factory=lambda: ["CPUExecutionProvider"],
@@ -451,9 +452,6 @@ class YoloV8Detector:
         ops = None if isinstance(self._graph, str) else {n.op_type for n in self._graph.values()}
         runtime, self.runtime_reason = choose_runtime(settings.runtime, settings.precision, ops)
         self.runtime: Runtime = open_runtime(runtime, self.model_path, settings)
-        self.check_runtime: Runtime | None = self._open_check(runtime)
-        self.checked_frames = 0
-        """Frames that `check_margin` ran again in f32 (for benchmarks)."""
         where = f"detector.model: {self.model_path}"
         inp = self.runtime.inputs
         if len(inp) != 1 or not inp[0].float32:
@@ -505,6 +503,10 @@ class YoloV8Detector:
         self._nms_iou = np.float32(settings.nms_iou)
         self._unmaps: dict[tuple[int, int], tuple[F32, F32, F32]] = {}
         self._unmap_scalar_cache: dict[tuple[int, int], tuple[tuple[np.float32, ...], ...]] = {}
+        self.reference: YoloV8Detector | None = self._open_reference(runtime)
+        """The f32 detector at the model's own input size that `check_margin` asks."""
+        self.checked_frames = 0
+        """Frames that `check_margin` ran again on the reference (for benchmarks)."""
         self._log_start()
 
     # --- start-up ---
@@ -523,18 +525,32 @@ class YoloV8Detector:
             raise FencekitError(f"detector.model: {problem}")
         return path
 
-    def _open_check(self, runtime: str) -> Runtime | None:
-        """The f32 runtime that `check_margin` re-runs uncertain frames on, or None."""
+    def _open_reference(self, runtime: str) -> YoloV8Detector | None:
+        """The detector `check_margin` re-runs uncertain frames on (OpenVINO f32 at the
+        model's own input size), or None."""
         s = self.settings
         if s.check_margin == 0:
             return None
         precision = getattr(self.runtime, "precision", "f32")
-        if runtime != "openvino" or precision == "f32":
-            raise FencekitError(
-                "detector.check_margin: checks a lower precision against f32, so it needs "
-                f"runtime openvino and precision bf16 or f16 (got {runtime} {precision})"
+        if runtime == "openvino" and (precision != "f32" or s.input_size is not None):
+            reference = YoloV8Detector(
+                s.model_copy(
+                    update={
+                        "runtime": "openvino",
+                        "precision": "f32",
+                        "input_size": None,
+                        "check_margin": 0.0,
+                    }
+                )
             )
-        return open_runtime("openvino", self.model_path, s.model_copy(update={"precision": "f32"}))
+            if precision != "f32" or reference.input_size != self.input_size:
+                return reference
+        raise FencekitError(
+            "detector.check_margin: checks this detector against f32 at the model's own input "
+            "size, so it needs runtime openvino and precision bf16 or f16 or an input_size "
+            f"other than the model's own (got {runtime} {precision}, input "
+            f"{self.input_size[0]}x{self.input_size[1]})"
+        )
 
     @staticmethod
     def _read_graph(path: Path) -> dict[str, _Node] | str:
@@ -637,12 +653,13 @@ class YoloV8Detector:
             self.runtime_reason,
             self.runtime.describe(),
         )
-        if self.check_runtime is not None:
+        if self.reference is not None:
             log.info(
                 "yolov8-onnx: a frame with a person score within %g of tau %g is run again in "
-                "f32 (check_margin)",
+                "f32 at %dx%d, the model's own input size (check_margin)",
                 s.check_margin,
                 s.tau,
+                *self.reference.input_size,
             )
 
     # --- per frame ---
@@ -703,28 +720,28 @@ class YoloV8Detector:
         """The raw output; on OpenVINO it is valid until the next run."""
         return self.runtime.run(tensor)
 
-    def run_check(self, tensor: F32) -> npt.NDArray[Any]:
-        """The raw output of the f32 check runtime (`check_margin`)."""
-        assert self.check_runtime is not None
-        return self.check_runtime.run(tensor)
+    def infer(self, tensor: F32, pixels: npt.NDArray[np.uint8]) -> list[Detection]:
+        """Run and postprocess `tensor` (made from `pixels`), with the check when it is on.
 
-    def infer(self, tensor: F32, frame_shape: tuple[int, ...]) -> list[Detection]:
-        """Run and postprocess one input tensor, with the f32 check when it is on.
-
-        With `check_margin` m the lower-precision output is decoded at tau - m; if any person
-        it keeps scores below tau + m, the same tensor is run in f32 and that is the answer.
-        Otherwise every kept score is > tau + m, nothing lies in [tau - m, tau + m], and the
-        result is the lower precision's at tau (NMS keeps the same boxes above tau whatever
-        lies below them). So when the lower precision errs by less than m the person decision
-        is f32's; bench.runtimes --accuracy measures that on every shared frame.
+        With `check_margin` m this detector's output is decoded at tau - m; if any person it
+        keeps scores below tau + m, the frame is run on the reference (f32 at the model's own
+        input size: the same tensor when that is this detector's size, else the pixels
+        letterboxed for it) and that is the answer. Otherwise every kept score is > tau + m,
+        nothing lies in [tau - m, tau + m], and the result is this detector's at tau (NMS
+        keeps the same boxes above tau whatever lies below them). So when this detector errs
+        by less than m the person decision is the reference's; bench.runtimes --accuracy
+        measures that on every shared frame.
         """
-        if self.check_runtime is None:
-            return self.postprocess(self.run(tensor), frame_shape)
-        found = self._decode(self.run(tensor), frame_shape, self._check_low)
+        shape = pixels.shape
+        if self.reference is None:
+            return self.postprocess(self.run(tensor), shape)
+        found = self._decode(self.run(tensor), shape, self._check_low)
         if all(d.score > self._check_high for d in found):
             return found
         self.checked_frames += 1
-        return self.postprocess(self.run_check(tensor), frame_shape)
+        ref = self.reference
+        own = tensor if ref.input_size == self.input_size else ref.preprocess(pixels)
+        return ref.postprocess(ref.run(own), shape)
 
     def _checked(self, raw: object) -> F32:
         out = raw if isinstance(raw, np.ndarray) else np.asarray(raw)
@@ -925,7 +942,7 @@ class YoloV8Detector:
             tensor = prepared.buffer.tensor
         else:
             tensor = self.preprocess(frame.pixels)
-        return self.infer(tensor, frame.pixels.shape)
+        return self.infer(tensor, frame.pixels)
 
 
 @hookimpl

@@ -41,9 +41,15 @@ FLOOR = 0.25
 THRESHOLDS = (0.65, 0.5)
 MATCH_IOU = 0.5
 REFERENCE = "onnxruntime f32"
-ACCURATE = (REFERENCE, "openvino f32", "openvino f16", "openvino bf16 + f32 check")
+ACCURATE = (
+    REFERENCE,
+    "openvino f32",
+    "openvino f16",
+    "openvino bf16 + f32 check",
+    "openvino f32 384x640 + 640x640 check",
+)
 """Settings that lost no person on any shared frame at 0.65 or 0.5 (docs/DETECTOR.md,
-2026-12-16); 384x640 lost one."""
+2026-12-16, and 2026-12-20 for the 384x640 check); 384x640 alone lost one."""
 
 
 @dataclass(frozen=True)
@@ -73,7 +79,8 @@ class Setting:
 
 
 CHECK = 0.1
-"""check_margin: bf16's person scores err by <= 0.057 against f32 on the shared footage."""
+"""check_margin: against the reference, bf16's person scores err by <= 0.057 on the shared
+footage, and 384x640's by <= 0.08 where either is above 0.4."""
 RECT = (384, 640)
 """Ultralytics' rect letterbox for a 16:9 frame (640x360 plus 2 x 12 pad rows): every shared
 clip is 16:9; 5040 anchors instead of 8400."""
@@ -95,6 +102,9 @@ SETTINGS = (
     Setting("openvino bf16 384x640", "yolov8n_f32.onnx", "openvino", "bf16", RECT),
     Setting("openvino f16 384x640", "yolov8n_f32.onnx", "openvino", "f16", RECT),
     Setting("openvino bf16 + f32 check", "yolov8n_f32.onnx", "openvino", "bf16", None, CHECK),
+    Setting(
+        "openvino f32 384x640 + 640x640 check", "yolov8n_f32.onnx", "openvino", "f32", RECT, CHECK
+    ),
     Setting("openvino f32 224x384", "yolov8n_f32.onnx", "openvino", "f32", SMALL),
 )
 
@@ -145,9 +155,11 @@ def clips(shared: Path) -> Iterator[tuple[str, Iterator[npt.NDArray[np.uint8]]]]
 # --- accuracy ---
 
 
-def people(det: Any, tensor: npt.NDArray[np.float32], shape: tuple[int, ...]) -> list[list[float]]:
+def people(
+    det: Any, tensor: npt.NDArray[np.float32], pixels: npt.NDArray[np.uint8]
+) -> list[list[float]]:
     """Person boxes above FLOOR as [x1, y1, x2, y2, score], best first."""
-    found = det.infer(tensor, shape)
+    found = det.infer(tensor, pixels)
     return [[d.x1, d.y1, d.x2, d.y2, d.score] for d in found if d.class_id == 0]
 
 
@@ -190,9 +202,9 @@ def record(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, 
             tensor = ref.preprocess(px)  # every setting of the same input size reads it
             for name, det in dets.items():
                 own = tensor if det.input_size == ref.input_size else det.preprocess(px)
-                per[name].append(people(det, own, px.shape))
+                per[name].append(people(det, own, px))
         out[clip] = per
-        checked = {n: d.checked_frames for n, d in dets.items() if d.check_runtime is not None}
+        checked = {n: d.checked_frames for n, d in dets.items() if d.reference is not None}
         out.setdefault("checked_frames", {})[clip] = checked
         print(f"{clip}: {len(per[REFERENCE])} frames, re-run in f32: {checked}", file=sys.stderr)
     return out
@@ -336,7 +348,6 @@ def inference(shared: Path, rounds: int, per_round: int) -> dict[str, Any]:
     dets = build(SETTINGS, shared)
     ref = dets[REFERENCE]
     pixels = read_frames(shared, per_round)
-    shape = pixels[0].shape
     tensors = [ref.preprocess(px).copy() for px in pixels]
     own = {  # a setting with another input size gets its own letterbox of the same frames
         name: [det.preprocess(px).copy() for px in pixels]
@@ -351,10 +362,10 @@ def inference(shared: Path, rounds: int, per_round: int) -> dict[str, Any]:
     for r in range(rounds):
         for name in names[r % len(names) :] + names[: r % len(names)]:
             det, times = dets[name], []
-            checked = det.check_runtime is not None  # run, decode, f32 again when unsure
-            for tensor in own.get(name, tensors):
+            checked = det.reference is not None  # run, decode, the reference when unsure
+            for tensor, px in zip(own.get(name, tensors), pixels, strict=True):
                 t0 = time.perf_counter()
-                det.infer(tensor, shape) if checked else det.run(tensor)
+                det.infer(tensor, px) if checked else det.run(tensor)
                 times.append(time.perf_counter() - t0)
             per_setting[name].append(statistics.median(times))
     rows = {}
@@ -531,9 +542,9 @@ class Latency:
         self.pipeline = Pipeline(e2e.config(), max_frames=10**9)
         self.det = det = self.pipeline.stages.detector
         self.runs: list[float] = []
-        for name in ("run", "run_check"):
-            if hasattr(det, name):
-                setattr(det, name, self._timed(getattr(det, name)))
+        for runs in (det, getattr(det, "reference", None)):  # the check's runs are inference
+            if runs is not None and hasattr(runs, "run"):
+                runs.run = self._timed(runs.run)
         self.prepare = getattr(det, "prepare", None)
         self.pipeline.stages.robot.connect()
         self.index = 0
@@ -622,11 +633,12 @@ LOST = {
     "openvino bf16 384x640": 4,
     "openvino f16 384x640": 1,
     "openvino bf16 + f32 check": 0,
+    "openvino f32 384x640 + 640x640 check": 0,
     "openvino f32 224x384": 21,
 }
 """Frames of the shared footage (1498) where the setting has no person above 0.65 and the
-reference has one (`--accuracy`, 2026-12-16, and 2026-12-19 for 224x384, docs/DETECTOR.md);
-an f32-checked setting checks at the threshold it runs at."""
+reference has one (`--accuracy`, 2026-12-16, 2026-12-19 for 224x384 and 2026-12-20 for the
+384x640 check, docs/DETECTOR.md); a checked setting checks at the threshold it runs at."""
 
 
 def speed(
