@@ -521,6 +521,16 @@ def test_check_margin_of_a_smaller_input_asks_the_model_at_its_own_size(tmp_path
     assert det.detect(_gray_block(0)) == [] and det.checked_frames == 0 and shapes == []
 
 
+def test_check_margin_says_what_checks_it_in_one_line(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    with caplog.at_level(logging.INFO, logger="fencekit.detector"):
+        _smaller_checked(tmp_path)
+    start, check = [r.getMessage() for r in caplog.records if r.levelno == logging.INFO]
+    assert "input 384x640" in start and "640x640" not in start
+    assert "within 0.1 of tau 0.65" in check and "f32 at 640x640" in check
+
+
 @pytest.mark.parametrize(("tau", "found"), [(0.6, 1), (0.7, 0)])
 def test_check_margin_of_a_smaller_input_answers_with_the_reference_near_tau(
     tmp_path: Path, tau: float, found: int

@@ -445,7 +445,9 @@ class PreparedInput:
 class YoloV8Detector:
     """YOLOv8 ONNX on onnxruntime or OpenVINO, letterboxed; the paper's default detector."""
 
-    def __init__(self, settings: YoloV8Settings):
+    def __init__(self, settings: YoloV8Settings, *, is_reference: bool = False):
+        """`is_reference`: built as another detector's `check_margin` reference, whose start
+        line says what this one is (f32 at the model's own size), so this one logs none."""
         self.settings = settings
         self.model_path = self._model_path(settings)
         self._graph = self._read_graph(self.model_path)
@@ -507,7 +509,8 @@ class YoloV8Detector:
         """The f32 detector at the model's own input size that `check_margin` asks."""
         self.checked_frames = 0
         """Frames that `check_margin` ran again on the reference (for benchmarks)."""
-        self._log_start()
+        if not is_reference:
+            self._log_start()
 
     # --- start-up ---
 
@@ -533,16 +536,13 @@ class YoloV8Detector:
             return None
         precision = getattr(self.runtime, "precision", "f32")
         if runtime == "openvino" and (precision != "f32" or s.input_size is not None):
-            reference = YoloV8Detector(
-                s.model_copy(
-                    update={
-                        "runtime": "openvino",
-                        "precision": "f32",
-                        "input_size": None,
-                        "check_margin": 0.0,
-                    }
-                )
-            )
+            own_size_f32 = {
+                "runtime": "openvino",
+                "precision": "f32",
+                "input_size": None,
+                "check_margin": 0.0,
+            }
+            reference = YoloV8Detector(s.model_copy(update=own_size_f32), is_reference=True)
             if precision != "f32" or reference.input_size != self.input_size:
                 return reference
         raise FencekitError(
