@@ -186,7 +186,7 @@ def _checked_at(name: str, tau: float) -> str:
 
 
 def record(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, Any]:
-    """Per clip, per frame, per setting: the person boxes above FLOOR. An f32-checked setting
+    """Per clip, per frame, per setting: the person boxes above FLOOR. A checked setting
     checks near its own tau, so it runs once per threshold, at that threshold."""
     plain = tuple(s for s in settings if not s.check_margin)
     dets = build(plain, shared, tau=FLOOR)
@@ -206,7 +206,10 @@ def record(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, 
         out[clip] = per
         checked = {n: d.checked_frames for n, d in dets.items() if d.reference is not None}
         out.setdefault("checked_frames", {})[clip] = checked
-        print(f"{clip}: {len(per[REFERENCE])} frames, re-run in f32: {checked}", file=sys.stderr)
+        print(
+            f"{clip}: {len(per[REFERENCE])} frames, re-run on the reference: {checked}",
+            file=sys.stderr,
+        )
     return out
 
 
@@ -670,7 +673,7 @@ def speed_markdown(result: dict[str, Any]) -> str:
     lines = [
         "| setting | ms per inference (median of round medians; min–max) | frames lost at 0.65 "
         "(of 1498) | inference in the pipeline p50 | overhead p50 / p99 | prepare p50 | "
-        "capture-to-command p50 / p99 | frames re-run in f32 |",
+        "capture-to-command p50 / p99 | frames re-run on the reference |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, r in sorted(rows.items(), key=lambda kv: kv[1]["ms"]):
