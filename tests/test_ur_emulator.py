@@ -13,10 +13,16 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 from fencekit_tools.ursim import rtde
-from fencekit_tools.ursim.emulator import URControllerEmulator, emulator, loopback_host
+from fencekit_tools.ursim.emulator import (
+    URControllerEmulator,
+    emulate_ur_command,
+    emulator,
+    loopback_host,
+)
 from fencekit_tools.ursim.motion import JointModel, plan
 from fencekit_tools.ursim.script import ScriptError, compile_program, parse_messages
 from hypothesis import given, settings
@@ -302,6 +308,29 @@ def test_protective_stop_aborts_the_program_and_refuses_new_ones() -> None:
         assert refused and "safety mode 3" in refused[0]["error"]
         assert not emu.snapshot()["moving"]
         sock.close()
+
+
+def test_emulate_ur_command_stops_on_a_ctrl_c_right_after_its_banner(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A Ctrl-C that lands while the banner is being printed (on a loaded machine the test
+    above can send it then) still stops the emulator: exit 0 and its ports closed, not
+    click's "Aborted!"."""
+    import click
+    from click.testing import CliRunner
+
+    host, echo = loopback_host(), click.echo
+
+    def interrupted_banner(message: Any = None, *args: Any, **kwargs: Any) -> None:
+        echo(message, *args, **kwargs)
+        if str(message).startswith("UR emulator on"):
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(click, "echo", interrupted_banner)
+    result = CliRunner().invoke(emulate_ur_command(), ["--host", host])
+    assert result.exit_code == 0 and "UR emulator stopped." in result.output, result.output
+    with pytest.raises(ConnectionRefusedError):
+        socket.create_connection((host, 29999), timeout=2.0).close()
 
 
 def test_emulate_ur_command_serves_until_interrupted() -> None:

@@ -222,10 +222,14 @@ class URControllerEmulator:
         self.stop()
 
     def serve_forever(self) -> None:
-        """Block until stop() or KeyboardInterrupt."""
+        """Block until stop() or KeyboardInterrupt.
+
+        It sleeps rather than waits on the stop event, so a KeyboardInterrupt cannot land
+        while the event's lock is held, where stop()'s own set() would then block for good.
+        """
         try:
-            while not self._stop.wait(0.2):
-                pass
+            while not self._stop.is_set():
+                time.sleep(0.2)
         finally:
             self.stop()
 
@@ -890,9 +894,12 @@ def emulate_ur_command() -> Any:
         except OSError as exc:
             raise click.ClickException(str(exc)) from exc
         ports = ", ".join(f"{k} {v}" for k, v in emu.ports.items())
-        click.echo(f"UR emulator on {host}: {ports}. Ctrl-C to stop.")
-        with contextlib.suppress(KeyboardInterrupt):
-            emu.serve_forever()
+        with contextlib.suppress(KeyboardInterrupt):  # a Ctrl-C as soon as the banner is out
+            try:
+                click.echo(f"UR emulator on {host}: {ports}. Ctrl-C to stop.")
+                emu.serve_forever()
+            finally:
+                emu.stop()
         click.echo("UR emulator stopped.")
 
     return command
