@@ -6,8 +6,11 @@ import inspect
 import re
 from pathlib import Path
 
+import numpy as np
+
 from fencekit import hookspecs
 from fencekit.registry import STAGE_KINDS, load_registry
+from fencekit.types import Frame
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,3 +86,28 @@ def test_the_guides_example_plugin_works_as_written(tmp_path, monkeypatch):
         assert exc.errors == ["detector.min_area_px: must be >= 1, got 0"]
     else:
         raise AssertionError("min_area_px 0 was accepted")
+
+
+def test_the_detector_guides_configs_are_valid(monkeypatch):
+    """Every `detector:` YAML block in docs/DETECTOR.md validates and builds as printed (its
+    model paths are relative to the repository root, as the examples' are)."""
+    import pytest
+    import yaml
+
+    pytest.importorskip("openvino", reason="needs the openvino extra (CI installs it)")
+
+    from fencekit.config import parse_config
+
+    text = (ROOT / "docs" / "DETECTOR.md").read_text()
+    blocks = [yaml.safe_load(b) for b in re.findall(r"```yaml\n(.*?)```", text, re.S)]
+    detectors = [b for b in blocks if isinstance(b, dict) and "detector" in b]
+    assert detectors, "DETECTOR.md has no detector config to check"
+    models = {Path(b["detector"]["model"]) for b in detectors}
+    monkeypatch.chdir(ROOT)
+    if not all(m.is_file() for m in models):
+        pytest.skip(f"needs the shared models {sorted(map(str, models))} beside the repository")
+    for block in detectors:
+        scene = {"plugin": "scenario", "duration": 1.0, "people": []}
+        config = parse_config({"source": scene, **block}, load_registry())
+        detector = config.stages["detector"].build()
+        assert detector.detect(Frame(np.zeros((432, 768, 3), np.uint8), 0, 0.0)) == []
