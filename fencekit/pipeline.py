@@ -234,6 +234,10 @@ class Pipeline:
         """Faults the policy has not been told of yet (it must, for its holds to start)."""
         self._ended = False
         self._halter_off = False
+        self._stop_halted = False
+        """A stop request's halt has been sent (or is being sent): it is owed once."""
+        self._stop_halt_lock = threading.Lock()
+        """Held only to claim that halt, never while sending (unlike the send lock)."""
 
     def _lanes(self, clock: Callable[[], float]) -> list[Lane]:
         cameras = self.stages.cameras()
@@ -324,18 +328,30 @@ class Pipeline:
 
     def _stop_halter(self, halter: threading.Thread) -> None:
         """The loop is over: the stop thread ends (a halt it is sending finishes first), so
-        nothing reaches the robot or the audit log after the final STOP and the end."""
+        nothing reaches the robot or the audit log after the final STOP and the end. A stop
+        request the loop saw before the stop thread did is halted for here, before that STOP."""
         self._halter_off = True
         if halter.is_alive():
             halter.join(timeout=2 * SEND_WAIT_S)
+        self._halt_for_stop_request()
 
     def _halt_on_stop(self) -> None:
         """The stop thread: polls, so that a signal handler needs no lock to wake it."""
         while not (self._ended or self._halter_off):
-            if self.stop_requested is not None:
-                self._trip(f"stop requested: {self.stop_requested}")
+            if self._halt_for_stop_request():
                 return
             time.sleep(STOP_POLL_S)
+
+    def _halt_for_stop_request(self) -> bool:
+        """Halt for the stop request, if there is one and nobody has yet; True if there is."""
+        reason = self.stop_requested
+        if reason is None:
+            return False
+        with self._stop_halt_lock:
+            owed, self._stop_halted = not self._stop_halted, True
+        if owed:
+            self._trip(f"stop requested: {reason}")
+        return True
 
     def _end_records(self, end_reason: str) -> None:
         with contextlib.suppress(RunEnded):  # the audit failure is already recorded

@@ -225,6 +225,27 @@ def test_a_stop_request_during_the_decision_refuses_its_move(tmp_path, registry)
     assert at_stop[0].reason == "run ending: signal SIGTERM"
 
 
+def test_a_stop_request_the_loop_sees_first_is_still_halted_for_before_the_final_stop(
+    tmp_path, registry, monkeypatch
+):
+    """The stop thread polls; on a loaded machine the loop can see the request and end first.
+    The halt the request is owed (with its cause) still reaches the arm, before the final STOP."""
+    import fencekit.pipeline
+
+    monkeypatch.setattr(fencekit.pipeline, "STOP_POLL_S", 60.0)  # it looks once, then sleeps
+    source = Replay(30)
+    run, robot, _ = pipeline(tmp_path, registry, Detector(), source)
+    solver = SlowSolver(0.0, {SLOW_FRAME}, source)
+    solver.then = lambda: run.request_stop("signal SIGTERM")
+    run.stages.controller = MotionController(solver, run.config.motion)
+    robot.awaiting = True
+    assert run.run()["end"] == "signal SIGTERM"
+    halts = [(t, why) for t, why in robot.halts if why == "stop requested: signal SIGTERM"]
+    assert len(halts) == 1, robot.halts
+    final_t, final = robot.received[-1]
+    assert final.frame_index == -1 and final.mode == Mode.STOP and halts[0][0] <= final_t
+
+
 class CarelessPolicy(PaperPolicy):
     """Returns NORMAL whatever it is told, faults included."""
 

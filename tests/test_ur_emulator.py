@@ -334,8 +334,14 @@ def test_emulate_ur_command_stops_on_a_ctrl_c_right_after_its_banner(
 
 
 def test_emulate_ur_command_serves_until_interrupted() -> None:
+    """Ctrl-C in a terminal. The child starts with SIGINT's default action, as a terminal's
+    foreground job does: a test run started as a shell's background job (`cmd &`) ignores
+    SIGINT, and every process it starts would inherit that."""
     host = loopback_host()
-    code = "from fencekit_tools.ursim.emulator import emulate_ur_command; emulate_ur_command()()"
+    code = (
+        "import signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "from fencekit_tools.ursim.emulator import emulate_ur_command; emulate_ur_command()()"
+    )
     proc = subprocess.Popen(
         [sys.executable, "-c", code, "--host", host],
         stdout=subprocess.PIPE,
