@@ -210,15 +210,21 @@ def test_a_watchdog_trip_during_the_decision_refuses_its_move(tmp_path, registry
     assert after[0].frame_index == SLOW_FRAME, "the move decided before the trip never left"
 
 
-def test_a_stop_request_during_the_decision_refuses_its_move(tmp_path, registry):
-    """SIGTERM arrives while the optimizer solves (a handler runs on the loop's thread, as
-    here): the move being decided may not leave, even before the stop thread halts."""
+def stop_requested_while_deciding(tmp_path, registry):
+    """A run whose stop is requested (SIGTERM) from the optimizer's solve of SLOW_FRAME."""
     source = Replay(30)
     run, robot, _ = pipeline(tmp_path, registry, Detector(), source)
     solver = SlowSolver(0.0, {SLOW_FRAME}, source)
     solver.then = lambda: run.request_stop("signal SIGTERM")
     run.stages.controller = MotionController(solver, run.config.motion)
     robot.awaiting = True
+    return run, robot
+
+
+def test_a_stop_request_during_the_decision_refuses_its_move(tmp_path, registry):
+    """SIGTERM arrives while the optimizer solves (a handler runs on the loop's thread, as
+    here): the move being decided may not leave, even before the stop thread halts."""
+    run, robot = stop_requested_while_deciding(tmp_path, registry)
     run.run()
     at_stop = [c for _, c in robot.received if c.frame_index == SLOW_FRAME]
     assert [c.mode for c in at_stop] == [Mode.STOP], at_stop
@@ -233,12 +239,7 @@ def test_a_stop_request_the_loop_sees_first_is_still_halted_for_before_the_final
     import fencekit.pipeline
 
     monkeypatch.setattr(fencekit.pipeline, "STOP_POLL_S", 60.0)  # it looks once, then sleeps
-    source = Replay(30)
-    run, robot, _ = pipeline(tmp_path, registry, Detector(), source)
-    solver = SlowSolver(0.0, {SLOW_FRAME}, source)
-    solver.then = lambda: run.request_stop("signal SIGTERM")
-    run.stages.controller = MotionController(solver, run.config.motion)
-    robot.awaiting = True
+    run, robot = stop_requested_while_deciding(tmp_path, registry)
     assert run.run()["end"] == "signal SIGTERM"
     halts = [(t, why) for t, why in robot.halts if why == "stop requested: signal SIGTERM"]
     assert len(halts) == 1, robot.halts
