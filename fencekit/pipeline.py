@@ -234,10 +234,9 @@ class Pipeline:
         """Faults the policy has not been told of yet (it must, for its holds to start)."""
         self._ended = False
         self._halter_off = False
-        self._stop_halted = False
-        """A stop request's halt has been sent (or is being sent): it is owed once."""
-        self._stop_halt_lock = threading.Lock()
-        """Held only to claim that halt, never while sending (unlike the send lock)."""
+        self._stop_halt_claim = threading.Lock()
+        """Taken, never released, by whoever sends a stop request's halt: it is owed once.
+        Claimed without blocking, so it cannot hold up a halt (unlike the send lock)."""
 
     def _lanes(self, clock: Callable[[], float]) -> list[Lane]:
         cameras = self.stages.cameras()
@@ -347,9 +346,7 @@ class Pipeline:
         reason = self.stop_requested
         if reason is None:
             return False
-        with self._stop_halt_lock:
-            owed, self._stop_halted = not self._stop_halted, True
-        if owed:
+        if self._stop_halt_claim.acquire(blocking=False):
             self._trip(f"stop requested: {reason}")
         return True
 
