@@ -441,9 +441,9 @@ def anchor_head_model(path: Path, h: int, w: int) -> Path:
     return path
 
 
-def _bright_block(h: int = 720, w: int = 1280) -> Frame:
+def _block(value: int = 255, h: int = 720, w: int = 1280) -> Frame:
     px = np.zeros((h, w, 3), np.uint8)
-    px[200:520, 300:700] = 255
+    px[200:520, 300:700] = value
     return Frame(px, 0, 0.0)
 
 
@@ -456,7 +456,7 @@ def test_input_size_rewrites_the_anchor_grid_like_a_native_export(tmp_path: Path
     reference = detector(native, runtime="onnxruntime")
     assert rewritten.input_size == reference.input_size == (384, 640)
     assert rewritten._output_shape == reference._output_shape == (1, 5, 5040)
-    frame = _bright_block()
+    frame = _block()
     tensor = reference.preprocess(frame.pixels)
     np.testing.assert_allclose(rewritten.run(tensor), reference.run(tensor), atol=1e-4)
     got, ref = rewritten.detect(frame), reference.detect(frame)
@@ -475,14 +475,8 @@ def test_input_size_of_the_model_itself_changes_nothing(tmp_path: Path) -> None:
     square = anchor_head_model(tmp_path / "square.onnx", 640, 640)
     plain = detector(square, runtime="openvino", precision="f32")
     same = detector(square, runtime="openvino", precision="f32", input_size=[640, 640])
-    frame = _bright_block()
+    frame = _block()
     assert same.detect(frame) == plain.detect(frame) != []
-
-
-def _gray_block(value: int, h: int = 720, w: int = 1280) -> Frame:
-    px = np.zeros((h, w, 3), np.uint8)
-    px[200:520, 300:700] = value
-    return Frame(px, 0, 0.0)
 
 
 def _smaller_checked(tmp_path: Path, tau: float = 0.65) -> YoloV8Detector:
@@ -517,8 +511,8 @@ def test_check_margin_of_a_smaller_input_asks_the_model_at_its_own_size(tmp_path
     assert det.reference.input_size == (640, 640) and det.reference.reference is None
     assert det.reference.runtime.precision == "f32"  # type: ignore[attr-defined]
     shapes = _run_shapes(det.reference)
-    assert det.detect(_bright_block()) != [] and det.checked_frames == 0 and shapes == []
-    assert det.detect(_gray_block(0)) == [] and det.checked_frames == 0 and shapes == []
+    assert det.detect(_block()) != [] and det.checked_frames == 0 and shapes == []
+    assert det.detect(_block(0)) == [] and det.checked_frames == 0 and shapes == []
 
 
 def test_check_margin_says_what_checks_it_in_one_line(
@@ -540,7 +534,7 @@ def test_check_margin_of_a_smaller_input_answers_with_the_reference_near_tau(
     at 640x640 (letterboxed for it) and the reference's detections are the answer."""
     det = _smaller_checked(tmp_path, tau)
     assert det.reference is not None
-    frame = _gray_block(135)
+    frame = _block(135)
     expected = det.reference.detect(frame)
     _shifted(det, -0.06 if found else +0.08)
     shapes = _run_shapes(det.reference)
@@ -644,7 +638,7 @@ def test_a_checked_setting_decides_as_the_reference_on_the_shared_images(
 ) -> None:
     """check_margin checks near its own tau, so it runs at the threshold under test. A frame
     it is sure of keeps its own boxes: another input size places them a little differently
-    (IoU >= 0.843 with the reference's on every shared frame, docs/DETECTOR.md)."""
+    (IoU >= 0.881 with the reference's on every shared frame, docs/DETECTOR.md)."""
     least_iou = 0.9 if setting.input_size is None else 0.8
     try:
         det = YoloV8Detector(YoloV8Settings(**setting.options(SHARED, tau=tau)))

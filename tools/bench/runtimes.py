@@ -425,8 +425,9 @@ class EndToEnd:
 
     def video_loop(self, frames: int) -> tuple[float, float]:
         """The loop an application writes without fencekit, on the same video and runtime:
-        read a frame (one FFmpeg thread, as the video source), letterbox, run, decode, in
-        one thread. Its fps and CPU ms per frame, timed from the first result to the last."""
+        read a frame (one FFmpeg thread, as the video source), letterbox, run, decode (with
+        the check, for a checked setting), in one thread. Its fps and CPU ms per frame, timed
+        from the first result to the last."""
         import cv2
 
         from fencekit.pipeline import build_stages
@@ -441,7 +442,7 @@ class EndToEnd:
                 if not ok:
                     cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
                     continue
-                det.postprocess(det.run(det.preprocess(px)), px.shape)
+                det.infer(det.preprocess(px), px)
                 done.append((time.perf_counter(), _cpu_s()))
         finally:
             cap.release()
