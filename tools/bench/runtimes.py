@@ -146,10 +146,15 @@ def clips(shared: Path) -> Iterator[tuple[str, Iterator[npt.NDArray[np.uint8]]]]
             if px is not None:
                 yield np.asarray(px, np.uint8)
 
-    for path in sorted((shared / "video").iterdir()):
+    def listed(folder: str) -> list[Path]:
+        return sorted((shared / folder).iterdir()) if (shared / folder).is_dir() else []
+
+    for path in listed("video"):
         if path.suffix in (".mp4", ".gif"):
             yield path.name, video(path)
-    yield "images/ (10 photos and frames)", images(sorted((shared / "images").iterdir()))
+    stills = listed("images")
+    if stills:
+        yield f"images/ ({len(stills)} photos and frames)", images(stills)
 
 
 # --- accuracy ---
@@ -179,6 +184,25 @@ def chosen(names: list[str] | None) -> tuple[Setting, ...]:
     if unknown:
         raise SystemExit(f"unknown settings {sorted(unknown)}; known: {[s.name for s in SETTINGS]}")
     return tuple(s for s in SETTINGS if s.name == REFERENCE or s.name in names)
+
+
+def input_size(text: str) -> tuple[int, int]:
+    """'352x608' -> (352, 608): an input size as `detector.input_size` takes it (H, W)."""
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected HxW, e.g. 352x608") from None
+    if h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise argparse.ArgumentTypeError(f"{text!r}: H and W must be positive multiples of 32")
+    return h, w
+
+
+def sized(sizes: list[tuple[int, int]]) -> tuple[Setting, ...]:
+    """openvino f32 at each input size (equal to the SETTINGS entry where there is one)."""
+    return tuple(
+        Setting(f"openvino f32 {h}x{w}", "yolov8n_f32.onnx", "openvino", "f32", (h, w))
+        for h, w in sizes
+    )
 
 
 def _checked_at(name: str, tau: float) -> str:
@@ -250,6 +274,59 @@ def compare(frames: dict[str, list[Any]], name: str, tau: float) -> dict[str, An
     }
 
 
+MARGINS = (0.05, 0.1, 0.15, 0.2, 0.25)
+"""check_margin values the accuracy report simulates for every setting a check could carry."""
+
+
+def checkable(s: Setting) -> bool:
+    """A setting `check_margin` accepts: the float model at a lower precision or a smaller
+    input, with no check of its own (f32 at the model's own size is the reference)."""
+    own_size = s.input_size is None
+    return (
+        s.name != REFERENCE
+        and s.model == "yolov8n_f32.onnx"
+        and not s.check_margin
+        and not (own_size and s.precision == "f32")
+    )
+
+
+def simulated_check(
+    ref_frames: list[Any], got_frames: list[Any], tau: float, margin: float
+) -> dict[str, int]:
+    """What `check_margin: margin` would decide on recorded frames (boxes above FLOOR): a frame
+    with a person score in (tau - m, tau + m] takes the reference's boxes, any other its own.
+    Recorded boxes stand for the check's own decode at tau - m, because greedy NMS keeps the
+    same boxes above any threshold >= FLOOR."""
+    if tau - margin < FLOOR:
+        raise ValueError(f"tau {tau} - margin {margin} is below the recorded floor {FLOOR}")
+    lost = extra = rerun = 0
+    for ref_boxes, got_boxes in zip(ref_frames, got_frames, strict=True):
+        unsure = any(tau - margin < b[4] <= tau + margin for b in got_boxes)
+        rerun += unsure
+        decided = any(b[4] > tau for b in (ref_boxes if unsure else got_boxes))
+        found = any(b[4] > tau for b in ref_boxes)
+        lost += found and not decided
+        extra += decided and not found
+    return {"frames": len(ref_frames), "lost": lost, "extra": extra, "rerun": rerun}
+
+
+def margins(raw: dict[str, Any], settings: tuple[Setting, ...]) -> dict[str, Any]:
+    """Per checkable setting, per tau, per margin: the check's decisions over every clip."""
+    out: dict[str, Any] = {}
+    if not raw:
+        return out
+    recorded = set.intersection(*(set(frames) for frames in raw.values()))
+    for s in (s for s in settings if checkable(s) and s.name in recorded):
+        for tau in THRESHOLDS:
+            for m in MARGINS:
+                total = {"frames": 0, "lost": 0, "extra": 0, "rerun": 0}
+                for frames in raw.values():
+                    one = simulated_check(frames[REFERENCE], frames[s.name], tau, m)
+                    total = {k: total[k] + one[k] for k in total}
+                out.setdefault(s.name, {}).setdefault(str(tau), {})[str(m)] = total
+    return out
+
+
 def accuracy(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, Any]:
     raw = record(shared, settings)
     checked = raw.pop("checked_frames")
@@ -264,7 +341,12 @@ def accuracy(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str
                     rows[s.name] = compare(view, s.name, tau)
                     if s.check_margin:
                         rows[s.name]["rerun_f32"] = checked[clip][key]
-    return {"table": table, "raw": raw, "checked_frames": checked}
+    return {
+        "table": table,
+        "raw": raw,
+        "checked_frames": checked,
+        "margins": margins(raw, settings),
+    }
 
 
 def lossless(path: Path) -> set[str]:
@@ -307,7 +389,30 @@ def accuracy_markdown(result: dict[str, Any]) -> str:
             mean = sum(m * n for m, n in ious) / total if total else float("nan")
             lines.append(f"| {name} | " + " | ".join(cells) + f" | {mean:.3f} / {min(low):.3f} |")
         lines.append("")
-    return "\n".join(lines)
+    return "\n".join(lines + margins_markdown(result.get("margins", {})))
+
+
+def margins_markdown(by_setting: dict[str, Any]) -> list[str]:
+    """A row per setting and margin: frames lost / extra and re-run, at each threshold."""
+    if not by_setting:
+        return []
+    taus = list(next(iter(by_setting.values())))
+    lines = [
+        "What `check_margin` would decide (simulated on the recorded boxes; frames lost / "
+        f"extra against {REFERENCE}, frames re-run on the reference):",
+        "",
+        "| setting | check_margin | " + " | ".join(f"at {t}" for t in taus) + " |",
+        "|---|---|" + "---|" * len(taus),
+    ]
+    for name, by_tau in by_setting.items():
+        for m in by_tau[taus[0]]:
+            cells = []
+            for t in taus:
+                r = by_tau[t][m]
+                share = r["rerun"] / r["frames"] if r["frames"] else 0.0
+                cells.append(f"{r['lost']} / {r['extra']}, re-run {r['rerun']} ({share:.1%})")
+            lines.append(f"| {name} | {m} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 # --- speed ---
@@ -768,18 +873,32 @@ def main(argv: list[str] | None = None) -> None:
         f"accurate one (default: {', '.join(ACCURATE)})",
     )
     parser.add_argument(
+        "--input-size",
+        nargs="+",
+        type=input_size,
+        default=[],
+        metavar="HxW",
+        help="with --accuracy: also openvino f32 at these input sizes (e.g. 352x608), with "
+        "the check_margin each would need",
+    )
+    parser.add_argument(
         "--settings",
         nargs="+",
         metavar="NAME",
         help=f"only these settings (and {REFERENCE}); default: all",
     )
     args = parser.parse_args(argv)
-    for model in {s.model for s in SETTINGS}:
+    if args.input_size and not args.accuracy:
+        parser.error("--input-size needs --accuracy")
+    settings: tuple[Setting, ...] = SETTINGS
+    if args.accuracy:
+        settings = tuple(dict.fromkeys(chosen(args.settings) + sized(args.input_size)))
+    for model in {s.model for s in settings}:
         if not (args.shared / "models" / model).is_file():
             raise SystemExit(f"needs {args.shared / 'models' / model} (pass --shared)")
     result: dict[str, Any] = {"machine": machine()}
     if args.accuracy:
-        result["accuracy"] = accuracy(args.shared, chosen(args.settings))
+        result["accuracy"] = accuracy(args.shared, settings)
         text = accuracy_markdown(result["accuracy"])
     else:
         accurate = lossless(args.accurate_from) if args.accurate_from else set(ACCURATE)
