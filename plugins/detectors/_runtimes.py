@@ -8,6 +8,7 @@ before a detector is built (fencekit's start-up must stay light).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,7 +45,8 @@ QUANTIZED_OPS = frozenset(
 )
 """Ops of an int8 graph. On this CPU OpenVINO runs the ConvInteger graph slower than
 onnxruntime does (80 ms at f32 and bf16 against 70 ms, docs/PERFORMANCE.md section 9), so
-`auto` keeps such graphs on onnxruntime; QDQ graphs were not measured and stay there too."""
+`auto` keeps such graphs on onnxruntime; QDQ graphs stay there too (one that NNCF wrote scored
+every person near 0 on OpenVINO 2026.5, docs/DETECTOR.md)."""
 
 AUTO_PRECISION: Precision = "f32"
 AUTO_PRECISION_WHY = (
@@ -114,8 +116,15 @@ def choose_runtime(
     return "openvino", "auto: float graph and openvino is installed"
 
 
+TELEMETRY_OPTOUT = "OPENVINO_TELEMETRY_OPTOUT"
+
+
 def import_openvino() -> Any:
-    """The openvino module, or the one line that says how to install it."""
+    """The openvino module with its usage telemetry off, or the one line that says how to
+    install it. Left on, `import openvino` sends an event to Google Analytics and writes
+    ~/intel/ (openvino-telemetry takes a missing consent file for consent); fencekit makes
+    no network connection at run time, so every import of OpenVINO goes through here."""
+    os.environ[TELEMETRY_OPTOUT] = "1"  # read at import and again before every send
     try:
         import openvino
     except (ImportError, OSError) as exc:

@@ -70,11 +70,12 @@ def machine() -> dict[str, str]:
 
 
 def _openvino_version() -> str:
+    from fencekit_plugins.detectors._runtimes import import_openvino
+
     try:
-        import openvino
-    except ImportError:
+        return str(import_openvino().__version__)
+    except FencekitError:
         return "not installed"
-    return str(openvino.__version__)
 
 
 def read_frames(video: Path, count: int, size: tuple[int, int] | None = None) -> list[np.ndarray]:

@@ -848,14 +848,16 @@ def machine() -> dict[str, Any]:
         "load_average": [round(v, 2) for v in os.getloadavg()],
         "date": datetime.datetime.now().strftime("%Y-%m-%d %H:%M"),
     }
-    try:
-        import openvino
+    from fencekit_plugins.detectors._runtimes import import_openvino
 
+    try:
+        openvino = import_openvino()
+    except FencekitError:
+        info["openvino"] = None
+    else:
         info["openvino"] = openvino.__version__
         core = openvino.Core()
         info["openvino_cpu"] = list(core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))
-    except ImportError:
-        info["openvino"] = None
     return info
 
 
