@@ -45,3 +45,53 @@ def test_fencekit_imports_openvino_with_telemetry_off(tmp_path: Path) -> None:
     assert result["may_send"] is False
     assert not [t for t in result["threads"] if "telemetry" in str(t)]  # type: ignore[attr-defined]
     assert not (tmp_path / "intel").exists(), "nothing is written to the user's home either"
+
+
+RUN = """
+import json, sys, time
+WATCHED = {"socket.connect", "socket.getaddrinfo", "socket.gethostbyname", "socket.sendto",
+           "socket.sendmsg", "urllib.Request"}
+seen = []
+def watch(event, args):
+    if event in WATCHED:
+        seen.append([event, repr(args)[:160]])
+sys.addaudithook(watch)
+from fencekit.cli import main
+sys.argv = ["fencekit", "run", sys.argv[1], "--max-frames", "12"]
+try:
+    main()
+except SystemExit as exc:
+    assert exc.code in (0, None), exc.code
+finally:
+    time.sleep(1.0)  # a send queued to a daemon thread during the run shows up by now
+    print(json.dumps(seen))
+"""
+
+
+def test_a_run_on_openvino_opens_no_connection(tmp_path: Path) -> None:
+    """`fencekit run` on OpenVINO with the simulated arm: no name lookup, connect or send, from
+    fencekit or a library it loads (Python's audit events, in a fresh interpreter whose home
+    has no OpenVINO consent file)."""
+    from scene_model import build_scene_model, write_scene
+
+    model = build_scene_model(tmp_path / "scene.onnx")
+    frames = write_scene(tmp_path / "frames", [False, True, True, False] * 3)
+    config = tmp_path / "run.yaml"
+    config.write_text(
+        f"source: {{plugin: images, path: {frames}}}\n"
+        f"detector: {{plugin: yolov8-onnx, model: {model}, runtime: openvino}}\n"
+        "robot: {plugin: sim}\n"
+        f"telemetry: {{summary: false, events: {tmp_path / 'events.jsonl'}}}\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENVINO_TELEMETRY_OPTOUT", "CI")}
+    env.update(HOME=str(tmp_path), FENCEKIT_LOAD_PLUGINS="")
+    out = subprocess.run(
+        [sys.executable, "-c", RUN, str(config)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout.splitlines()[-1]) == []
+    assert len((tmp_path / "events.jsonl").read_text().splitlines()) >= 12  # it did run
