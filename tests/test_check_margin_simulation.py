@@ -164,3 +164,18 @@ def test_the_report_runs_on_your_own_footage_with_only_the_float_model(tmp_path,
         assert f"| openvino f32 {size} | 0.1 | " in text
     (clip,) = json.loads(out.read_text())["accuracy"]["table"]["0.65"]
     assert clip == "images/ (2 photos and frames)"
+
+
+def test_footage_with_no_readable_frame_is_one_line(tmp_path, capsys):
+    """A folder whose only clip cannot be read: that clip is left out and said so, and with
+    nothing left the report ends in one line instead of a table of nothing."""
+    pytest.importorskip("openvino", reason="needs the openvino extra (CI installs it)")
+    model = shared_path("models", "yolov8n_f32.onnx")
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / model.name).symlink_to(model)
+    (tmp_path / "video").mkdir()
+    (tmp_path / "video" / "torn.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42 torn by a crash")
+    argv = ["--shared", str(tmp_path), "--accuracy", "--settings", "openvino f32 384x640"]
+    with pytest.raises(SystemExit, match=r"--accuracy: no frames in .*video"):
+        runtimes.main(argv)
+    assert "torn.mp4: no frame could be read; left out" in capsys.readouterr().err

@@ -219,7 +219,7 @@ def record(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, 
             for tau in THRESHOLDS:
                 dets.update(build((replace(s, name=_checked_at(s.name, tau)),), shared, tau=tau))
     ref = dets[REFERENCE]
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {"checked_frames": {}}
     for clip, frames in clips(shared):
         per: dict[str, list[Any]] = {name: [] for name in dets}
         for px in frames:
@@ -227,9 +227,12 @@ def record(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, 
             for name, det in dets.items():
                 own = tensor if det.input_size == ref.input_size else det.preprocess(px)
                 per[name].append(people(det, own, px))
+        if not per[REFERENCE]:
+            print(f"{clip}: no frame could be read; left out", file=sys.stderr)
+            continue
         out[clip] = per
         checked = {n: d.checked_frames for n, d in dets.items() if d.reference is not None}
-        out.setdefault("checked_frames", {})[clip] = checked
+        out["checked_frames"][clip] = checked
         print(
             f"{clip}: {len(per[REFERENCE])} frames, re-run on the reference: {checked}",
             file=sys.stderr,
@@ -330,6 +333,10 @@ def margins(raw: dict[str, Any], settings: tuple[Setting, ...]) -> dict[str, Any
 def accuracy(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, Any]:
     raw = record(shared, settings)
     checked = raw.pop("checked_frames")
+    if not raw:
+        raise SystemExit(
+            f"--accuracy: no frames in {shared / 'video'} (*.mp4, *.gif) or {shared / 'images'}"
+        )
     table: dict[str, Any] = {}
     for tau in THRESHOLDS:
         for clip, frames in raw.items():
