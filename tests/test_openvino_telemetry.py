@@ -64,15 +64,30 @@ except SystemExit as exc:
     assert exc.code in (0, None), exc.code
 finally:
     time.sleep(1.0)  # a send queued to a daemon thread during the run shows up by now
-    print(json.dumps(seen))
+    print(json.dumps({"seen": seen, "plugin_loaded": "fk_ov" in sys.modules}))
 """
 
 
-def test_a_run_on_openvino_opens_no_connection(tmp_path: Path) -> None:
+PLUGIN = """
+import openvino  # at load time, before fencekit builds any detector
+from fencekit import hookimpl
+from fencekit.registry import PluginSettings
+
+@hookimpl
+def register_zoners(register):
+    register("ov-loaded-first", object, PluginSettings)
+"""
+
+
+@pytest.mark.parametrize("plugin_imports_openvino", [False, True], ids=["fencekit", "plugin"])
+def test_a_run_on_openvino_opens_no_connection(
+    tmp_path: Path, plugin_imports_openvino: bool
+) -> None:
     """`fencekit run` on OpenVINO with the simulated arm: no name lookup, connect or send, from
     fencekit or a library it loads (Python's audit events, in a fresh interpreter whose home
-    has no OpenVINO consent file)."""
+    has no OpenVINO consent file), also when a third-party plugin imports OpenVINO first."""
     from scene_model import build_scene_model, write_scene
+    from test_registry import install_fake_dist
 
     model = build_scene_model(tmp_path / "scene.onnx")
     frames = write_scene(tmp_path / "frames", [False, True, True, False] * 3)
@@ -85,6 +100,10 @@ def test_a_run_on_openvino_opens_no_connection(tmp_path: Path) -> None:
     )
     env = {k: v for k, v in os.environ.items() if k not in ("OPENVINO_TELEMETRY_OPTOUT", "CI")}
     env.update(HOME=str(tmp_path), FENCEKIT_LOAD_PLUGINS="")
+    if plugin_imports_openvino:
+        site = tmp_path / "site"
+        install_fake_dist(site, "fk-ov", {"ov": "fk_ov"}, {"fk_ov": PLUGIN})
+        env.update(PYTHONPATH=str(site), FENCEKIT_LOAD_PLUGINS="fk-ov")
     out = subprocess.run(
         [sys.executable, "-c", RUN, str(config)],
         env=env,
@@ -93,5 +112,7 @@ def test_a_run_on_openvino_opens_no_connection(tmp_path: Path) -> None:
         timeout=120,
     )
     assert out.returncode == 0, out.stderr
-    assert json.loads(out.stdout.splitlines()[-1]) == []
+    result = json.loads(out.stdout.splitlines()[-1])
+    assert result["seen"] == []
+    assert result["plugin_loaded"] is plugin_imports_openvino
     assert len((tmp_path / "events.jsonl").read_text().splitlines()) >= 12  # it did run
