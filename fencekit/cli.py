@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 import json
 import logging
-import os
 import signal
 import sys
 from collections.abc import Iterator
@@ -242,13 +241,6 @@ def _add_commands() -> None:
         click.echo(f"warning: {problem}", err=True)
 
 
-QUIET_LIBRARIES = {"OPENVINO_TELEMETRY_OPTOUT": "1"}
-"""Set before any plugin loads: a library that reports its usage over the network when it is
-imported (OpenVINO does, unless opted out) stays silent, whichever plugin imports it first;
-fencekit opens no connection at run time but those its config names."""
-
-
 def main() -> None:
-    os.environ.update(QUIET_LIBRARIES)
     _add_commands()
     cli()

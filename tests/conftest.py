@@ -9,14 +9,15 @@ from pathlib import Path
 
 import pytest
 
+from fencekit import LIBRARY_OPT_OUTS
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FENCEKIT_SHARED", ROOT.parent / "shared")).resolve()
 
 # Third-party plugins installed on the machine must not change what the tests see.
 os.environ.setdefault("FENCEKIT_LOAD_PLUGINS", "")
-# Tests that import openvino themselves send no usage telemetry (fencekit's own import of it
-# turns that off: test_openvino_telemetry).
-os.environ["OPENVINO_TELEMETRY_OPTOUT"] = "1"
+# Before any test module imports onnxruntime or openvino (importing fencekit did it already).
+os.environ.update(LIBRARY_OPT_OUTS)
 
 
 def modules_loaded_by(code: str) -> set[str]:

@@ -8,7 +8,6 @@ before a detector is built (fencekit's start-up must stay light).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
@@ -116,15 +115,9 @@ def choose_runtime(
     return "openvino", "auto: float graph and openvino is installed"
 
 
-TELEMETRY_OPTOUT = "OPENVINO_TELEMETRY_OPTOUT"
-
-
 def import_openvino() -> Any:
-    """The openvino module with its usage telemetry off, or the one line that says how to
-    install it. Left on, `import openvino` sends an event to Google Analytics and writes
-    ~/intel/ (openvino-telemetry takes a missing consent file for consent); fencekit makes
-    no network connection at run time, so every import of OpenVINO goes through here."""
-    os.environ[TELEMETRY_OPTOUT] = "1"  # read at import and again before every send
+    """The openvino module, or the one line that says how to install it (its usage telemetry
+    is off: importing fencekit set OPENVINO_TELEMETRY_OPTOUT, fencekit.LIBRARY_OPT_OUTS)."""
     try:
         import openvino
     except (ImportError, OSError) as exc:
