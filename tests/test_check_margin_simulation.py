@@ -3,8 +3,10 @@ detector's real check does: it is what tells a user which margin their footage n
 
 from __future__ import annotations
 
+import argparse
 import json
 
+import numpy as np
 import pytest
 from conftest import shared_path
 from fencekit_tools.bench import runtimes
@@ -79,12 +81,12 @@ def test_only_settings_a_check_accepts_are_simulated():
 
 
 def test_input_sizes_are_parsed_as_the_detector_takes_them():
-    assert runtimes.input_size("352x608") == (352, 608)
-    (setting,) = runtimes.sized([(384, 640)])
+    assert runtimes.parse_input_size("352x608") == (352, 608)
+    (setting,) = runtimes.openvino_f32_at([(384, 640)])
     assert setting in runtimes.SETTINGS  # the same setting, so it is recorded once
     for bad in ("352", "352x600", "0x640", "ax640"):
-        with pytest.raises(Exception, match=bad):
-            runtimes.input_size(bad)
+        with pytest.raises(argparse.ArgumentTypeError, match=bad):
+            runtimes.parse_input_size(bad)
 
 
 def test_the_report_gives_each_margin_its_errors_and_reruns():
@@ -179,3 +181,31 @@ def test_footage_with_no_readable_frame_is_one_line(tmp_path, capsys):
     with pytest.raises(SystemExit, match=r"--accuracy: no frames in .*video"):
         runtimes.main(argv)
     assert "torn.mp4: no frame could be read; left out" in capsys.readouterr().err
+
+
+def test_the_lower_edge_is_compared_in_float32_as_the_detector_decodes():
+    """The detector keeps a float32 score > float32(tau - m): a score of exactly that float32
+    (0.550000011920929 as a float) is not kept, so not re-run."""
+    edge = float(np.float32(TAU - 0.1))
+    assert edge > TAU - 0.1  # in float64 it would count
+    assert run([([], [edge])], 0.1)["rerun"] == 0
+    assert run([([], [float(np.nextafter(np.float32(edge), np.float32(1)))])], 0.1)["rerun"] == 1
+
+
+def test_margins_below_the_floor_are_left_out_not_raised(monkeypatch):
+    monkeypatch.setattr(runtimes, "MARGINS", (0.1, 0.3))
+    raw = {"clip": {REFERENCE: [boxes([0.7])], "openvino f32 384x640": [boxes([0.7])]}}
+    settings = tuple(s for s in runtimes.SETTINGS if s.name in raw["clip"])
+    (by_tau,) = runtimes.margins(raw, settings).values()
+    assert list(by_tau["0.65"]) == ["0.1", "0.3"] and list(by_tau["0.5"]) == ["0.1"]
+
+
+def test_the_models_own_size_is_not_simulated():
+    (own,) = runtimes.openvino_f32_at([runtimes.OWN_SIZE])
+    assert not runtimes.checkable(own)  # the detector refuses check_margin there
+
+
+def test_footage_with_no_person_reports_no_box_iou():
+    empty = runtimes.compare({REFERENCE: [[]], "x": [[]]}, "x", TAU)
+    text = runtimes.accuracy_markdown({"table": {"0.65": {"clip": {REFERENCE: empty}}}})
+    assert "| onnxruntime f32 | 0.0% — 100.0%, 0 / 0 | nan / nan |" in text

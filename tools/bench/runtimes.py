@@ -78,6 +78,8 @@ class Setting:
         }
 
 
+OWN_SIZE = (640, 640)
+"""The shared models' own input size."""
 CHECK = 0.1
 """check_margin: against the reference, bf16's person scores err by <= 0.057 on the shared
 footage, and 384x640's by <= 0.08 where either is above 0.4."""
@@ -150,7 +152,7 @@ def clips(shared: Path) -> Iterator[tuple[str, Iterator[npt.NDArray[np.uint8]]]]
         return sorted((shared / folder).iterdir()) if (shared / folder).is_dir() else []
 
     for path in listed("video"):
-        if path.suffix in (".mp4", ".gif"):
+        if path.suffix.lower() in (".mp4", ".gif"):
             yield path.name, video(path)
     stills = listed("images")
     if stills:
@@ -186,7 +188,7 @@ def chosen(names: list[str] | None) -> tuple[Setting, ...]:
     return tuple(s for s in SETTINGS if s.name == REFERENCE or s.name in names)
 
 
-def input_size(text: str) -> tuple[int, int]:
+def parse_input_size(text: str) -> tuple[int, int]:
     """'352x608' -> (352, 608): an input size as `detector.input_size` takes it (H, W)."""
     try:
         h, w = (int(v) for v in text.lower().split("x"))
@@ -197,7 +199,7 @@ def input_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def sized(sizes: list[tuple[int, int]]) -> tuple[Setting, ...]:
+def openvino_f32_at(sizes: list[tuple[int, int]]) -> tuple[Setting, ...]:
     """openvino f32 at each input size (equal to the SETTINGS entry where there is one)."""
     return tuple(
         Setting(f"openvino f32 {h}x{w}", "yolov8n_f32.onnx", "openvino", "f32", (h, w))
@@ -220,6 +222,7 @@ def record(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, 
                 dets.update(build((replace(s, name=_checked_at(s.name, tau)),), shared, tau=tau))
     ref = dets[REFERENCE]
     out: dict[str, Any] = {"checked_frames": {}}
+    before = {n: d.checked_frames for n, d in dets.items() if d.reference is not None}
     for clip, frames in clips(shared):
         per: dict[str, list[Any]] = {name: [] for name in dets}
         for px in frames:
@@ -231,7 +234,8 @@ def record(shared: Path, settings: tuple[Setting, ...] = SETTINGS) -> dict[str, 
             print(f"{clip}: no frame could be read; left out", file=sys.stderr)
             continue
         out[clip] = per
-        checked = {n: d.checked_frames for n, d in dets.items() if d.reference is not None}
+        checked = {n: dets[n].checked_frames - ran for n, ran in before.items()}
+        before = {n: dets[n].checked_frames for n in before}
         out["checked_frames"][clip] = checked
         print(
             f"{clip}: {len(per[REFERENCE])} frames, re-run on the reference: {checked}",
@@ -284,7 +288,7 @@ MARGINS = (0.05, 0.1, 0.15, 0.2, 0.25)
 def checkable(s: Setting) -> bool:
     """A setting `check_margin` accepts: the float model at a lower precision or a smaller
     input, with no check of its own (f32 at the model's own size is the reference)."""
-    own_size = s.input_size is None
+    own_size = s.input_size in (None, OWN_SIZE)
     return (
         s.name != REFERENCE
         and s.model == "yolov8n_f32.onnx"
@@ -297,14 +301,17 @@ def simulated_check(
     ref_frames: list[Any], got_frames: list[Any], tau: float, margin: float
 ) -> dict[str, int]:
     """What `check_margin: margin` would decide on recorded frames (boxes above FLOOR): a frame
-    with a person score in (tau - m, tau + m] takes the reference's boxes, any other its own.
-    Recorded boxes stand for the check's own decode at tau - m, because greedy NMS keeps the
-    same boxes above any threshold >= FLOOR."""
+    with a person score in (tau - m, tau + m] takes the reference's boxes (onnxruntime f32's
+    here; the check's own reference, OpenVINO f32 at 640x640, decides exactly as it on the
+    shared footage), any other its own. Recorded boxes stand for the check's decode at
+    tau - m, because greedy NMS keeps the same boxes above any threshold >= FLOOR; that decode
+    compares float32 scores with float32(tau - m), and the trust test is in float64."""
     if tau - margin < FLOOR:
         raise ValueError(f"tau {tau} - margin {margin} is below the recorded floor {FLOOR}")
+    low = np.float32(tau - margin)
     lost = extra = rerun = 0
     for ref_boxes, got_boxes in zip(ref_frames, got_frames, strict=True):
-        unsure = any(tau - margin < b[4] <= tau + margin for b in got_boxes)
+        unsure = any(np.float32(b[4]) > low and b[4] <= tau + margin for b in got_boxes)
         rerun += unsure
         decided = any(b[4] > tau for b in (ref_boxes if unsure else got_boxes))
         found = any(b[4] > tau for b in ref_boxes)
@@ -321,7 +328,7 @@ def margins(raw: dict[str, Any], settings: tuple[Setting, ...]) -> dict[str, Any
     recorded = set.intersection(*(set(frames) for frames in raw.values()))
     for s in (s for s in settings if checkable(s) and s.name in recorded):
         for tau in THRESHOLDS:
-            for m in MARGINS:
+            for m in (m for m in MARGINS if tau - m >= FLOOR):
                 total = {"frames": 0, "lost": 0, "extra": 0, "rerun": 0}
                 for frames in raw.values():
                     one = simulated_check(frames[REFERENCE], frames[s.name], tau, m)
@@ -394,7 +401,11 @@ def accuracy_markdown(result: dict[str, Any]) -> str:
                     low.append(r["iou_min"])
             total = sum(n for _, n in ious)
             mean = sum(m * n for m, n in ious) / total if total else float("nan")
-            lines.append(f"| {name} | " + " | ".join(cells) + f" | {mean:.3f} / {min(low):.3f} |")
+            lines.append(
+                f"| {name} | "
+                + " | ".join(cells)
+                + f" | {mean:.3f} / {min(low, default=float('nan')):.3f} |"
+            )
         lines.append("")
     return "\n".join(lines + margins_markdown(result.get("margins", {})))
 
@@ -884,7 +895,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--input-size",
         nargs="+",
-        type=input_size,
+        type=parse_input_size,
         default=[],
         metavar="HxW",
         help="with --accuracy: also openvino f32 at these input sizes (e.g. 352x608), with "
@@ -901,7 +912,7 @@ def main(argv: list[str] | None = None) -> None:
         parser.error("--input-size needs --accuracy")
     settings: tuple[Setting, ...] = SETTINGS
     if args.accuracy:
-        settings = tuple(dict.fromkeys(chosen(args.settings) + sized(args.input_size)))
+        settings = tuple(dict.fromkeys(chosen(args.settings) + openvino_f32_at(args.input_size)))
     for model in {s.model for s in settings}:
         if not (args.shared / "models" / model).is_file():
             raise SystemExit(f"needs {args.shared / 'models' / model} (pass --shared)")
