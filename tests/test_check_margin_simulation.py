@@ -141,11 +141,20 @@ def test_on_shared_frames_the_simulation_is_the_real_check():
     assert sim["lost"] + sim["extra"] == sum(f != d for f, d in zip(found, decided, strict=True))
 
 
-def test_input_sizes_are_only_for_the_accuracy_report(capsys):
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--input-size", "352x608"], "--input-size needs --accuracy"),
+        (["--settings", "openvino f32"], "--settings needs --accuracy"),
+        (["--accuracy", "--rounds", "3"], "--rounds is for the speed run, not --accuracy"),
+        (["--accuracy", "--frames", "9"], "--frames is for the speed run, not --accuracy"),
+    ],
+)
+def test_an_option_the_mode_would_ignore_is_one_line(capsys, argv, says):
     with pytest.raises(SystemExit) as exc:
-        runtimes.main(["--input-size", "352x608"])
+        runtimes.main(argv)
     assert exc.value.code == 2
-    assert "--input-size needs --accuracy" in capsys.readouterr().err
+    assert says in capsys.readouterr().err
 
 
 def test_the_report_runs_on_your_own_footage_with_only_the_float_model(tmp_path, capsys):

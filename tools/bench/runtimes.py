@@ -884,8 +884,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--shared", type=Path, default=default_shared())
     parser.add_argument("--accuracy", action="store_true", help="compare every frame instead")
     parser.add_argument("--json", type=Path, help="also write the results here")
-    parser.add_argument("--rounds", type=int, default=15, help="speed rounds per setting")
-    parser.add_argument("--frames", type=int, default=60, help="pipeline frames per round")
+    parser.add_argument("--rounds", type=int, help="speed rounds per setting (default 15)")
+    parser.add_argument("--frames", type=int, help="pipeline frames per round (default 60)")
     parser.add_argument(
         "--accurate-from",
         type=Path,
@@ -908,8 +908,12 @@ def main(argv: list[str] | None = None) -> None:
         help=f"only these settings (and {REFERENCE}); default: all",
     )
     args = parser.parse_args(argv)
-    if args.input_size and not args.accuracy:
-        parser.error("--input-size needs --accuracy")
+    given = {"--" + k.replace("_", "-") for k, v in vars(args).items() if v not in (None, [])}
+    if args.accuracy:
+        for option in sorted(given & {"--rounds", "--frames", "--accurate-from"}):
+            parser.error(f"{option} is for the speed run, not --accuracy")
+    for option in sorted(given & {"--settings", "--input-size"} if not args.accuracy else set()):
+        parser.error(f"{option} needs --accuracy")
     settings: tuple[Setting, ...] = SETTINGS
     if args.accuracy:
         settings = tuple(dict.fromkeys(chosen(args.settings) + openvino_f32_at(args.input_size)))
@@ -922,7 +926,7 @@ def main(argv: list[str] | None = None) -> None:
         text = accuracy_markdown(result["accuracy"])
     else:
         accurate = lossless(args.accurate_from) if args.accurate_from else set(ACCURATE)
-        result["speed"] = speed(args.shared, args.rounds, accurate, args.frames)
+        result["speed"] = speed(args.shared, args.rounds or 15, accurate, args.frames or 60)
         text = speed_markdown(result["speed"])
     result["machine"]["load_average_end"] = [round(v, 2) for v in os.getloadavg()]
     if args.json:
