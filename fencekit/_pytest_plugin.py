@@ -10,7 +10,9 @@ before they are imported; pytest loads this module (the `pytest11` entry point o
 fencekit install) before any test imports the kit.
 
 It imports nothing heavy (no hypothesis, numpy or plugin: pytest imports it in every test run
-of anyone who has fencekit installed) and does nothing until a test uses a fixture or the kit.
+of anyone who has fencekit installed) and does nothing until a test uses a fixture or the kit,
+but for what importing fencekit always does: switch off OpenVINO's and onnxruntime's usage
+telemetry in the process environment (`fencekit.LIBRARY_OPT_OUTS`).
 Turn it off with `pytest -p no:fencekit` (or PYTEST_DISABLE_PLUGIN_AUTOLOAD=1).
 """
 

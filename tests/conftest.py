@@ -16,8 +16,9 @@ SHARED = Path(os.environ.get("FENCEKIT_SHARED", ROOT.parent / "shared")).resolve
 
 # Third-party plugins installed on the machine must not change what the tests see.
 os.environ.setdefault("FENCEKIT_LOAD_PLUGINS", "")
-# Before any test module imports onnxruntime or openvino (importing fencekit did it already).
-os.environ.update(LIBRARY_OPT_OUTS)
+# Importing fencekit, above and before any test module imports onnxruntime or openvino, has
+# switched off their telemetry for this process (tests/test_no_telemetry.py).
+assert LIBRARY_OPT_OUTS.items() <= os.environ.items()
 
 
 def modules_loaded_by(code: str) -> set[str]:

@@ -82,8 +82,9 @@ def test_only_settings_a_check_accepts_are_simulated():
 
 def test_input_sizes_are_parsed_as_the_detector_takes_them():
     assert runtimes.parse_input_size("352x608") == (352, 608)
-    (setting,) = runtimes.openvino_f32_at([(384, 640)])
-    assert setting in runtimes.SETTINGS  # the same setting, so it is recorded once
+    rect, own = runtimes.openvino_f32_at([(384, 640), runtimes.OWN_SIZE])
+    assert rect.name == "openvino f32 384x640" and own.name == "openvino f32"
+    assert {rect, own} <= set(runtimes.SETTINGS)  # the same settings, so each is recorded once
     for bad in ("352", "352x600", "0x640", "ax640"):
         with pytest.raises(argparse.ArgumentTypeError, match=bad):
             runtimes.parse_input_size(bad)
@@ -144,10 +145,14 @@ def test_on_shared_frames_the_simulation_is_the_real_check():
 @pytest.mark.parametrize(
     ("argv", "says"),
     [
-        (["--input-size", "352x608"], "--input-size needs --accuracy"),
-        (["--settings", "openvino f32"], "--settings needs --accuracy"),
-        (["--accuracy", "--rounds", "3"], "--rounds is for the speed run, not --accuracy"),
-        (["--accuracy", "--frames", "9"], "--frames is for the speed run, not --accuracy"),
+        (["--input-size", "352x608"], "--input-size: only with --accuracy"),
+        (["--settings", "openvino f32"], "--settings: only with --accuracy"),
+        (["--accuracy", "--rounds", "3"], "--rounds: for the speed run, not --accuracy"),
+        (
+            ["--accuracy", "--frames", "9", "--accurate-from", "a.json"],
+            "--accurate-from, --frames: for the speed run, not --accuracy",
+        ),
+        (["--rounds", "0"], "'0': expected a whole number >= 1"),
     ],
 )
 def test_an_option_the_mode_would_ignore_is_one_line(capsys, argv, says):
@@ -205,13 +210,27 @@ def test_margins_below_the_floor_are_left_out_not_raised(monkeypatch):
     monkeypatch.setattr(runtimes, "MARGINS", (0.1, 0.3))
     raw = {"clip": {REFERENCE: [boxes([0.7])], "openvino f32 384x640": [boxes([0.7])]}}
     settings = tuple(s for s in runtimes.SETTINGS if s.name in raw["clip"])
-    (by_tau,) = runtimes.margins(raw, settings).values()
+    result = runtimes.margins(raw, settings)
+    (by_tau,) = result.values()
     assert list(by_tau["0.65"]) == ["0.1", "0.3"] and list(by_tau["0.5"]) == ["0.1"]
+    (row,) = [r for r in runtimes.margins_markdown(result) if "| 0.3 |" in r]
+    assert row.endswith(" | —|") or row.endswith("| — |")
+
+
+def test_a_valid_command_passes_the_option_checks(tmp_path):
+    """Past the checks, a missing model is the first thing said: no option was refused."""
+    for argv in (
+        ["--accuracy", "--settings", "openvino f32", "--input-size", "352x608"],
+        ["--rounds", "3", "--frames", "10", "--accurate-from", "a.json"],
+    ):
+        with pytest.raises(SystemExit, match=r"needs .*models"):
+            runtimes.main(["--shared", str(tmp_path), *argv])
 
 
 def test_the_models_own_size_is_not_simulated():
-    (own,) = runtimes.openvino_f32_at([runtimes.OWN_SIZE])
-    assert not runtimes.checkable(own)  # the detector refuses check_margin there
+    f32 = next(s for s in runtimes.SETTINGS if s.name == "openvino f32")
+    sized = runtimes.replace(f32, input_size=runtimes.OWN_SIZE)
+    assert sized.name == "openvino f32" and not runtimes.checkable(sized)  # refused there
 
 
 def test_footage_with_no_person_reports_no_box_iou():

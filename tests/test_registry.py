@@ -5,30 +5,17 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import pytest
 from conftest import modules_loaded_by, top_level
+from fake_dist import install_fake_dist
 
 from fencekit.config import ConfigError, parse_config
 from fencekit.registry import KINDS, load_registry
 from fencekit.types import Detection, Mode
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "fencekit-polygon-zoner"
-
-
-def install_fake_dist(
-    site: Path, dist: str, entry_points: dict[str, str], modules: dict[str, str]
-) -> None:
-    """Lay out what pip would: a module and a dist-info with entry_points.txt."""
-    info = site / f"{dist.replace('-', '_')}-1.2.3.dist-info"
-    info.mkdir(parents=True)
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: 1.2.3\n")
-    lines = "\n".join(f"{k} = {v}" for k, v in entry_points.items())
-    (info / "entry_points.txt").write_text(f"[fencekit]\n{lines}\n")
-    for name, source in modules.items():
-        (site / f"{name}.py").write_text(textwrap.dedent(source))
 
 
 GOOD = '''

@@ -188,6 +188,20 @@ def chosen(names: list[str] | None) -> tuple[Setting, ...]:
     return tuple(s for s in SETTINGS if s.name == REFERENCE or s.name in names)
 
 
+ROUNDS, FRAMES = 15, 60
+"""Speed rounds per setting, and pipeline frames per round, unless told otherwise."""
+
+
+def positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number >= 1")
+    return value
+
+
 def parse_input_size(text: str) -> tuple[int, int]:
     """'352x608' -> (352, 608): an input size as `detector.input_size` takes it (H, W)."""
     try:
@@ -200,9 +214,19 @@ def parse_input_size(text: str) -> tuple[int, int]:
 
 
 def openvino_f32_at(sizes: list[tuple[int, int]]) -> tuple[Setting, ...]:
-    """openvino f32 at each input size (equal to the SETTINGS entry where there is one)."""
+    """openvino f32 at each input size: the SETTINGS entry where there is one (at OWN_SIZE,
+    "openvino f32" itself), else a new setting."""
+    known = {
+        s.input_size or OWN_SIZE: s
+        for s in SETTINGS
+        if s.runtime == "openvino"
+        and s.precision == "f32"
+        and s.model == "yolov8n_f32.onnx"
+        and not s.check_margin
+    }
     return tuple(
-        Setting(f"openvino f32 {h}x{w}", "yolov8n_f32.onnx", "openvino", "f32", (h, w))
+        known.get((h, w))
+        or Setting(f"openvino f32 {h}x{w}", "yolov8n_f32.onnx", "openvino", "f32", (h, w))
         for h, w in sizes
     )
 
@@ -423,12 +447,14 @@ def margins_markdown(by_setting: dict[str, Any]) -> list[str]:
         "|---|---|" + "---|" * len(taus),
     ]
     for name, by_tau in by_setting.items():
-        for m in by_tau[taus[0]]:
+        for m in dict.fromkeys(m for t in taus for m in by_tau[t]):
             cells = []
             for t in taus:
-                r = by_tau[t][m]
-                share = r["rerun"] / r["frames"] if r["frames"] else 0.0
-                cells.append(f"{r['lost']} / {r['extra']}, re-run {r['rerun']} ({share:.1%})")
+                r = by_tau[t].get(m)  # None: tau - m is below the recorded floor
+                share = r["rerun"] / r["frames"] if r and r["frames"] else 0.0
+                cells.append(
+                    f"{r['lost']} / {r['extra']}, re-run {r['rerun']} ({share:.1%})" if r else "—"
+                )
             lines.append(f"| {name} | {m} | " + " | ".join(cells) + " |")
     return [*lines, ""]
 
@@ -884,8 +910,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--shared", type=Path, default=default_shared())
     parser.add_argument("--accuracy", action="store_true", help="compare every frame instead")
     parser.add_argument("--json", type=Path, help="also write the results here")
-    parser.add_argument("--rounds", type=int, help="speed rounds per setting (default 15)")
-    parser.add_argument("--frames", type=int, help="pipeline frames per round (default 60)")
+    parser.add_argument(
+        "--rounds", type=positive, help=f"speed rounds per setting (default {ROUNDS})"
+    )
+    parser.add_argument(
+        "--frames", type=positive, help=f"pipeline frames per round (default {FRAMES})"
+    )
     parser.add_argument(
         "--accurate-from",
         type=Path,
@@ -905,15 +935,16 @@ def main(argv: list[str] | None = None) -> None:
         "--settings",
         nargs="+",
         metavar="NAME",
-        help=f"only these settings (and {REFERENCE}); default: all",
+        help=f"with --accuracy: only these settings (and {REFERENCE}); default: all",
     )
     args = parser.parse_args(argv)
-    given = {"--" + k.replace("_", "-") for k, v in vars(args).items() if v not in (None, [])}
-    if args.accuracy:
-        for option in sorted(given & {"--rounds", "--frames", "--accurate-from"}):
-            parser.error(f"{option} is for the speed run, not --accuracy")
-    for option in sorted(given & {"--settings", "--input-size"} if not args.accuracy else set()):
-        parser.error(f"{option} needs --accuracy")
+    set_options = {"--" + k.replace("_", "-") for k, v in vars(args).items() if v not in (None, [])}
+    speed_only = {"--rounds", "--frames", "--accurate-from"}
+    accuracy_only = {"--settings", "--input-size"}
+    if args.accuracy and (ignored := sorted(set_options & speed_only)):
+        parser.error(f"{', '.join(ignored)}: for the speed run, not --accuracy")
+    if not args.accuracy and (ignored := sorted(set_options & accuracy_only)):
+        parser.error(f"{', '.join(ignored)}: only with --accuracy")
     settings: tuple[Setting, ...] = SETTINGS
     if args.accuracy:
         settings = tuple(dict.fromkeys(chosen(args.settings) + openvino_f32_at(args.input_size)))
@@ -926,7 +957,9 @@ def main(argv: list[str] | None = None) -> None:
         text = accuracy_markdown(result["accuracy"])
     else:
         accurate = lossless(args.accurate_from) if args.accurate_from else set(ACCURATE)
-        result["speed"] = speed(args.shared, args.rounds or 15, accurate, args.frames or 60)
+        rounds = ROUNDS if args.rounds is None else args.rounds
+        frames = FRAMES if args.frames is None else args.frames
+        result["speed"] = speed(args.shared, rounds, accurate, frames)
         text = speed_markdown(result["speed"])
     result["machine"]["load_average_end"] = [round(v, 2) for v in os.getloadavg()]
     if args.json:
