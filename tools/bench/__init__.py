@@ -354,7 +354,9 @@ def _runtimes_bench() -> dict[str, Any]:
     from . import runtimes
 
     start = [round(v, 2) for v in _os.getloadavg()]
-    result = runtimes.speed(runtimes.default_shared(), 15, set(runtimes.ACCURATE), 60)
+    result = runtimes.speed(
+        runtimes.default_shared(), runtimes.ROUNDS, set(runtimes.ACCURATE), runtimes.FRAMES
+    )
     result["load_average"] = {"start": start, "end": [round(v, 2) for v in _os.getloadavg()]}
     return result
 
