@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
+import os
 import signal
 import sys
 from collections.abc import Iterator
@@ -89,23 +91,43 @@ def run(
     any camera or robot is opened. Prints a JSON summary at the end. A replay on a
     terminal shows a progress line (frames, fps, mode, ETA); -q turns it off.
     """
+    try:
+        _run(config_path, realtime, max_frames, events, every, web)
+    except StoppedBeforeRun as exc:
+        logging.getLogger("fencekit").info("%s before the run started; nothing was opened", exc)
+
+
+def _run(
+    config_path: str,
+    realtime: bool,
+    max_frames: int | None,
+    events: str | None,
+    every: str | None,
+    web: bool,
+) -> None:
     from fencekit.pipeline import Pipeline
     from fencekit.views.progress import for_run
 
-    _, config = load(config_path)
-    config = config.with_telemetry(events=events, every=every)
-    if web and config.telemetry.web is None:
-        from fencekit.config import WebConfig
+    with stop_on_signals() as stop:
+        _, config = load(config_path)
+        config = config.with_telemetry(events=events, every=every)
+        if web and config.telemetry.web is None:
+            from fencekit.config import WebConfig
 
-        config = replace(config, telemetry=config.telemetry.model_copy(update={"web": WebConfig()}))
-    pipeline = Pipeline(config, realtime=realtime, max_frames=max_frames)
-    if pipeline.views is not None and pipeline.views.url:
-        click.echo(f"live view: {pipeline.views.url}", err=True)
-    quiet = bool(click.get_current_context().find_root().params.get("quiet"))
-    with stop_on_signals(pipeline), for_run(pipeline, quiet, max_frames):
-        summary = pipeline.run()
-    if config.telemetry.summary:
-        click.echo(json.dumps({"summary": summary}, indent=2), err=config.telemetry.events == "-")
+            web_on = {"web": WebConfig()}
+            config = replace(config, telemetry=config.telemetry.model_copy(update=web_on))
+        pipeline = Pipeline(config, realtime=realtime, max_frames=max_frames)
+        stop.target = pipeline
+        if pipeline.views is not None and pipeline.views.url:
+            click.echo(f"live view: {pipeline.views.url}", err=True)
+        quiet = bool(click.get_current_context().find_root().params.get("quiet"))
+        with for_run(pipeline, quiet, max_frames):
+            summary = pipeline.run()
+        if config.telemetry.summary:
+            out = json.dumps({"summary": summary}, indent=2)
+            click.echo(out, err=config.telemetry.events == "-")
+        if pipeline.abandoned:
+            _exit_now(0)
 
 
 @cli.command()
@@ -176,24 +198,68 @@ def schema() -> None:
     click.echo(json.dumps(json_schema(registry_with_warnings()), indent=2))
 
 
+class StopRequest:
+    """What a signal asked for, handed to the pipeline once there is one."""
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+        self._target: Any = None
+
+    @property
+    def target(self) -> Any:
+        return self._target
+
+    @target.setter
+    def target(self, pipeline: Any) -> None:
+        """The pipeline to stop; a signal that came while it was being built stops it now."""
+        self._target = pipeline
+        if self.reason is not None:
+            pipeline.request_stop(self.reason)
+
+    def __call__(self, signum: int, _frame: object) -> None:
+        reason = f"signal {signal.Signals(signum).name}"
+        if self.reason is None:
+            self.reason = reason
+        if self._target is None:
+            raise StoppedBeforeRun(reason)  # nothing is open yet: no robot to stop
+        self._target.request_stop(reason)
+
+
+class StoppedBeforeRun(BaseException):
+    """A signal came while the config was read or the plugins built (no device open)."""
+
+
 @contextmanager
-def stop_on_signals(pipeline: Any) -> Iterator[None]:
+def stop_on_signals(pipeline: Any = None) -> Iterator[StopRequest]:
     """SIGINT / SIGTERM end the run: the robot is halted at once, the logs flushed, exit 0.
 
-    The handler only sets a flag (it takes no lock, so it cannot deadlock on one the
-    interrupted thread holds); the pipeline's stop thread halts the robot, and the loop
-    stops waiting for any stage that hangs, so the process ends even if it never returns.
+    Installed before the config is read and the model loaded, and kept until the summary is
+    out, so a signal at any moment of `fencekit run` ends it the same way. The handler only
+    sets a flag (it takes no lock, so it cannot deadlock on one the interrupted thread
+    holds); the pipeline's stop thread halts the robot, and the loop stops waiting for any
+    stage that hangs, so the process ends even if a plugin never returns. A signal before
+    the pipeline exists stops it as soon as it is built: it opens, sends its STOP and ends.
     """
-
-    def handler(signum: int, _frame: object) -> None:
-        pipeline.request_stop(f"signal {signal.Signals(signum).name}")
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = StopRequest()
+    if pipeline is not None:
+        stop.target = pipeline
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield stop
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+def _exit_now(code: int) -> None:
+    """Exit without running the interpreter's teardown: a stage thread is still inside a
+    plugin (the run has ended, the robot is stopped and every log is closed), and tearing
+    down a native runtime under it aborts the process."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 @cli.command()

@@ -238,3 +238,123 @@ def _check_extra(extra: object) -> None:
             _text(v, f"robot state extra {show(key, 40)}")
         elif v is not None and not isinstance(v, bool | numbers.Real):
             raise _violation(f"robot state extra {show(key, 40)} is not a plain scalar", v)
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class LayoutZone:
+    """One zone of a zoner's `layout()`: its name, the mode it demands, its polygon."""
+
+    name: str
+    level: Mode
+    polygon: np.ndarray
+    """(n, 2) float pixels, n >= 3, all finite."""
+
+
+def check_layout(value: object) -> list[LayoutZone]:
+    """A zoner's `layout()`: `{name: {"level": "normal" | "slow" | "stop", "polygon":
+    [[x, y], ...]}}` with 3 or more finite points per zone (the format in `Zoner`)."""
+    if not isinstance(value, dict):
+        raise _violation(f"layout is a {type(value).__name__}, not a mapping of zones", value)
+    zones = []
+    for name, entry in value.items():
+        if not isinstance(entry, dict):
+            raise _violation(f"zone {show(name)}: expected {{level, polygon}}, got", entry)
+        level = entry.get("level")
+        if not isinstance(level, str) or level.upper() not in Mode.__members__:
+            raise _violation(f"zone {show(name)}: level must be normal, slow or stop", level)
+        try:
+            points = np.asarray(entry.get("polygon"), dtype=float)
+        except (TypeError, ValueError, OverflowError):
+            points = np.zeros((0,))
+        if points.ndim != 2 or points.shape[0] < 3 or points.shape[1] != 2:
+            raise _violation(f"zone {show(name)}: polygon must be 3 or more [x, y] points", entry)
+        if not np.isfinite(points).all():
+            raise _violation(f"zone {show(name)}: polygon has a point that is not finite", entry)
+        zones.append(LayoutZone(str(name), Mode[level.upper()], points))
+    return zones
+
+
+FLOOR_MARGIN_PX = 1.0
+"""How far inside a zone's polygon a person's anchor points must lie for the core to demand
+that zone's level (a point on an edge is left to the zoner's own rule)."""
+
+
+def check_decision_floor(decision: Decision, hits: Sequence[ZoneHit]) -> Decision:
+    """The core's floor under every policy: a decision is never below what this frame's zone
+    hits demand: no lower mode than the strictest hit's level and, when it moves, no faster
+    than the slowest hit's speed. A policy owns its holds (it may stay stricter for longer);
+    it may never be more lenient than the hits in front of it."""
+    if not hits:
+        return decision
+    strictest = max(hits, key=lambda h: h.level)
+    if decision.mode < strictest.level:
+        raise ContractViolation(
+            f"{decision.mode} while {show(strictest.zone, 60)} demands {strictest.level} "
+            "this frame (a decision below the zone hits' floor)"
+        )
+    if decision.mode != Mode.STOP:
+        slowest = min(hits, key=lambda h: h.speed)
+        if decision.speed > slowest.speed + 1e-9:
+            raise ContractViolation(
+                f"speed {decision.speed:.4g} while {show(slowest.zone, 60)} allows at most "
+                f"{slowest.speed:.4g} this frame (a decision above the zone hits' speed floor)"
+            )
+    return decision
+
+
+def check_hits_cover_layout(
+    hits: Sequence[ZoneHit],
+    detections: Sequence[Detection],
+    zones: Sequence[LayoutZone],
+    width: int,
+    height: int,
+) -> None:
+    """A zoner's hits agree with its own layout: a person whose box centre and foot point
+    both lie inside a zone (by FLOOR_MARGIN_PX, both inside the frame) has a hit there at that
+    zone's level or stricter. Every anchor rule (overlap, centre, foot point) puts such a
+    person in that zone, so a zoner that leaves one out would lower the floor."""
+    if not detections or not zones:
+        return
+    levels: dict[int, Mode] = {}
+    for h in hits:
+        levels[id(h.detection)] = max(levels.get(id(h.detection), Mode.NORMAL), h.level)
+    strict = [z for z in zones if z.level > Mode.NORMAL]
+    m = FLOOR_MARGIN_PX
+    for i, d in enumerate(detections):
+        cx, cy = (d.x1 + d.x2) / 2, (d.y1 + d.y2) / 2
+        if not (m <= cx <= width - m and m <= cy and d.y2 <= height - m):
+            continue  # an anchor outside the frame: each rule pins it differently
+        anchors = [(cx, cy), (cx, d.y2)]
+        for zone in strict:
+            if zone.level > levels.get(id(d), Mode.NORMAL) and _inside_by(anchors, zone.polygon, m):
+                raise ContractViolation(
+                    f"detection {i} lies inside zone {show(zone.name, 60)} ({zone.level}) "
+                    f"but its hits demand {levels.get(id(d), Mode.NORMAL)} "
+                    "(hits that disagree with the zoner's own layout)"
+                )
+
+
+def _inside_by(points: list[tuple[float, float]], polygon: np.ndarray, margin: float) -> bool:
+    """Whether every point lies inside the polygon (even-odd rule), `margin` from its edges.
+    Plain floats: a zone has a handful of corners, and this runs every frame."""
+    corners = polygon.tolist()
+    for x, y in points:
+        inside = False
+        nearest2 = math.inf
+        x0, y0 = corners[-1]
+        for x1, y1 in corners:
+            if (y0 > y) != (y1 > y) and x < (x1 - x0) * (y - y0) / (y1 - y0) + x0:
+                inside = not inside
+            ex, ey = x1 - x0, y1 - y0
+            length2 = ex * ex + ey * ey
+            t = (
+                0.0
+                if length2 == 0
+                else min(max(((x - x0) * ex + (y - y0) * ey) / length2, 0.0), 1.0)
+            )
+            dx, dy = x0 + t * ex - x, y0 + t * ey - y
+            nearest2 = min(nearest2, dx * dx + dy * dy)
+            x0, y0 = x1, y1
+        if not inside or nearest2 < margin * margin:
+            return False
+    return True

@@ -20,7 +20,10 @@ from typing import TypeVar
 from fencekit.capture import CaptureThread
 from fencekit.contracts import (
     ContractViolation,
+    LayoutZone,
     check_detections,
+    check_hits_cover_layout,
+    check_layout,
     check_tracks,
     check_zone_hits,
     what,
@@ -30,6 +33,8 @@ from fencekit.types import Decision, Detection, Detector, Frame, Source, Tracker
 from fencekit.worker import StageHung, StageWorker
 
 T = TypeVar("T")
+MAX_LAYOUTS = 8
+"""Frame sizes whose zone layout a camera keeps (a folder of images may have many sizes)."""
 TIMING_KEYS = {"detector": "detect", "tracker": "track", "zoner": "zone", "policy": "policy"}
 """Stage -> its key in a frame's `timings_ms` (prefixed `NAME.` for each of several cameras)."""
 
@@ -82,6 +87,7 @@ class Lane:
         self.faults = 0
         self.people = 0
         """Frames of this camera with at least one seen person."""
+        self._layouts: dict[tuple[int, int], list[LayoutZone] | ContractViolation] = {}
 
     def named(self, text: str) -> str:
         return f"camera {self.camera.name}: {text}" if self.several else text
@@ -167,9 +173,7 @@ class Lane:
                 )
                 seen.detections = found
             boxes = found
-            hits = self._timed(
-                "zoner", seen, lambda: check_zone_hits(cam.zoner.zones(boxes, w, h), boxes)
-            )
+            hits = self._timed("zoner", seen, lambda: self._zone(boxes, w, h))
             seen.hits = (
                 [replace(h, zone=self._named_zone(h.zone)) for h in hits] if self.several else hits
             )
@@ -191,6 +195,31 @@ class Lane:
         except Exception as exc:
             seen.policy_fault = f"{self.labels['policy']} raised {what(exc)}"
 
+    def _zone(self, boxes: list[Detection], w: int, h: int) -> list[ZoneHit]:
+        """The zoner's hits, checked against its contract and against its own layout (the
+        core's floor: a person inside a zone is in that zone's hits)."""
+        hits = check_zone_hits(self.camera.zoner.zones(boxes, w, h), boxes)
+        check_hits_cover_layout(hits, boxes, self._layout(w, h), w, h)
+        return hits
+
+    def _layout(self, w: int, h: int) -> list[LayoutZone]:
+        """The zoner's layout for this frame size, asked once per size (it is the same on
+        every call); a zoner without one is not checked against it."""
+        if (w, h) not in self._layouts:
+            if len(self._layouts) >= MAX_LAYOUTS:
+                self._layouts.clear()
+            layout = getattr(self.camera.zoner, "layout", None)
+            try:
+                self._layouts[w, h] = check_layout(layout(w, h)) if callable(layout) else []
+            except ContractViolation as exc:
+                self._layouts[w, h] = ContractViolation(f"layout() {exc}")
+            except Exception as exc:
+                self._layouts[w, h] = ContractViolation(f"layout() raised {what(exc)}")
+        known = self._layouts[w, h]
+        if isinstance(known, ContractViolation):
+            raise known
+        return known
+
     def _named_zone(self, zone: str) -> str:
         return f"{self.camera.name}:{zone}"
 
@@ -205,6 +234,6 @@ class Lane:
 
 def _detect(detector: Detector, frame: Frame) -> list[Detection]:
     """The detector's answer; a failure of its prepare step is raised as its own."""
-    if isinstance(frame.prepared, Exception):
+    if isinstance(frame.prepared, BaseException):
         raise frame.prepared
     return detector.detect(frame)

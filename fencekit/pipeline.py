@@ -34,6 +34,7 @@ from fencekit.config import CAMERA_SECTIONS, Config
 from fencekit.contracts import (
     ContractViolation,
     check_decision,
+    check_decision_floor,
     check_robot_state,
     show,
     what,
@@ -42,6 +43,7 @@ from fencekit.controller import MotionController
 from fencekit.fault_records import FaultRecords, cause_key
 from fencekit.perception import Camera, Lane, Seen
 from fencekit.telemetry import EventSink, RunStats
+from fencekit.timeline import Pacer, ReplayClock
 from fencekit.types import (
     Command,
     Decision,
@@ -78,6 +80,9 @@ STOP_POLL_S = 0.01
 FUTURE_TOLERANCE_S = 0.01
 """A live frame stamped later than now by more than this has an untrustworthy age."""
 _NO_PIXELS = np.zeros((0, 0, 3), np.uint8)
+RETIRE_S = 1.0
+"""At the end of a run, how long the stage calls still in flight (an inference a signal
+interrupted: 20-150 ms here) may take to finish before their threads are left behind."""
 LATENCY_WINDOW = 31
 """Frames in the running median of capture-to-command latency handed to the tracker."""
 
@@ -212,7 +217,8 @@ class Pipeline:
         self.robot_state = RobotState(t=0.0)
         self.stop_requested: str | None = None
         self.watchdog: Watchdog | None = None
-        self._replay_now = -math.inf
+        self.replay_clock: ReplayClock | None = None
+        """The file's timeline for a replay (None for live sources, which run on `clock`)."""
         self.dropped_frames = 0
         self._labels = {name: f"{name} {c.plugin.name!r}" for name, c in config.stages.items()}
         self.lanes = self._lanes(clock)
@@ -234,6 +240,9 @@ class Pipeline:
         """Faults the policy has not been told of yet (it must, for its holds to start)."""
         self._ended = False
         self._halter_off = False
+        self.abandoned: list[str] = []
+        """Stage threads still inside a plugin when the run ended (fencekit run then exits
+        without waiting for them)."""
         self._stop_halt_claim = threading.Lock()
         """Taken, never released, by whoever sends a stop request's halt: it is owed once.
         Claimed without blocking, so it cannot hold up a halt (unlike the send lock)."""
@@ -269,7 +278,6 @@ class Pipeline:
             self.stop_requested = reason
 
     def run(self) -> dict[str, Any]:
-        s = self.stages
         wall0 = time.perf_counter()
         end_reason = "run aborted"
         self.audit.write(
@@ -282,7 +290,7 @@ class Pipeline:
         try:
             self._open_sources()
             try:
-                s.robot.connect()
+                self._connect_robot()
                 halter.start()
                 self.watchdog = self._start_watchdog()
                 try:
@@ -292,11 +300,12 @@ class Pipeline:
                         self.watchdog.stop()
                     self._stop_halter(halter)
                     self._final_stop(end_reason)
-                    s.robot.close()
+                    self._close_robot()
             finally:
                 self._close_sources()
         finally:
             self._ended = True
+            self.abandoned = self._retire_workers()
             self._close_events()
             self._end_records(end_reason)
             self.audit.close()
@@ -315,6 +324,18 @@ class Pipeline:
                 for lane in self.lanes
             }
         return summary
+
+    def _retire_workers(self) -> list[str]:
+        """Let every stage call still in flight finish and end the workers' threads; the
+        names of those still running after RETIRE_S (a hung plugin), each logged."""
+        workers = {id(w): w for w in [lane.worker for lane in self.lanes]}
+        workers |= {id(self.policy_worker): self.policy_worker}
+        workers |= {id(self._solver_worker): self._solver_worker}
+        end = time.monotonic() + RETIRE_S
+        stuck = [w.name for w in workers.values() if not w.retire(max(end - time.monotonic(), 0.0))]
+        for name in stuck:
+            log.error("stage thread %s still inside its plugin after %g s", name, RETIRE_S)
+        return stuck
 
     def _close_events(self) -> None:
         """The last events are written; a failure now (the robot is stopped) is recorded."""
@@ -392,8 +413,8 @@ class Pipeline:
         for lane in self.lanes:
             try:
                 lane.camera.source.close()
-            except Exception as exc:
-                log.error("%s close raised %s", lane.labels["source"], what(exc))
+            except BaseException as exc:
+                log.error("%s close raised %s", lane.labels["source"], self._raised(exc, "source"))
 
     def _start_capture(self, lane: Lane) -> None:
         wanted = self.config.runtime.capture_thread
@@ -468,9 +489,8 @@ class Pipeline:
             return str(exc)
 
     def _frames(self) -> str:
-        wall_start: float | None = None
-        t_first: float | None = None
         live = bool(self.stages.source.live)
+        pacer = Pacer(self.replay_step_bound(), self._sleep_unless_stopped)
         while self.max_frames is None or self.stats.frames < self.max_frames:
             if self.stop_requested:
                 return self.stop_requested
@@ -481,8 +501,8 @@ class Pipeline:
                     frame = self._read(lane)
                 except RunEnded:
                     raise
-                except Exception as exc:
-                    cause = f"{lane.named('source failed')}: {what(exc)}"
+                except BaseException as exc:
+                    cause = f"{lane.named('source failed')}: {self._raised(exc, 'source read')}"
                     if not live:
                         return cause
                     self._source_fault(lane, cause)
@@ -493,8 +513,8 @@ class Pipeline:
             if len(frames) < len(self.lanes):
                 continue
             first = frames[0]
-            if self.realtime and not live and isinstance(first, Frame):
-                wall_start, t_first = _pace(first, wall_start, t_first)
+            if self.realtime and not live and (stamp := _capture_time(first)) is not None:
+                pacer.wait_for(stamp)
             result = self.step(first, (time.perf_counter() - t0) * 1e3, frames[1:])
             if self.views is not None:
                 self.views.publish(result)  # stores it and returns: never blocks, never raises
@@ -523,8 +543,9 @@ class Pipeline:
                 self._start_capture(lane)
                 log.info("%s reopened after: %s", lane.labels["source"], cause)
                 return
-            except Exception as exc:
-                log.warning("source still unavailable (%s); retrying in %.2f s", exc, delay)
+            except BaseException as exc:
+                reason = self._raised(exc, "source open")
+                log.warning("source still unavailable (%s); retrying in %.2f s", reason, delay)
                 self._sleep_unless_stopped(delay)
                 delay = min(delay * 2, 2.0)
 
@@ -546,8 +567,9 @@ class Pipeline:
         deadline = None if bound is None or born is None else born + bound
         faults: list[str] = []
         timings: dict[str, float] = {"source": read_ms}
-        now = self._clock(given)
-        problems = [
+        problems: list[str] = []
+        now = self._clock(given, problems)
+        problems += [
             p
             for lane, f in zip(self.lanes, given, strict=True)
             if (p := self._check_frame(lane, f, now))
@@ -665,8 +687,8 @@ class Pipeline:
         except ContractViolation as exc:
             faults.append(f"{label} poll returned {exc}")
             state = RobotState(t=now, fault="robot state unavailable")
-        except Exception as exc:
-            faults.append(f"{label} poll raised {what(exc)}")
+        except BaseException as exc:
+            faults.append(f"{label} poll raised {self._raised(exc, f'{label} poll')}")
             state = RobotState(t=now, fault="robot state unavailable")
         timings["robot_poll"] = (time.perf_counter() - t0) * 1e3
         self.robot_state = state
@@ -748,8 +770,9 @@ class Pipeline:
         t1 = time.perf_counter()
         try:
             command = s.controller.step(decision, self.robot_state, index, now)
-        except Exception as exc:
-            failure = str(exc) if isinstance(exc, FencekitError) else f"controller raised {exc!r}"
+        except BaseException as exc:
+            raised = isinstance(exc, FencekitError)
+            failure = str(exc) if raised else f"controller raised {self._raised(exc, 'controller')}"
             faults.append(show(failure, 300))
             self._hear_later(faults[-1:])
             decision = Decision(Mode.STOP, f"fault: {faults[-1]}")
@@ -779,8 +802,9 @@ class Pipeline:
             try:
                 self.stages.robot.execute(command)
                 failure = None
-            except Exception as exc:
-                failure = f"{self._labels['robot']} execute raised {what(exc)}"
+            except BaseException as exc:
+                label = f"{self._labels['robot']} execute"
+                failure = f"{label} raised {self._raised(exc, label)}"
         if failure is not None:
             log.error("%s; halting", failure)
             self._add_faults([failure], faults, command)
@@ -843,17 +867,27 @@ class Pipeline:
             if self._trips == trips:
                 self._latch = None
 
-    def _clock(self, frames: list[object]) -> float:
+    def _clock(self, frames: list[object], faults: list[str]) -> float:
         """Wall-monotonic for live sources; for replays the file's timeline (the latest of
-        the cameras'), never going back."""
+        the cameras' stamps), where a stamp out of order or too far ahead is a fault."""
         if self.stages.source.live:
             return self.clock()
+        if self.replay_clock is None:
+            bound = self.replay_step_bound()
+            self.replay_clock = ReplayClock(_period(self.stages.source), bound)
         stamps = [t for f in frames if (t := _capture_time(f)) is not None]
-        if stamps:
-            self._replay_now = max(self._replay_now, *stamps)
-        elif not math.isfinite(self._replay_now):
-            self._replay_now = 0.0  # a first frame without a time: the timeline starts here
-        return self._replay_now
+        problem = self.replay_clock.advance(max(stamps) if stamps else None)
+        if problem is not None:
+            index = getattr(frames[0], "index", None)
+            faults.append(f"source: replay frame {show(index)} {problem}")
+        return self.replay_clock.now
+
+    def replay_step_bound(self) -> float:
+        """How far apart two replayed frames' stamps may be: what a live camera's watchdog
+        would allow (`safety.watchdog_s`, else 3 frame periods)."""
+        if self.config.safety.watchdog_s is not None:
+            return self.config.safety.watchdog_s
+        return 3 * max(_period(lane.camera.source) for lane in self.lanes)
 
     def _note_mode(self, decision: Decision, now: float, index: int) -> None:
         if decision.mode != self.mode:
@@ -880,8 +914,8 @@ class Pipeline:
         self._audit_or_log("halt", reason=reason)
         try:
             self.stages.robot.halt(reason)
-        except Exception as exc:
-            log.critical("robot halt failed (%s): %s", reason, exc)
+        except BaseException as exc:
+            log.critical("robot halt failed (%s): %s", reason, self._raised(exc, "robot halt"))
 
     def _final_stop(self, reason: str) -> None:
         cmd = self.stages.controller.force_stop(f"run ended: {reason}", -1, self.robot_state.t)
@@ -889,9 +923,36 @@ class Pipeline:
         self._audit_or_log("command", command=cmd.as_dict())
         try:
             self.stages.robot.execute(cmd)
-        except Exception as exc:
-            log.error("final STOP failed (%s); halting", exc)
+        except BaseException as exc:
+            log.error("final STOP failed (%s); halting", self._raised(exc, "robot execute"))
             self._halt(cmd.reason)
+
+    def _raised(self, exc: BaseException, call: str) -> str:
+        """`Type: message` of what a plugin raised in `call` on the loop's thread, whatever
+        it raised. A KeyboardInterrupt or SystemExit there is the plugin's fault like any
+        other, and also ends the run: it may be a Ctrl-C that reached the process while no
+        signal handler was installed. (On a worker thread, where no signal lands, it is a
+        fault only.)"""
+        if isinstance(exc, KeyboardInterrupt | SystemExit):
+            self.request_stop(f"{type(exc).__name__} raised in {call}")
+        return what(exc)
+
+    def _connect_robot(self) -> None:
+        try:
+            self.stages.robot.connect()
+        except FencekitError:
+            raise
+        except BaseException as exc:
+            label = self._labels["robot"]
+            raise FencekitError(f"{label} connect raised {self._raised(exc, 'connect')}") from exc
+
+    def _close_robot(self) -> None:
+        """After the final STOP: a failure to close is logged, the run still ends cleanly."""
+        try:
+            self.stages.robot.close()
+        except BaseException as exc:
+            label = self._labels["robot"]
+            log.error("%s close raised %s", label, self._raised(exc, f"{label} close"))
 
     def _check_frame(self, lane: Lane, frame: object, now: float) -> str | None:
         """Why this frame cannot be used, or None (camera-named when there are several)."""
@@ -913,8 +974,9 @@ class Pipeline:
                 return f"source: frame {frame.index} out of order (captured before the last one)"
             lane.last_live_capture = t
         max_age = self._max_age()
-        if max_age is not None and now - t > max_age:
-            return f"source: stale frame {frame.index}: {now - t:.3f} s old"
+        latest = now if self.replay_clock is None else self.replay_clock.latest_stamp
+        if max_age is not None and latest - t > max_age:
+            return f"source: stale frame {frame.index}: {latest - t:.3f} s old"
         return None
 
     def _max_age(self) -> float | None:
@@ -988,7 +1050,7 @@ def _hit_event(hit: ZoneHit, index: dict[int, int]) -> dict[str, Any]:
 def _policy_decision(
     policy: Policy, hits: list[ZoneHit], now: float, cause: str | None
 ) -> Decision:
-    decision = check_decision(policy.decide(hits, now, cause))
+    decision = check_decision_floor(check_decision(policy.decide(hits, now, cause)), hits)
     if cause is not None and decision.mode != Mode.STOP:
         raise ContractViolation(f"{decision.mode} during a fault")
     return decision
@@ -1015,7 +1077,7 @@ def _preparer(detector: Detector) -> Callable[[Frame], Frame] | None:
     def prepared(frame: Frame) -> Frame:
         try:
             return replace(frame, prepared=prepare(frame.pixels))
-        except Exception as exc:
+        except BaseException as exc:
             return replace(frame, prepared=exc)
 
     return prepared
@@ -1037,15 +1099,6 @@ def _check_pixels(frame: Frame) -> str | None:
     if px.shape[0] == 0 or px.shape[1] == 0:
         return f"source: empty frame {frame.index}"
     return None
-
-
-def _pace(frame: Frame, wall_start: float | None, t_first: float | None) -> tuple[float, float]:
-    if wall_start is None or t_first is None:
-        return time.monotonic(), frame.t_capture
-    delay = (frame.t_capture - t_first) - (time.monotonic() - wall_start)
-    if delay > 0:
-        time.sleep(delay)
-    return wall_start, t_first
 
 
 class SolverOnWorker:

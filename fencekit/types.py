@@ -317,6 +317,10 @@ class Zoner(Protocol):
       several zones; the policy applies the most restrictive.
     - a detection in no zone demands NORMAL; a zoner that wants "anywhere in view is
       critical" says so with a zone (see `whole-frame`).
+    - the hits agree with `layout()`: a detection whose box centre and foot point both lie
+      inside a zone's polygon (by more than FLOOR_MARGIN_PX, inside the frame) has a hit
+      there at that zone's level or stricter (checked every frame: a zoner that leaves such
+      a person out would lower the floor, and that is a fault).
     - `layout()` gives the zone geometry in frame pixels, in one format, so views draw any
       zoner's zones: `{zone name: {"level": "normal" | "slow" | "stop", "polygon": [[x, y],
       ...]}}`, one entry for every zone `zones()` can name, each polygon at least 3 points
@@ -343,6 +347,8 @@ class Policy(Protocol):
       answer must then be STOP; anything else is itself treated as a fault.
     - escalation is immediate: a hit demanding SLOW or STOP gives at least that mode on the
       same call. Only de-escalation may wait (the paper's `t_buffer_s`, `stop_release_s`).
+      The core enforces this floor on every decision: a mode below the strictest hit's
+      level, or a speed above the slowest hit's, is a fault (STOP) naming the policy.
     - `now` never goes backwards within a run (seconds on the pipeline clock, always finite).
     - `decide` runs on a worker thread of its own, abandoned if it does not answer in time.
     """

@@ -28,6 +28,8 @@ POLL_S = 0.02
 """How often a waiting loop looks at its deadline and at stop requests."""
 IDLE_S = 1.0
 """An idle worker thread ends after this; the next call starts a new one."""
+_RETIRE = -1
+"""The job number that tells the worker thread to end (after the call it is in)."""
 SPIN_S = 0.001
 """After a call, the worker looks for the next one this long before it sleeps.
 
@@ -108,6 +110,24 @@ class StageWorker:
             self._jobs.put((self._generation, fn))  # under the lock: an idle exit sees it
             return self._generation
 
+    def retire(self, timeout: float) -> bool:
+        """Wait for the call in flight, if any, then end the thread; False if the call is
+        still running after `timeout` (a plugin that hangs).
+
+        At the end of a run: a native runtime (onnxruntime, OpenVINO) still inside a call
+        while the interpreter exits aborts the process ("terminate called without an active
+        exception", exit 134), so the run lets the inference it interrupted finish first.
+        Answers still to come are discarded; a later call starts a new thread.
+        """
+        with self._lock:
+            self._generation += 1
+            thread = self._thread
+            if thread is None:
+                return True
+            self._jobs.put((_RETIRE, _retired))
+        thread.join(timeout)
+        return not thread.is_alive()
+
     def wait(self, ticket: int, deadline: float | None, keep_waiting: Callable[[], None]) -> object:
         """The answer of the call `ticket` named; past `deadline` it is abandoned."""
         try:
@@ -167,6 +187,11 @@ class StageWorker:
                         self._thread = None
                         return
                 continue
+            if generation == _RETIRE:
+                with self._lock:
+                    if self._thread is threading.current_thread():
+                        self._thread = None
+                return
             with self._lock:
                 if generation != self._generation:  # abandoned before it started
                     self._started = None
@@ -183,3 +208,7 @@ class StageWorker:
                 current = generation == self._generation
             if current:
                 self._outcomes.put(_Outcome(generation, value, error))
+
+
+def _retired() -> None:
+    """The job that ends a worker thread (never called)."""

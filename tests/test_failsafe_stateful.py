@@ -2,8 +2,9 @@
 
 The pipeline runs in its own thread on a controllable clock (its watchdog and stage
 deadlines read the same clock). Rules push frames (fresh, late, out of order, from
-the future), make the detector, zoner or policy raise, hang past the bound or return
-wrong types and values, make the robot disconnect or refuse, and request a stop.
+the future), make the detector, tracker, zoner or policy raise (BaseException subclasses
+too), hang past the bound or return wrong types and values, answer well-formed but below
+the floor the zone hits demand, make the robot disconnect or refuse, and request a stop.
 The invariants are checked at the robot backend:
 
 - every move (NORMAL / SLOW) it receives was decided on a frame no older than the
@@ -20,6 +21,7 @@ machine). For a longer search set FENCEKIT_STATEFUL_EXAMPLES, e.g.
 
 from __future__ import annotations
 
+import asyncio
 import os
 import queue
 import threading
@@ -87,6 +89,10 @@ BAD_ANSWERS = st.one_of(
 )
 
 
+class PluginBaseException(BaseException):
+    """Something a plugin might define and raise: not an Exception."""
+
+
 class Clock:
     def __init__(self) -> None:
         self.t = 1000.0
@@ -134,6 +140,7 @@ class Script:
 
     def __init__(self) -> None:
         self.detector: dict[int, Any] = {}
+        self.tracker: dict[int, Any] = {}
         self.zoner: dict[int, Any] = {}
         self.policy: dict[int, Any] = {}
         self.robot_poll: dict[int, Any] = {}
@@ -153,6 +160,8 @@ class Detector:
         action = self.script.detector.get(frame.index, NOBODY)
         if action == "raise":
             raise RuntimeError("adversarial detector")
+        if isinstance(action, type):
+            raise action("adversarial detector")
         if action == "stall":
             self.script.stalling.set()
             self.script.stall.wait()
@@ -175,7 +184,26 @@ class Zoner(VerticalThreeZoner):
             return [ZoneHit(Detection(1.0, 1.0, 2.0, 2.0, 0.5), "critical", Mode.NORMAL)]
         if action == "int_level":
             return [ZoneHit(d, "critical", 2) for d in detections] or [None]  # type: ignore[arg-type]
+        if action == "forget":  # well-formed, and leaves out the person its layout places
+            return []
+        if isinstance(action, type):
+            raise action("adversarial zoner")
         return super().zones(detections, width, height)
+
+
+class Tracker:
+    """Passes the detector's boxes through; on a scripted frame drops them or raises."""
+
+    def __init__(self, script: Script):
+        self.script = script
+
+    def track(self, detections: list[Detection], frame: Frame, latency_s: float) -> Any:
+        action = self.script.tracker.get(frame.index)
+        if action == "drop":  # well-formed, and loses the person the detector saw
+            return []
+        if isinstance(action, type):
+            raise action("adversarial tracker")
+        return detections
 
 
 class Policy(PaperPolicy):
@@ -198,6 +226,10 @@ class Policy(PaperPolicy):
             return Decision(0, "int")  # type: ignore[arg-type]
         if action == "normal_always":
             return Decision(Mode.NORMAL, "ignores faults")
+        if action in ("normal", "slow") and fault is None:  # well-formed, below the floor
+            return Decision(Mode[action.upper()], "I know better")
+        if isinstance(action, type):
+            raise action("adversarial policy")
         return decision
 
 
@@ -250,6 +282,8 @@ class Robot:
             raise OSError("adversarial poll")
         if action == "wrong_type":
             return {"t": now}
+        if isinstance(action, type):
+            raise action("adversarial poll")
         return RobotState(t=now, awaiting_move=True)
 
 
@@ -291,6 +325,7 @@ class FailSafe(RuleBasedStateMachine):
             Policy(self.script),
             MotionController(Solver(self.script), config.motion),
             self.robot,
+            tracker=Tracker(self.script),
         )
         self.done: queue.Queue[FrameResult] = queue.Queue()
         self.pipeline = FrameIndexing(
@@ -394,6 +429,37 @@ class FailSafe(RuleBasedStateMachine):
     @rule(action=st.sampled_from(["none", "int_mode"]))
     def policy_returns_garbage(self, action: str) -> None:
         self._push(self.clock(), True, policy=action)
+
+    @precondition(lambda self: not self.stopped)
+    @rule(mode=st.sampled_from(["normal", "slow"]))
+    def policy_answers_below_the_floor(self, mode: str) -> None:
+        """A person in the critical band, and a well-formed NORMAL or SLOW from the policy."""
+        self._push(self.clock(), True, detector=CRITICAL, policy=mode)
+
+    @precondition(lambda self: not self.stopped)
+    @rule(stage=st.sampled_from(["zoner", "tracker"]))
+    def stage_lowers_the_floor(self, stage: str) -> None:
+        """A zoner that leaves out the person its layout places, or a tracker that drops
+        the box the detector saw: both would lower what the hits demand."""
+        action = "forget" if stage == "zoner" else "drop"
+        self._push(self.clock(), True, detector=CRITICAL, **{stage: action})
+
+    @precondition(lambda self: not self.stopped)
+    @rule(
+        stage=st.sampled_from(["detector", "tracker", "zoner", "policy", "robot_poll"]),
+        exc_type=st.sampled_from([asyncio.CancelledError, GeneratorExit, PluginBaseException]),
+    )
+    def stage_raises_a_base_exception(self, stage: str, exc_type: type) -> None:
+        self._push(self.clock(), True, **({"detector": ATTENTION} | {stage: exc_type}))
+
+    @precondition(lambda self: not self.stopped)
+    @rule(
+        stage=st.sampled_from(["detector", "tracker", "zoner", "policy"]),
+        exc_type=st.sampled_from([KeyboardInterrupt, SystemExit]),
+    )
+    def worker_stage_raises_an_interrupt(self, stage: str, exc_type: type) -> None:
+        """On a worker thread no signal ever lands: the plugin's fault, and the run goes on."""
+        self._push(self.clock(), True, **({"detector": ATTENTION} | {stage: exc_type}))
 
     @precondition(lambda self: not self.stopped)
     @rule()

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from fencekit.contracts import ContractViolation, check_layout
 from fencekit.types import Mode
 
 COLOURS: dict[Mode, tuple[int, int, int]] = {
@@ -63,23 +64,18 @@ def parse_layout(layout: object) -> list[Zone]:
 
     Raises ValueError naming the first entry that is not `{name: {level, polygon}}`.
     """
-    if not isinstance(layout, dict):
-        raise ValueError(f"layout is a {type(layout).__name__}, not a mapping of zones")
-    zones = []
-    for name, entry in layout.items():
-        if not isinstance(entry, dict):
-            raise ValueError(f"zone {name!r}: expected {{level, polygon}}, got {entry!r:.80}")
-        level = entry.get("level")
-        if not isinstance(level, str) or level.upper() not in Mode.__members__:
-            raise ValueError(f"zone {name!r}: level must be normal, slow or stop, got {level!r}")
-        points = np.asarray(entry.get("polygon"), dtype=float)
-        if points.ndim != 2 or points.shape[0] < 3 or points.shape[1] != 2:
-            raise ValueError(f"zone {name!r}: polygon must be 3 or more [x, y] points")
-        if not np.isfinite(points).all():
-            raise ValueError(f"zone {name!r}: polygon has a point that is not finite")
-        clipped = np.clip(np.round(points), -(2**20), 2**20).astype(np.int32).reshape(-1, 1, 2)
-        zones.append(Zone(str(name), Mode[level.upper()], clipped))
-    return sorted(zones, key=lambda z: z.level)
+    try:
+        zones = check_layout(layout)
+    except ContractViolation as exc:
+        raise ValueError(str(exc)) from None
+    return sorted(
+        (Zone(z.name, z.level, _contour(z.polygon)) for z in zones), key=lambda z: z.level
+    )
+
+
+def _contour(points: np.ndarray) -> np.ndarray:
+    """A polygon as OpenCV draws it: int32 pixels, clipped far outside any frame."""
+    return np.clip(np.round(points), -(2**20), 2**20).astype(np.int32).reshape(-1, 1, 2)
 
 
 class ZoneLayer:

@@ -1,0 +1,84 @@
+"""A replay's clock: the file's own timeline, made safe to decide on.
+
+A replay runs on the stamps of its frames, so that it is deterministic and can run faster
+than real time. The policy's holds (T_buffer, stop_release) count seconds on this clock, so
+the clock must move as the world did: a frame stamped before the last one, or further after
+it than a live camera could go unnoticed (the watchdog's bound), is a fault like a live
+frame out of order, and the clock steps one frame period over it instead of jumping. The
+timeline then continues from that frame's stamp: a stamp glitch costs a STOP and the holds
+after it, and never releases one early or freezes the clock.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+
+class ReplayClock:
+    """The pipeline clock of a replay: `now = stamp + offset`, never going back or jumping."""
+
+    def __init__(self, period_s: float, max_step_s: float):
+        self.period_s = period_s
+        self.max_step_s = max_step_s
+        """The largest step between two frames' stamps taken as it is."""
+        self.now = -math.inf
+        self._offset = 0.0
+        self._last: float | None = None
+
+    @property
+    def latest_stamp(self) -> float:
+        """The stamp of the frame the clock moved to last, on the file's own timeline (what
+        frame ages in a replay count from)."""
+        return -math.inf if self._last is None else self._last
+
+    def advance(self, stamp: float | None) -> str | None:
+        """Move to a frame stamped `stamp` (None: a frame without a usable stamp, which
+        is refused elsewhere: the clock steps one period); why the stamp is not trusted,
+        or None."""
+        if self._last is None:
+            self._last = 0.0 if stamp is None else stamp
+            self.now = self._last
+            return None
+        if stamp is None:
+            self.now += self.period_s
+            return None
+        step = stamp - self._last
+        self._last = stamp
+        problem = None
+        if step < 0:
+            problem = f"stamped {-step:.3f} s before the frame before it (out of order)"
+        elif step > self.max_step_s:
+            bound = self.max_step_s
+            problem = f"stamped {step:.3f} s after the frame before it (bound {bound:g} s)"
+        if problem is not None:
+            self._offset = self.now + self.period_s - stamp
+        self.now = stamp + self._offset
+        return problem
+
+
+class Pacer:
+    """Paces a replay at its file's rate (`--realtime`): sleeps until each frame's stamp is
+    due, never longer than `max_sleep_s` (a stamp further ahead is a fault, not a wait) and
+    never past a stop request."""
+
+    def __init__(self, max_sleep_s: float, sleep: Callable[[float], None]):
+        self.max_sleep_s = max_sleep_s
+        self.sleep = sleep
+        """Sleeps at most the given seconds, returning early on a stop request."""
+        self._origin: tuple[float, float] | None = None
+        """(monotonic time, stamp) the pacing counts from."""
+
+    def wait_for(self, stamp: float) -> None:
+        wall = time.monotonic()
+        if self._origin is None:
+            self._origin = (wall, stamp)
+            return
+        wall0, stamp0 = self._origin
+        delay = (stamp - stamp0) - (wall - wall0)
+        if not math.isfinite(delay) or delay > self.max_sleep_s or stamp < stamp0:
+            self._origin = (wall, stamp)  # a jump in the stamps: pace on from here
+            return
+        if delay > 0:
+            self.sleep(delay)
