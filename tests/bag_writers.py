@@ -60,6 +60,9 @@ class Shot:
     compressed_format: str = "jpeg"
     padding: int = 0
     """Bytes added to each row (a `step` larger than the row, as some drivers send)."""
+    label: str | None = None
+    """The encoding the message names, when it is not `encoding` (whose bytes it carries):
+    a Bayer mosaic or an encoding the source must refuse."""
 
 
 def encoded(pixels: np.ndarray, encoding: str) -> tuple[np.ndarray, bool]:
@@ -92,7 +95,7 @@ def image_fields(shot: Shot) -> dict[str, object]:
     return {
         "height": height,
         "width": width,
-        "encoding": shot.encoding.removesuffix("_be"),
+        "encoding": shot.label or shot.encoding.removesuffix("_be"),
         "is_bigendian": int(big),
         "step": row + shot.padding,
         "data": rows.tobytes(),

@@ -22,6 +22,7 @@ import logging
 import statistics
 from collections.abc import Iterator
 from dataclasses import dataclass
+from decimal import ROUND_HALF_EVEN, Decimal
 from functools import lru_cache
 from itertools import islice, pairwise
 from pathlib import Path
@@ -123,7 +124,7 @@ class RosbagSettings(PluginSettings):
         None,
         ge=0,
         allow_inf_nan=False,
-        description="replay from this ROS time (seconds; instead of start_s)",
+        description="replay from this ROS time (seconds, to the microsecond; instead of start_s)",
     )
     end_stamp: float | None = Field(
         None,
@@ -185,10 +186,17 @@ class RosbagSettings(PluginSettings):
 
         def bound(offset: float | None, stamp: float | None) -> int | None:
             if offset is not None:
-                return first_ns + round(offset * NS)
-            return None if stamp is None else round(stamp * NS)
+                return first_ns + to_ns(offset)
+            return None if stamp is None else to_ns(stamp)
 
         return bound(self.start_s, self.start_stamp), bound(self.end_s, self.end_stamp)
+
+
+def to_ns(seconds: float) -> int:
+    """Seconds as written in the YAML, in nanoseconds: through the shortest decimal that reads
+    back as the same double, so 1700000000.025 is 1700000000025000000 ns exactly (a double at
+    today's epoch is only good to 0.24 us, and multiplying it would miss the edge)."""
+    return int((Decimal(repr(float(seconds))) * NS).to_integral_value(ROUND_HALF_EVEN))
 
 
 @dataclass(frozen=True)
@@ -258,7 +266,7 @@ def open_reader(path: Path) -> Any:
         reader.open()
     except Exception as exc:  # rosbags raises its own errors, sqlite's, OSError, KeyError...
         raise ValueError(
-            f"{path} cannot be read as a bag (torn or not a bag?): {_what(exc)}"
+            f"{path} cannot be read as a bag (torn, or not a bag?): {_what(exc)}"
         ) from None
     return reader
 
