@@ -367,6 +367,40 @@ def test_a_torn_bag_is_one_line_naming_the_file(tmp_path, registry, writer):
     assert error.startswith(f"source.path: {bag} cannot be read as a bag (torn, or not a bag?):")
 
 
+def test_a_bag_torn_past_its_index_ends_the_run_in_stop_naming_the_bag(tmp_path, models):
+    """MCAP chunks carry a CRC: a chunk damaged after the index was written is found when the
+    replay reaches it, and the run ends there with a final STOP whose reason names the bag."""
+    shots = [Shot(T0 + i * PERIOD, T0 + i * PERIOD, noise(i, (120, 160, 3))) for i in range(40)]
+    bag = write_mcap(tmp_path / "damaged.mcap", {"/cam": shots}, chunk_size=200_000)
+    data = bytearray(bag.read_bytes())
+    middle = len(data) * 2 // 3
+    data[middle : middle + 64] = b"\xff" * 64
+    bag.write_bytes(bytes(data))
+    config = tmp_path / "config.yaml"
+    config.write_text(
+        yaml.safe_dump(
+            {
+                "source": {"plugin": "rosbag", "path": str(bag)},
+                "detector": {"plugin": "yolov8-onnx", "model": str(models())},
+                "robot": {"plugin": "log", "output": str(tmp_path / "robot.jsonl")},
+                "telemetry": {"audit": str(tmp_path / "audit.jsonl")},
+            }
+        )
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "fencekit", "run", str(config)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    audit = [json.loads(line) for line in (tmp_path / "audit.jsonl").read_text().splitlines()]
+    last = [r for r in audit if r["kind"] == "command"][-1]["command"]
+    cause = f"source failed: StageFault: source: bag {bag} topic /cam: the bag cannot be read past"
+    assert last["mode"] == "stop" and last["reason"].startswith(f"run ended: {cause}"), last
+    assert 0 < json.loads(proc.stdout)["summary"]["frames"] < 40
+
+
 def test_files_that_are_not_bags_are_one_line_each(tmp_path, registry):
     text = tmp_path / "notes.mcap"
     text.write_text("not a bag")
@@ -504,8 +538,9 @@ FOOTAGE_FPS = 8
 """The video source is given 8 fps (its file says 10): its timeline i/8 and the bag's stamps
 T0 + i/8 are then exact doubles, so every time difference the policy takes is the same number
 on both runs and the comparison can ask for identical decisions."""
-FOOTAGE_FIRST, FOOTAGE_FRAMES = 270, 60  # --max-frames 60 below
-"""Frames 270-329 of the shared footage: a visitor walks to the middle table (10 fps file)."""
+FOOTAGE_FIRST, FOOTAGE_FRAMES = 190, 60  # --max-frames 60 below
+"""Frames 190-249 of the shared footage (10 fps file): the first visitor at the table (STOP)
+leaves, the holds run out (SLOW, NORMAL), the next one walks in (STOP)."""
 
 
 def fencekit_run(tmp: Path, source: dict, model: Path) -> list[dict]:
@@ -524,7 +559,7 @@ def fencekit_run(tmp: Path, source: dict, model: Path) -> list[dict]:
         )
     )
     proc = subprocess.run(
-        [sys.executable, "-m", "fencekit", "run", str(config), "-q", "--max-frames", "60"],
+        [sys.executable, "-m", "fencekit", "run", str(config), "--max-frames", "60"],
         capture_output=True,
         text=True,
         timeout=600,
@@ -586,4 +621,4 @@ def test_fencekit_run_on_an_mcap_bag_of_the_footage_decides_as_on_the_video(tmp_
     assert [e["t"] for e in from_bag] == [round(s / NS, 6) for s in stamps]
     assert {e["item"] for e in from_bag} == {"footage.mcap:/camera/image_raw"}
     modes = {e["mode"] for e in from_bag}
-    assert any(e["detections"] for e in from_bag) and len(modes) > 1, modes
+    assert any(e["detections"] for e in from_bag) and {"stop", "normal"} <= modes, modes

@@ -68,9 +68,9 @@ ENCODINGS: dict[str, tuple[int, int]] = {
     **{name: (2, 1) for name in ("uyvy", "yuv422", "yuyv", "yuv422_yuy2")},
 }
 """`sensor_msgs/msg/Image` encodings converted to BGR (by rosbags-image and OpenCV), each with
-its channels and bytes per channel. 16-bit
-ones are scaled to 8 bits linearly (65535 -> 255). Generic ones such as 8UC3 or 32FC1 are
-refused: their colour order or range is not in the message."""
+its channels and bytes per channel. 16-bit ones are scaled to 8 bits linearly (65535 -> 255).
+Generic ones such as 8UC3 or 32FC1 are refused: their colour order or range is not in the
+message."""
 
 FALLBACK_FPS = 30.0
 RATE_SAMPLE = 15
@@ -105,8 +105,8 @@ class RosbagSettings(PluginSettings):
         gt=0,
         le=MAX_FPS,
         allow_inf_nan=False,
-        description="the nominal frame rate (watchdog default, pairing cameras); default: the "
-        "topic's messages over the bag's duration",
+        description="the nominal frame rate (watchdog default, pairing cameras); default: one "
+        "over the median gap between the first frames' times",
     )
     start_s: float | None = Field(
         None,
@@ -130,7 +130,8 @@ class RosbagSettings(PluginSettings):
         None,
         gt=0,
         allow_inf_nan=False,
-        description="replay only frames stamped before this ROS time (seconds; instead of end_s)",
+        description="replay only frames stamped before this ROS time (seconds, to the microsecond; "
+        "instead of end_s)",
     )
 
     @field_validator("path")
@@ -315,7 +316,7 @@ def probe_first(path: Path, topic: str) -> FirstFrame:
 def _first(path: Path, size: int, mtime_ns: int, topic: str) -> FirstFrame:
     reader = open_reader(path)
     try:
-        messages = _topic_messages(reader, topic)
+        messages = _topic_messages(reader, topic, f"{path} topic {topic}")
         item = next(messages, None)
         if item is None:
             raise ValueError(f"topic {topic} in {path} has no messages")
@@ -335,17 +336,30 @@ def _first(path: Path, size: int, mtime_ns: int, topic: str) -> FirstFrame:
         reader.close()
 
 
-def _topic_messages(reader: Any, topic: str) -> Iterator[tuple[Any, int]]:
-    """The topic's messages in log order, deserialized one at a time, with their log times."""
+def _topic_messages(reader: Any, topic: str, name: str) -> Iterator[tuple[Any, int]]:
+    """The topic's messages in log order, deserialized one at a time, with their log times;
+    a ValueError starting with `name` when the bag cannot give the next one (torn after its
+    index was read, a bad chunk) or a message does not deserialize."""
     connections = [c for c in reader.connections if c.topic == topic]
-    for connection, log_ns, raw in reader.messages(connections=connections):
+    raw_messages = reader.messages(connections=connections)
+    count = 0
+    while True:
+        try:
+            item = next(raw_messages, None)
+        except Exception as exc:  # rosbags' ReaderError, zstd's, lz4's, sqlite's, OSError
+            raise ValueError(
+                f"{name}: the bag cannot be read past message {count} (torn?): {_what(exc)}"
+            ) from None
+        if item is None:
+            return
+        connection, log_ns, raw = item
         try:
             message = reader.deserialize(raw, connection.msgtype)
         except Exception as exc:
             raise ValueError(
-                f"topic {topic}: the message logged at {log_ns} ns does not deserialize: "
-                f"{_what(exc)}"
+                f"{name}: the message logged at {log_ns} ns does not deserialize: {_what(exc)}"
             ) from None
+        count += 1
         yield message, int(log_ns)
 
 
@@ -474,7 +488,7 @@ class RosbagSource:
             self._reader = open_reader(self.settings.path)
         except ValueError as exc:
             raise FencekitError(f"source: {exc}") from None
-        self._messages = _topic_messages(self._reader, self.topic)
+        self._messages = _topic_messages(self._reader, self.topic, self.description)
         self.index = 0
         self._pending = None
         first = probe_first(self.settings.path, self.topic)
@@ -515,7 +529,7 @@ class RosbagSource:
             t_ns = self._clock_ns(_stamp_ns(message), log_ns)
             if (lo is not None and t_ns < lo) or (hi is not None and t_ns >= hi):
                 continue
-            where = f"{self.description} frame {self.index} (t {t_ns / NS:.9f})"
+            where = f"{self.description} frame {self.index} (t {t_ns / NS:.9f} s)"
             pixels = to_bgr(message, where)
             return Frame(pixels, self.index, t_ns / NS, item=self.item)
         return None
