@@ -367,6 +367,20 @@ def test_a_torn_bag_is_one_line_naming_the_file(tmp_path, registry, writer):
     assert error.startswith(f"source.path: {bag} cannot be read as a bag (torn, or not a bag?):")
 
 
+def test_a_bag_folder_whose_recording_did_not_finish_names_its_storage_file(tmp_path, registry):
+    """`ros2 bag record` writes metadata.yaml last: without it the folder is not a bag, but
+    its storage file may still be one."""
+    bag = write_rosbag2(tmp_path / "unfinished", {"/cam": [Shot(T0, T0, noise(0))]})
+    (bag / "metadata.yaml").unlink()
+    assert source_errors(registry, {"plugin": "rosbag", "path": str(bag)}) == [
+        f"source.path: {bag} is a folder without metadata.yaml, not a ROS 2 bag (a recording "
+        "that did not finish?): name one of its files (unfinished.db3) or run `ros2 bag "
+        "reindex` on it"
+    ]
+    (frame,) = replay(bag / "unfinished.db3")
+    assert np.array_equal(frame.pixels, noise(0))
+
+
 def test_a_bag_torn_past_its_index_ends_the_run_in_stop_naming_the_bag(tmp_path, models):
     """MCAP chunks carry a CRC: a chunk damaged after the index was written is found when the
     replay reaches it, and the run ends there with a final STOP whose reason names the bag."""

@@ -257,6 +257,17 @@ def open_reader(path: Path) -> Any:
         raise ValueError(f"bag not found: {path}")
     if not (path.is_dir() or path.is_file()):
         raise ValueError(f"{path} is not a bag folder or a regular file")
+    if path.is_dir() and not (path / "metadata.yaml").is_file():
+        stored = sorted(p.name for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+        raise ValueError(
+            f"{path} is a folder without metadata.yaml, not a ROS 2 bag"
+            + (
+                f" (a recording that did not finish?): name one of its files ({', '.join(stored)})"
+                " or run `ros2 bag reindex` on it"
+                if stored
+                else ""
+            )
+        )
     if path.is_file() and path.suffix not in (".bag", ".mcap", ".db3"):
         raise ValueError(f"{path} is not a bag: expected a folder, .mcap, .db3 or .bag")
     if path.is_file() and path.stat().st_size == 0:
