@@ -495,6 +495,41 @@ def test_without_the_ros_extra_the_config_says_how_to_install_it(tmp_path):
     assert "pip install 'fencekit[ros]'" in out.stdout
 
 
+# --- --realtime paces by the stamps -------------------------------------------------------
+
+
+def test_realtime_waits_out_a_gap_in_the_stamps_and_the_watchdog_halts_the_arm(tmp_path, models):
+    """The stamps jump 1.5 s after frame 5 while the log times run on evenly: --realtime
+    follows the stamps (t_capture), so the loop waits 1.5 s, longer than the watchdog's 3
+    frame periods (0.3 s at 10 fps), and the watchdog halts the arm. Without pacing a replay
+    has no watchdog, so the halt is the wait's doing."""
+    stamps = [T0 + i * PERIOD for i in range(6)] + [T0 + 20 * PERIOD + i * PERIOD for i in range(3)]
+    shots = [Shot(t, T0 + i * PERIOD, noise(i)) for i, t in enumerate(stamps)]
+    bag = write_mcap(tmp_path / "gap.mcap", {"/cam": shots})
+    config = tmp_path / "config.yaml"
+    config.write_text(
+        yaml.safe_dump(
+            {
+                "source": {"plugin": "rosbag", "path": str(bag)},
+                "detector": {"plugin": "yolov8-onnx", "model": str(models())},
+                "robot": {"plugin": "log", "output": str(tmp_path / "robot.jsonl")},
+                "telemetry": {"audit": str(tmp_path / "audit.jsonl")},
+            }
+        )
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "fencekit", "-q", "run", str(config), "--realtime"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    audit = [json.loads(line) for line in (tmp_path / "audit.jsonl").read_text().splitlines()]
+    halts = [r["reason"] for r in audit if r["kind"] == "halt"]
+    assert any(h.startswith("watchdog: no frame completed for") for h in halts), halts
+    assert json.loads(proc.stdout)["summary"]["frames"] == len(stamps)
+
+
 # --- several cameras from one bag ----------------------------------------------------------
 
 
