@@ -133,15 +133,25 @@ def write_mcap(path: Path, topics: dict[str, list[Shot]], chunk_size: int = 1024
     return path
 
 
-def write_rosbag2(path: Path, topics: dict[str, list[Shot]], storage: str = "sqlite3") -> Path:
-    """A ROS 2 bag folder (metadata.yaml and a .db3 or .mcap) written by rosbags' writer."""
-    from rosbags.rosbag2 import StoragePlugin, Writer
+def write_rosbag2(
+    path: Path,
+    topics: dict[str, list[Shot]],
+    storage: str = "sqlite3",
+    compression: str | None = None,
+) -> Path:
+    """A ROS 2 bag folder (metadata.yaml and a .db3 or .mcap) written by rosbags' writer;
+    `compression` "file" or "message" compresses with zstd as `ros2 bag record
+    --compression-mode` does."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.ROS2_HUMBLE)
     types = store.types
     plugin = StoragePlugin.SQLITE3 if storage == "sqlite3" else StoragePlugin.MCAP
-    with Writer(path, version=9, storage_plugin=plugin) as writer:
+    writer = Writer(path, version=9, storage_plugin=plugin)
+    if compression is not None:
+        writer.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+    with writer:
         connections = {}
         for topic, shots in topics.items():
             kind = "CompressedImage" if shots[0].compressed is not None else "Image"
@@ -167,7 +177,7 @@ import genpy, rosbag
 from sensor_msgs.msg import CompressedImage, Image
 
 spec = json.load(sys.stdin)
-with rosbag.Bag(spec["path"], "w") as bag:
+with rosbag.Bag(spec["path"], "w", compression=spec["compression"]) as bag:
     for m in spec["messages"]:
         msg = CompressedImage() if "format" in m else Image()
         msg.header.stamp = genpy.Time(m["sec"], m["nanosec"])
@@ -196,8 +206,9 @@ def ros1_writer_or_skip() -> str:
     return SYSTEM_PYTHON
 
 
-def write_ros1(path: Path, topics: dict[str, list[Shot]]) -> Path:
-    """A ROS 1 .bag written by ROS 1's own rosbag package, in a system-Python subprocess."""
+def write_ros1(path: Path, topics: dict[str, list[Shot]], compression: str = "none") -> Path:
+    """A ROS 1 .bag written by ROS 1's own rosbag package, in a system-Python subprocess;
+    `compression` "bz2" or "lz4" compresses its chunks."""
     python = ros1_writer_or_skip()
     messages = []
     for topic, shot in _in_log_order(topics):
@@ -213,7 +224,7 @@ def write_ros1(path: Path, topics: dict[str, list[Shot]]) -> Path:
                 "data": base64.b64encode(data).decode(),
             }
         )
-    spec = json.dumps({"path": str(path), "messages": messages})
+    spec = json.dumps({"path": str(path), "compression": compression, "messages": messages})
     subprocess.run([python, "-c", ROS1_WRITER], input=spec, text=True, check=True, timeout=120)
     return path
 

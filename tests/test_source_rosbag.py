@@ -95,6 +95,27 @@ def test_a_bag_from_each_writer_gives_its_pixels_stamped_with_header_stamp(tmp_p
     assert np.array_equal(only.pixels, pixels[0]) and only.t_capture == (T0 + 5 * PERIOD) / NS
 
 
+COMPRESSED_BAGS: dict[str, Writer] = {
+    "ROS 1 .bag, bz2 chunks": lambda path, topics: write_ros1(path / "a.bag", topics, "bz2"),
+    "ROS 1 .bag, lz4 chunks": lambda path, topics: write_ros1(path / "a.bag", topics, "lz4"),
+    "ROS 2 sqlite3, zstd per file": lambda path, topics: write_rosbag2(
+        path / "bag", topics, compression="file"
+    ),
+    "ROS 2 mcap, zstd per message": lambda path, topics: write_rosbag2(
+        path / "bag", topics, "mcap", compression="message"
+    ),
+}
+
+
+@pytest.mark.parametrize("kind", COMPRESSED_BAGS)
+def test_compressed_bags_replay_the_same_frames(tmp_path, kind):
+    pixels = [noise(i) for i in range(4)]
+    shots = [Shot(T0 + i * PERIOD, T0 + i * PERIOD, p) for i, p in enumerate(pixels)]
+    frames = replay(COMPRESSED_BAGS[kind](tmp_path, {"/cam": shots}))
+    assert [f.t_capture for f in frames] == [(T0 + i * PERIOD) / NS for i in range(4)]
+    assert all(np.array_equal(f.pixels, p) for f, p in zip(frames, pixels, strict=True))
+
+
 @pytest.mark.parametrize("writer", WRITERS)
 def test_time_log_stamps_frames_with_the_recorders_clock(tmp_path, writer):
     name, write = WRITERS[writer]
