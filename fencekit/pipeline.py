@@ -578,6 +578,8 @@ class Pipeline:
             f if isinstance(f, Frame) and isinstance(f.index, int) else Frame(_NO_PIXELS, -1, now)
             for f in given
         ]
+        if self.replay_clock is not None and self.replay_clock.rebased:
+            frames = [self.replay_clock.on_pipeline_clock(f) for f in frames]
         index = frames[0].index
         self.stages.frame_counter.frame = index
         trips, latched = self._trips, self._latch

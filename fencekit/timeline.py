@@ -14,17 +14,23 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from dataclasses import replace
+
+from fencekit.types import Frame
 
 
 class ReplayClock:
-    """The pipeline clock of a replay: `now = stamp + offset`, never going back or jumping."""
+    """The pipeline clock of a replay: the stamps as they are until they first jump, then
+    the sum of the steps between them (one frame period over each jump). Never goes back,
+    whatever the stamps (even at 1e300, where an offset would round away)."""
 
     def __init__(self, period_s: float, max_step_s: float):
         self.period_s = period_s
         self.max_step_s = max_step_s
         """The largest step between two frames' stamps taken as it is."""
         self.now = -math.inf
-        self._offset = 0.0
+        self.rebased = False
+        """True once the clock has stepped over a jump: it no longer equals the stamps."""
         self._last: float | None = None
 
     @property
@@ -33,16 +39,25 @@ class ReplayClock:
         frame ages in a replay count from)."""
         return -math.inf if self._last is None else self._last
 
+    def on_pipeline_clock(self, frame: Frame) -> Frame:
+        """The frame stamped on the pipeline's clock, so that the stages after the source
+        (a tracker's motion model) see the same continuous time as the policy."""
+        t = frame.t_capture
+        if self._last is None or not isinstance(t, float | int) or not math.isfinite(t):
+            return frame
+        return replace(frame, t_capture=self.now + (t - self._last))
+
     def advance(self, stamp: float | None) -> str | None:
         """Move to a frame stamped `stamp` (None: a frame without a usable stamp, which
         is refused elsewhere: the clock steps one period); why the stamp is not trusted,
         or None."""
-        if self._last is None:
-            self._last = 0.0 if stamp is None else stamp
-            self.now = self._last
-            return None
+        started = math.isfinite(self.now)
         if stamp is None:
-            self.now += self.period_s
+            self.now = self.now + self.period_s if started else 0.0
+            return None
+        if self._last is None:  # the first stamp starts the timeline, after what came before
+            self._last = stamp
+            self._step_over() if started else self._follow(stamp, 0.0)
             return None
         step = stamp - self._last
         self._last = stamp
@@ -53,9 +68,17 @@ class ReplayClock:
             bound = self.max_step_s
             problem = f"stamped {step:.3f} s after the frame before it (bound {bound:g} s)"
         if problem is not None:
-            self._offset = self.now + self.period_s - stamp
-        self.now = stamp + self._offset
+            self._step_over()
+        else:
+            self._follow(stamp, step)
         return problem
+
+    def _step_over(self) -> None:
+        self.rebased = True
+        self.now += self.period_s
+
+    def _follow(self, stamp: float, step: float) -> None:
+        self.now = self.now + step if self.rebased else stamp
 
 
 class Pacer:

@@ -247,9 +247,11 @@ class Source(Protocol):
       for a live one: a live source that cannot deliver raises, and is reopened).
     - `Frame.pixels` is an HxWx3 uint8 BGR array with H, W >= 1; anything else is a fault.
     - `Frame.index` increases; `Frame.t_capture` is on the pipeline's clock:
-      `time.monotonic()` when the frame was captured for a `live` source, the file's timeline
-      (seconds from the start) for a replay. A frame older than `safety.max_frame_age_s` when
-      its command would be sent is a fault.
+      `time.monotonic()` when the frame was captured for a `live` source, the recording's
+      timeline for a replay (seconds from the start for a video, the recorded `header.stamp`
+      for a bag). A frame older than `safety.max_frame_age_s` when its command would be sent
+      is a fault; in a replay, a stamp before the last one or further after it than the
+      watchdog bound is a fault too.
     - `fps` is the nominal rate (> 0), used for the watchdog default and `--realtime`.
     """
 

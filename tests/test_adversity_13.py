@@ -1161,31 +1161,39 @@ class TimedSource:
         max_size=10,
     )
 )
-@example([1.0, 0.5, 1.1])  # backwards, then on again
+@example([1.0, 0.5, 1.1])  # backwards, then on again (a jump from 0.5)
+@example([1.0, 1.1, 1.0 + 0.1 * 4])  # a step just past the bound
 @example([0.0, math.nan, 0.1])
 @example([0.0, 0.0, 0.0])  # time not moving
 @example([0.0, 1e300, 1e300 + 1])
 def test_a_capture_time_that_is_not_finite_or_goes_backwards_stops_then_the_tracker_goes_on(
     times: list[float],
 ) -> None:
-    """TRACKING.md: a t_capture that is not finite or goes backwards is a fault and STOPs,
-    and the tracker's state is left as it was: the next frame forward is judged normally
-    (a person in a SLOW zone: SLOW, not STOP) and keeps its track unless max_age_s passed."""
+    """TRACKING.md: a t_capture that is not finite, goes backwards or jumps further ahead
+    than the replay's bound (3 frame periods: a live camera's watchdog) is a fault and
+    STOPs, and the tracker's state is left as it was: the next frame on the timeline is
+    judged normally (a person in a SLOW zone: SLOW, not STOP) and keeps its track unless
+    max_age_s passed. The timeline goes on from each finite stamp, jumps included."""
     results, kalman = run_times(times)
     assert len(results) == len(times)
+    bound = 3 / TimedSource.fps
+    previous: float | None = None
     latest, track = -math.inf, 0
     for r, t in zip(results, times, strict=True):
-        bad = not math.isfinite(t) or t < latest
+        jump = math.isfinite(t) and previous is not None and not 0 <= t - previous <= bound
+        previous = t if math.isfinite(t) else previous
+        bad = not math.isfinite(t) or jump
         if bad:
             assert r.faults and r.decision.mode == Mode.STOP, (t, latest, r.faults)
             continue
         assert not r.faults and r.decision.mode == Mode.SLOW, (t, latest, r.faults)
         (seen,) = [d.track_id for d in r.detections if d.origin == "seen"]
-        if t - latest <= kalman.settings.max_age_s:
-            assert seen == track, (t, latest)  # the same person, whatever came between
+        # the tracker counts on the pipeline's clock, which steps one period over a jump
+        if r.now - latest <= kalman.settings.max_age_s:
+            assert seen == track, (r.now, latest)  # the same person, whatever came between
         else:
             assert seen == track + 1  # forgotten after max_age_s: a new track
-        latest, track = t, seen
+        latest, track = r.now, seen
 
 
 def run_times(times: list[float]) -> tuple[list[Any], KalmanTracker]:
