@@ -9,11 +9,11 @@ all are fixed, so every test here is a plain pass.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import pytest
+from conftest import shared_path
 
 from fencekit.testing import (
     build_plugin,
@@ -24,9 +24,6 @@ from fencekit.testing import (
     plugin_factory,
 )
 from fencekit.types import Mode
-
-SHARED = Path(os.environ.get("FENCEKIT_SHARED", Path(__file__).resolve().parents[2] / "shared"))
-REAL_MODEL = SHARED / "models" / "yolov8n_int8.onnx"
 
 
 # ---------------------------------------------------------------------------------- zoners
@@ -125,9 +122,8 @@ def test_yolov8_onnx_with_the_fixture_model(fixture_model: Path, resize: str) ->
 
 @pytest.mark.shared
 def test_yolov8_onnx_with_the_real_model() -> None:
-    if not REAL_MODEL.is_file():
-        pytest.skip(f"needs {REAL_MODEL} (the shared test data; set FENCEKIT_SHARED)")
-    check_detector(build_plugin("detector", "yolov8-onnx", _model(REAL_MODEL)), max_examples=4)
+    model = shared_path("models", "yolov8n_int8.onnx")
+    check_detector(build_plugin("detector", "yolov8-onnx", _model(model)), max_examples=4)
 
 
 def _model(path: Path, resize: str = "letterbox") -> dict[str, Any]:

@@ -9,7 +9,6 @@ compared bit for bit) or the same StageFault message.
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -18,14 +17,12 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import SHARED, shared_path
 from fencekit_plugins.detectors.yolov8_onnx import MODEL_ENV, YoloV8Detector, YoloV8Settings
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from fencekit.types import Detection, StageFault
-
-SHARED = Path(os.environ.get("FENCEKIT_SHARED", Path(__file__).resolve().parents[2] / "shared"))
-
 
 # --- the frozen reference (0fd483e) ------------------------------------------------------
 
@@ -414,10 +411,8 @@ def test_decode_is_the_reference_on_the_real_model(
     runtime: str, input_size: tuple[int, int] | None, tau: float
 ) -> None:
     """~100 frames of the shared video through yolov8n f32: the same detections."""
-    model = SHARED / "models" / "yolov8n_f32.onnx"
-    video = SHARED / "video" / "one-by-one-person-detection.mp4"
-    if not (model.is_file() and video.is_file()):
-        pytest.skip(f"needs {model} and {video} (the shared data; set FENCEKIT_SHARED)")
+    model = shared_path("models", "yolov8n_f32.onnx")
+    shared_path("video", "one-by-one-person-detection.mp4")
     if runtime == "openvino":
         pytest.importorskip("openvino", reason="needs the openvino extra (CI installs it)")
     from fencekit_tools.bench import runtimes as bench

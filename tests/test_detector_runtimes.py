@@ -7,7 +7,6 @@ agreement with onnxruntime on the real float model needs ../shared (or FENCEKIT_
 from __future__ import annotations
 
 import logging
-import os
 import sys
 import threading
 from collections.abc import Callable, Iterator
@@ -18,7 +17,7 @@ import cv2
 import numpy as np
 import onnx
 import pytest
-from conftest import modules_loaded_by, top_level
+from conftest import SHARED, modules_loaded_by, top_level
 from fencekit_plugins.detectors import _runtimes
 from fencekit_plugins.detectors._runtimes import OnnxRuntime, OpenVinoRuntime, choose_runtime
 from fencekit_plugins.detectors.yolov8_onnx import (
@@ -569,7 +568,6 @@ def test_input_size_must_be_a_grid_of_32(models: Any, size: list[int]) -> None:
 
 # --- the real float model on ../shared: the same people ----------------------------------
 
-SHARED = Path(os.environ.get("FENCEKIT_SHARED", Path(__file__).resolve().parents[2] / "shared"))
 IMAGES = SHARED / "images"
 MARGIN = {"yolov8n_f32.onnx": 0.01, "yolov8n_int8.onnx": 0.03}
 """A reference score this close to tau may fall either side. The int8 graph quantizes its

@@ -23,6 +23,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
+from conftest import SHARED
 from fencekit_plugins.detectors.yolov8_onnx import (
     MODEL_ENV,
     YoloV8Detector,
@@ -453,7 +454,6 @@ def test_a_bad_frame_is_a_stage_fault(
 
 # --- the real model on ../shared -------------------------------------------------------------
 
-SHARED = Path(os.environ.get("FENCEKIT_SHARED", HERE.parents[1] / "shared"))
 REAL_MODEL = SHARED / "models" / "yolov8n_int8.onnx"
 IMAGES = SHARED / "images"
 MARGIN = 0.01

@@ -207,12 +207,13 @@ def test_miss_rate_sweep_with_and_without_stop_release(tmp_path):
 
 def test_video_experiment_needs_no_truth_and_reports_na(registry, monkeypatch, tmp_path):
     from conftest import shared_path
+    from shared_workdir import workdir_beside_shared
 
     shared_path("video", "one-by-one-person-detection.mp4")
     shared_path("models", "yolov8n_int8.onnx")
     if registry.get("detectors", "yolov8-onnx") is None:
         pytest.skip("the yolov8-onnx detector plugin is not installed")
-    monkeypatch.chdir(ROOT)
+    monkeypatch.chdir(workdir_beside_shared(tmp_path))  # its ../shared is what was checked
     exp = load_experiment(ROOT / "examples" / "video-experiment.yaml", registry)
     exp.spec = exp.spec.model_copy(update={"time_limit_s": 1.0})
     run = run_method(exp, exp.methods[2])

@@ -30,6 +30,7 @@ from fencekit_plugins.zoners.polygons import (
 )
 from hypothesis import HealthCheck, assume, event, example, given, settings
 from hypothesis import strategies as st
+from shared_workdir import workdir_beside_shared
 
 from fencekit.config import ConfigError, parse_config
 from fencekit.errors import FencekitError
@@ -692,8 +693,9 @@ def test_fencekit_validate_and_run_on_the_shared_frames(tmp_path):
         )
     ]
     cli = [sys.executable, "-m", "fencekit"]
+    workdir = workdir_beside_shared(tmp_path)  # its ../shared is what shared_path checked
     done = subprocess.run(
-        [*cli, "validate", str(EXAMPLE)], cwd=ROOT, capture_output=True, text=True, timeout=300
+        [*cli, "validate", str(EXAMPLE)], cwd=workdir, capture_output=True, text=True, timeout=300
     )
     assert done.returncode == 0, done.stderr
 

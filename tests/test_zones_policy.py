@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import pytest
 from fencekit_plugins.policies.paper import PaperPolicy, PaperPolicySettings
 from fencekit_plugins.zoners.vertical_three import VerticalThreeSettings, VerticalThreeZoner
 from fencekit_plugins.zoners.whole_frame import WholeFrameSettings, WholeFrameZoner
@@ -66,6 +67,37 @@ def test_boundary_box_from_shared_footage_is_critical_under_overlap():
     center = VerticalThreeZoner(VerticalThreeSettings(rule="center"))
     assert {h.zone for h in overlap.zones([det], 480, 270)} == {"attention-left", "critical"}
     assert {h.zone for h in center.zones([det], 480, 270)} == {"critical"}
+
+
+QUARTER, THREE_QUARTERS = W / 4, 3 * W / 4  # 320.0 and 960.0: exact in binary
+NUDGE = 1e-3
+
+
+@pytest.mark.parametrize(
+    ("rule", "x1", "x2", "expected"),
+    [
+        # overlap: a box touching a band edge is in the critical band (>= and <=, not > and <)
+        ("overlap", 100.0, QUARTER, {"attention-left", "critical"}),
+        ("overlap", 100.0, QUARTER - NUDGE, {"attention-left"}),
+        ("overlap", THREE_QUARTERS, 1100.0, {"critical", "attention-right"}),
+        ("overlap", THREE_QUARTERS + NUDGE, 1100.0, {"attention-right"}),
+        # center: the same boxes are at the sides (their centres are); a centre exactly on
+        # an edge is critical
+        ("center", 200.0, QUARTER, {"attention-left"}),
+        ("center", THREE_QUARTERS, 1100.0, {"attention-right"}),
+        ("center", QUARTER - 20, QUARTER + 20, {"critical"}),
+        ("center", QUARTER - 20 - NUDGE, QUARTER + 20 - NUDGE, {"attention-left"}),
+        ("center", THREE_QUARTERS - 20, THREE_QUARTERS + 20, {"critical"}),
+        ("center", THREE_QUARTERS - 20 + NUDGE, THREE_QUARTERS + 20 + NUDGE, {"attention-right"}),
+    ],
+)
+def test_the_critical_band_includes_its_edges(
+    rule: str, x1: float, x2: float, expected: set[str]
+) -> None:
+    """A box ending exactly at W/4 or starting exactly at 3W/4 (the centre, for the centre
+    rule): the edges belong to the critical band, so a person at the edge stops the arm."""
+    zoner = VerticalThreeZoner(VerticalThreeSettings(rule=rule))
+    assert zones_of(zoner, Detection(x1, 100.0, x2, 500.0, 0.9)) == expected
 
 
 @given(boxes())
