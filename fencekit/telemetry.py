@@ -4,63 +4,94 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
+import os
 import queue
+import select
+import stat
 import sys
 import threading
 from array import array
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
 from fencekit.types import Mode
 
 EVENT_BACKLOG = 16
-"""Events the writer may be behind by; the loop then waits for it (an event is never
-dropped), so a slow disk holds at most this many frames' results in memory."""
+"""Events the writer may be behind by; beyond it the newest event is dropped and counted (the
+loop never waits for a reader). An event holds its frame, so this bounds the memory too."""
 WAIT_S = 0.1
-"""How often a loop waiting on a full backlog looks for a stop request."""
+"""How often the writer, waiting on a reader that does not read, looks whether closing gave up
+on it."""
 CLOSE_WAIT_S = 2.0
-"""How long closing waits for the writer: a hung disk must not keep a stopped run alive."""
+"""How long closing waits for the writer to write what is queued: a stopped run is never kept
+alive longer than CLOSE_WAIT_S + WAIT_S by its events (a stdout that blocks is left to its
+writer after CLOSE_WAIT_S)."""
+
+log = logging.getLogger(__name__)
 
 
 def _go_on() -> None:
     return None
 
 
-class EventSink:
-    """Writes JSON lines to a file or stdout on a thread of its own; `every='change'` keeps
-    only mode changes, commands and faults.
+class _GaveUp(Exception):
+    """Closing gave up on a reader that does not read."""
 
-    The loop hands each frame's event over as a function that builds it, so building and
-    encoding it is off the loop (about 0.1 ms a frame after an inference). A write that
-    failed is raised by the next `emit`, and by `close` when no emit came after it. A write
-    that hangs holds the loop once the backlog is full (the watchdog then halts the arm);
-    a stop request ends that wait, and `close` gives up on the writer after CLOSE_WAIT_S,
-    raising how many events were not written.
+
+class EventSink:
+    """Writes JSON lines to a file, a FIFO or stdout on a thread of its own; `every='change'`
+    keeps only mode changes, commands and faults.
+
+    Why: events are for people and tools, and a slow reader (a FIFO read a line a second, a
+    stuck network disk) must never hold up a decision. The loop hands each frame's event over
+    as a function that builds it, so building and encoding it is off the loop, and `emit` never
+    waits: an event beyond EVENT_BACKLOG queued ones is dropped, unbuilt, and counted
+    (`dropped`). Closing writes what is queued for at most CLOSE_WAIT_S, then gives up on the
+    writer; when anything was dropped the stream ends with one line
+    `{"kind": "events_dropped", "dropped": N, "written": M}` and the count is logged. A write
+    that failed (a full disk) is raised by the next `emit`, and by `close` when no emit came
+    after it; so is a close that gave up, with how many events were not written. The audit
+    log, not this, is the record that is never dropped.
+
+    A FIFO, socket or device this sink opens is written without blocking (its own open file
+    description is set O_NONBLOCK), so a writer waiting on its reader ends when closing gives
+    up; a regular file is written as usual.
     """
 
     def __init__(self, target: str | None, every: str = "frame"):
         self.every = every
+        self.dropped = 0
+        """Events not written because the writer was EVENT_BACKLOG behind."""
+        self.written = 0
+        self._accepted = 0
+        self._fd: int | None = None
         self._owned = False
-        self._out: IO[str] | None = None
         if target == "-":
-            self._out = sys.stdout
+            sys.stdout.flush()
+            self._fd = sys.stdout.fileno()
         elif target:
             Path(target).parent.mkdir(parents=True, exist_ok=True)
-            self._out = open(target, "w", encoding="utf-8")  # noqa: SIM115 - closed in close()
+            self._fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o666)
             self._owned = True
+            if not stat.S_ISREG(os.fstat(self._fd).st_mode):
+                os.set_blocking(self._fd, False)
         self._events: queue.Queue[Callable[[], dict[str, Any]] | None] = queue.Queue(EVENT_BACKLOG)
+        """Events to write; None (when there is room for it) wakes the writer to end."""
+        self._closing = threading.Event()
+        self._give_up = threading.Event()
         self._failure: BaseException | None = None
         self._failed = False
         self._writer: threading.Thread | None = None
 
     def wants(self, changed: bool) -> bool:
         """Whether a frame's event would be written: the loop builds it only then."""
-        return self._out is not None and (self.every == "frame" or changed)
+        return self._fd is not None and (self.every == "frame" or changed)
 
     def emit(
         self,
@@ -69,32 +100,79 @@ class EventSink:
         frame: int,
         keep_waiting: Callable[[], None] = _go_on,
     ) -> None:
-        """Queue `event()` for writing; raises (OSError) what an earlier write raised.
+        """Queue `event()` for writing, or drop it if the writer is EVENT_BACKLOG behind;
+        never waits. Raises (OSError) what an earlier write raised.
 
-        On a full backlog it waits, calling `keep_waiting` every WAIT_S (it may raise: a
-        stop request)."""
-        if self._out is None or not self.wants(changed):
+        `keep_waiting` is the loop's stop check, kept for callers: nothing here waits."""
+        if self._fd is None or not self.wants(changed):
             return
         self._raise_failure()
         if self._writer is None:
             self._writer = threading.Thread(
-                target=self._write, args=(self._out,), name="fencekit-events", daemon=True
+                target=self._write, args=(self._fd,), name="fencekit-events", daemon=True
             )
             self._writer.start()
-        while True:
-            try:
-                self._events.put(event, timeout=WAIT_S)
-                return
-            except queue.Full:
-                keep_waiting()
+        try:
+            self._events.put_nowait(event)
+        except queue.Full:
+            if self.dropped == 0:
+                log.warning(
+                    "the event reader is %d events behind: events are dropped and counted "
+                    "until it catches up (decisions go on)",
+                    EVENT_BACKLOG,
+                )
+            self.dropped += 1
+        else:
+            self._accepted += 1
 
-    def _write(self, out: IO[str]) -> None:
-        while (event := self._events.get()) is not None:
-            if self._failure is None and not self._failed:
+    def _write(self, fd: int) -> None:
+        try:
+            while True:
                 try:
-                    out.write(json.dumps(event(), separators=(",", ":")) + "\n")
-                except BaseException as exc:  # the loop raises it at its next emit
-                    self._failure = exc
+                    batch = [self._events.get(timeout=WAIT_S)]
+                except queue.Empty:
+                    if self._closing.is_set():
+                        break
+                    continue
+                with contextlib.suppress(queue.Empty):
+                    while len(batch) < EVENT_BACKLOG and batch[-1] is not None:
+                        batch.append(self._events.get_nowait())
+                events = [e for e in batch if e is not None]
+                if self._failure is None and not self._failed:
+                    self._write_batch(fd, events)
+                if len(events) < len(batch):
+                    break
+            if self.dropped and self._failure is None and not self._failed:
+                end = {"kind": "events_dropped", "dropped": self.dropped, "written": self.written}
+                self._write_all(fd, (json.dumps(end) + "\n").encode())
+        except _GaveUp:
+            return
+
+    def _write_batch(self, fd: int, batch: list[Callable[[], dict[str, Any]]]) -> None:
+        """Build and write the events in one write, up to the first that fails."""
+        lines: list[str] = []
+        try:
+            try:
+                for event in batch:
+                    lines.append(json.dumps(event(), separators=(",", ":")) + "\n")
+            finally:
+                self._write_all(fd, "".join(lines).encode("utf-8"))
+                self.written += len(lines)
+        except _GaveUp:
+            raise
+        except BaseException as exc:  # the loop raises it at its next emit
+            self._failure = exc
+
+    def _write_all(self, fd: int, data: bytes) -> None:
+        """Write all of `data`, waiting on a reader that does not read until closing gives up."""
+        view = memoryview(data)
+        while view:
+            if self._give_up.is_set():
+                raise _GaveUp
+            try:
+                view = view[os.write(fd, view) :]
+            except BlockingIOError:
+                select.select([], [fd], [], WAIT_S)
 
     def _raise_failure(self) -> None:
         """Raise a write failure, once."""
@@ -107,26 +185,36 @@ class EventSink:
         raise OSError(f"event writer failed: {type(failure).__name__}: {failure}") from failure
 
     def close(self) -> None:
-        """Write what is queued, then flush and close; raises a write failure no emit raised,
-        or, when the writer hangs, how many events it did not write."""
-        if self._writer is not None:
-            writer, self._writer = self._writer, None
+        """Write what is queued for at most CLOSE_WAIT_S, then close; raises a write failure
+        no emit raised, or, when the writer could not finish, how many events it did not
+        write. Logs how many were dropped."""
+        writer, self._writer = self._writer, None
+        fd, self._fd = self._fd, None
+        hung = False
+        if writer is not None:
+            self._closing.set()
             with contextlib.suppress(queue.Full):
-                self._events.put(None, timeout=CLOSE_WAIT_S)
+                self._events.put_nowait(None)
             writer.join(timeout=CLOSE_WAIT_S)
-            if writer.is_alive():  # stuck in a write: its file is left to it
-                self._out = None
-                raise OSError(
-                    f"event writer hung for {CLOSE_WAIT_S:g} s at the end; "
-                    f"{self._events.qsize()} queued events not written"
-                )
-        if self._out is not None:
-            out, self._out = self._out, None
-            try:
-                out.flush()
-            finally:
-                if self._owned:
-                    out.close()
+            if writer.is_alive():
+                self._give_up.set()
+                writer.join(timeout=2 * WAIT_S)
+                hung = True
+        if self.dropped:
+            log.warning(
+                "%d events dropped (the event reader was %d behind), %d written",
+                self.dropped,
+                EVENT_BACKLOG,
+                self.written,
+            )
+        if fd is not None and self._owned and not (writer is not None and writer.is_alive()):
+            os.close(fd)  # a writer still in a blocking write keeps its fd (stdout's is not ours)
+        if hung:
+            raise OSError(
+                f"event writer could not finish within {CLOSE_WAIT_S:g} s at the end; "
+                f"{self._accepted - self.written} queued events not written, "
+                f"{self.dropped} dropped"
+            )
         self._raise_failure()
 
 

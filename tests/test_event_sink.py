@@ -1,13 +1,17 @@
-"""The event sink writes on a thread of its own: every event the loop hands over is written,
-once, in order, whatever the disk does; a write that fails is raised at the loop, once.
+"""The event sink writes on a thread of its own and never holds up the loop: the events it
+keeps are written once, in order; beyond its backlog it drops and counts; a write that fails is
+raised at the loop, once; closing ends within its bound and says what was lost.
 
-Real files, a FIFO read slowly (a disk that lags) and /dev/full (a full disk), no mocks.
+Real files, FIFOs read slowly or not at all (by a thread or another process) and /dev/full (a
+full disk), no mocks.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -34,7 +38,7 @@ def lines(path: Path) -> list[dict[str, Any]]:
 )
 @example(changes=[], every="frame")
 @example(changes=[True] * (EVENT_BACKLOG + 1), every="change")
-def test_every_event_handed_over_is_written_once_in_order(
+def test_every_event_kept_is_written_once_in_order_and_the_rest_are_counted(
     tmp_path_factory: pytest.TempPathFactory, changes: list[bool], every: str
 ) -> None:
     path = tmp_path_factory.mktemp("events") / "events.jsonl"
@@ -45,11 +49,23 @@ def test_every_event_handed_over_is_written_once_in_order(
             sink.emit(lambda frame=frame: built.append(frame) or {"frame": frame}, changed, frame)
     sink.close()
     wanted = [f for f, changed in enumerate(changes) if every == "frame" or changed]
-    assert [e["frame"] for e in lines(path)] == wanted
-    assert built == wanted, "each event is built once, in order"
+    written = lines(path)
+    end = written.pop() if written and written[-1].get("kind") == "events_dropped" else None
+    frames = [e["frame"] for e in written]
+    assert frames == sorted(set(frames)) and set(frames) <= set(wanted), "in order, once"
+    assert built == frames, "a dropped event is never built"
+    assert len(frames) + sink.dropped == len(wanted) and sink.written == len(frames)
+    assert (end is None) == (sink.dropped == 0)
+    assert end is None or end == {
+        "kind": "events_dropped",
+        "dropped": sink.dropped,
+        "written": len(frames),
+    }
 
 
-def test_a_lagging_disk_holds_the_loop_back_and_loses_nothing(tmp_path: Path) -> None:
+def test_a_lagging_reader_never_holds_the_loop_and_what_it_gets_is_in_order(
+    tmp_path: Path,
+) -> None:
     fifo = tmp_path / "events.fifo"
     os.mkfifo(fifo)
     received: list[bytes] = []
@@ -70,7 +86,14 @@ def test_a_lagging_disk_holds_the_loop_back_and_loses_nothing(tmp_path: Path) ->
     sink.close()
     reader.join(timeout=60)
     written = [json.loads(line) for line in b"".join(received).decode().splitlines()]
-    assert [e["frame"] for e in written] == list(range(count))
+    if sink.dropped:
+        assert written.pop() == {
+            "kind": "events_dropped",
+            "dropped": sink.dropped,
+            "written": sink.written,
+        }
+    frames = [e["frame"] for e in written]
+    assert frames == sorted(set(frames)) and len(frames) + sink.dropped == count
 
 
 @pytest.mark.skipif(not DEV_FULL.exists(), reason="needs /dev/full (Linux)")
@@ -172,71 +195,100 @@ class StuckDisk:
         self.reader.join(timeout=1)  # it reads on until the writer ends (a daemon)
 
 
-def test_a_hung_disk_holds_the_loop_until_a_stop_and_close_gives_up(tmp_path: Path) -> None:
+def test_a_hung_disk_never_holds_the_loop_and_close_gives_up_within_its_bound(
+    tmp_path: Path,
+) -> None:
     from fencekit import telemetry
 
     disk = StuckDisk(tmp_path)
     sink = EventSink(str(disk.path))
-    stop = threading.Event()
-
-    def keep_waiting() -> None:
-        if stop.is_set():
-            raise RuntimeError("stop requested")
-
     try:
-        stop.set()  # keep_waiting is only called once the backlog is full
-        with pytest.raises(RuntimeError, match="stop requested"):
-            for frame in range(100_000):
-                event = lambda frame=frame: {"frame": frame, "pad": "x" * 1000}  # noqa: E731
-                sink.emit(event, False, frame, keep_waiting)
-        assert sink._events.full() and frame < 1000, frame
-        t0 = time.monotonic()
-        with pytest.raises(OSError, match=r"event writer hung .* queued events not written"):
+        for frame in range(100_000):
+            event = lambda frame=frame: {"frame": frame, "pad": "x" * 1000}  # noqa: E731
+            sink.emit(event, False, frame)
+        assert sink._events.full() and sink.dropped > 90_000, sink.dropped
+        with pytest.raises(OSError, match=r"could not finish .* queued events not written") as e:
             sink.close()
-        assert time.monotonic() - t0 < 2 * telemetry.CLOSE_WAIT_S + 5
+        assert f"{sink.dropped} dropped" in str(e.value)
+        assert not any(t.name == "fencekit-events" for t in threading.enumerate()), (
+            "the writer ended: nothing is left waiting on the reader"
+        )
+        assert telemetry.CLOSE_WAIT_S <= 2.0, "the documented bound"
     finally:
         disk.release()
 
 
-def test_a_stop_during_a_hung_event_write_ends_the_run(tmp_path: Path) -> None:
+def scenario_with_a_person_in_the_critical_zone(tmp_path: Path) -> Path:
+    path = tmp_path / "critical.yaml"
+    person = {"name": "worker", "size": [160, 440], "path": [[0, 640, 420], [3600, 640, 420]]}
+    path.write_text(
+        json.dumps({"width": 1280, "height": 720, "fps": 30, "duration": 3600, "people": [person]})
+    )
+    return path
+
+
+SLOW_READER = """
+import sys, time
+fifo, count = sys.argv[1], sys.argv[2]
+with open(fifo, "rb", buffering=0) as f:  # unbuffered: the pipe drains a line at a time
+    n = 0
+    while f.readline():
+        n += 1
+        with open(count, "w") as out:
+            out.write(str(n))
+        time.sleep(1.0)
+"""
+
+
+def test_a_fifo_read_a_line_a_second_never_stalls_the_fence(tmp_path: Path) -> None:
+    """Another process reads the events a line a second while a person stands in the critical
+    zone: every frame is decided (STOP) at the loop's own pace, the events it could not take
+    are dropped and counted, and the run ends with the arm stopped, within the close bound."""
+    from fencekit import telemetry
     from fencekit.audit import read_audit
     from fencekit.config import parse_config
-    from fencekit.pipeline import Pipeline
+    from fencekit.pipeline import FrameResult, Pipeline
     from fencekit.registry import load_registry
 
-    disk = StuckDisk(tmp_path)
-    config = parse_config(
-        {
-            "source": {"plugin": "scenario", "path": str(SCENARIO), "duration": 3600},
-            "detector": "simulated",
-            "robot": {"plugin": "log", "output": str(tmp_path / "robot.jsonl")},
-            "telemetry": {
-                "events": str(disk.path),
-                "summary": False,
-                "audit": str(tmp_path / "audit.jsonl"),
-            },
-        },
-        load_registry(),
-    )
-    pipeline = Pipeline(config)
-    summaries: list[dict[str, Any]] = []
-    run = threading.Thread(target=lambda: summaries.append(pipeline.run()), daemon=True)
+    fifo, count = tmp_path / "events.fifo", tmp_path / "read.txt"
+    os.mkfifo(fifo)
+    reader = subprocess.Popen([sys.executable, "-c", SLOW_READER, str(fifo), str(count)])
     try:
-        run.start()
-        deadline = time.monotonic() + 60
-        while not pipeline.events._events.full() and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert pipeline.events._events.full(), "the loop never filled the backlog"
-        frames = pipeline.stats.frames
-        time.sleep(0.3)
-        assert pipeline.stats.frames - frames <= 1, "the loop went on past a full backlog"
-        pipeline.request_stop("operator")
-        run.join(timeout=30)
-        assert not run.is_alive(), "the run did not end"
+        config = parse_config(
+            {
+                "source": {
+                    "plugin": "scenario",
+                    "path": str(scenario_with_a_person_in_the_critical_zone(tmp_path)),
+                },
+                "detector": "simulated",
+                "robot": {"plugin": "log", "output": str(tmp_path / "robot.jsonl")},
+                "telemetry": {
+                    "events": str(fifo),
+                    "summary": False,
+                    "audit": str(tmp_path / "audit.jsonl"),
+                },
+            },
+            load_registry(),
+        )
+        frames = 600
+        seen: list[tuple[str, float, int]] = []  # mode, ms in the event sink, lines read
+
+        def on_frame(r: FrameResult) -> None:
+            read = int(count.read_text() or 0) if count.exists() else 0
+            seen.append((str(r.decision.mode), r.timings_ms["events"], read))
+
+        pipeline = Pipeline(config, max_frames=frames, on_frame=on_frame)
+        summary = pipeline.run()
     finally:
-        disk.release()
-    assert summaries and summaries[0]["end"] == "operator"
+        reader.kill()
+        reader.wait(timeout=30)
+    assert summary["frames"] == frames and summary["end"] == f"max_frames {frames} reached"
+    assert all(mode == "stop" for mode, _, _ in seen[1:]), "the person is seen on every frame"
+    assert seen[-1][2] < frames, "the loop went on while the reader had read fewer lines"
+    assert pipeline.events.dropped > 0
+    assert max(ms for _, ms, _ in seen) < telemetry.CLOSE_WAIT_S * 1e3, "emit never waits"
     robot = [json.loads(line) for line in (tmp_path / "robot.jsonl").read_text().splitlines()]
     assert robot[-1]["command"]["mode"] == "stop"
     records, _ = read_audit(tmp_path / "audit.jsonl")
-    assert any("event writer hung" in str(r.get("cause", "")) for r in records)
+    assert records[-1]["kind"] == "end"
+    assert any("queued events not written" in str(r.get("cause", "")) for r in records)
