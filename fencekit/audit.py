@@ -14,69 +14,181 @@ UTF-8, not JSON, not a record, too long) with its line and byte offset, and read
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import json
+import logging
 import os
+import stat
 import threading
 import time
+import uuid
 from collections import Counter, defaultdict
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import IO, Any, NamedTuple
 
+from fencekit.errors import os_reason, shown_path
 from fencekit.types import FencekitError
+
+log = logging.getLogger(__name__)
 
 MAX_LINE_BYTES = 1 << 20
 """A longer line is reported as damage and not parsed: no record is near this size."""
 _CHUNK = 1 << 16
 TORN_LAST_LINE = "torn last line (no newline): its write did not finish"
+LEGACY_RUN = "(no run id)"
+"""The run id shown for records of logs written before every record carried one."""
+
+
+class AuditWriteError(OSError, FencekitError):
+    """A record could not be made durable: an OSError for the pipeline (which halts on it),
+    and a user error naming the file wherever it is not caught (one line, exit 2)."""
 
 
 class AuditLog:
+    """The write-ahead log of one run, which holds the file's lock until it is closed.
+
+    Why the lock: two runs given one log would interleave their records. A second writer is
+    refused at open with one line naming the file and, when the kernel says, the pid holding
+    it (flock, so it ends with the holder, even killed). Every record also carries the run's
+    id (`run`), so a log written by versions without the lock, or copied together, still
+    separates its runs.
+
+    Each record is one os.write of the whole line, flushed to disk with fsync before `write`
+    returns: nothing is buffered in the process, so a failed write cannot come back at close,
+    and closing never raises (a failure there is logged: the run has ended, the robot is
+    stopped). A write that failed part-way leaves a torn line; the next record starts on a
+    line of its own.
+    """
+
     def __init__(self, path: str | None, fsync: bool = True):
         self.path = path
         self.fsync = fsync
+        self.run_id = uuid.uuid4().hex[:12]
+        """Short, random: unique among the runs one log sees, and readable in a summary."""
         self._lock = threading.Lock()
-        self._out: IO[str] | None = None
+        self._fd: int | None = None
+        self._torn = False
         if path:
+            self._open(path)
+
+    def _open(self, path: str) -> None:
+        shown = shown_path(path)
+        try:
+            with contextlib.suppress(FileNotFoundError):
+                if not stat.S_ISREG(os.stat(path).st_mode):
+                    raise FencekitError(
+                        f"telemetry.audit: {shown} is not a regular file (a directory, FIFO, "
+                        "socket or device); the audit log must be a file"
+                    )
             Path(path).parent.mkdir(parents=True, exist_ok=True)
-            try:
-                self._out = open(path, "a", encoding="utf-8")  # noqa: SIM115 - closed in close()
-                self._fence_torn_tail(path)
-            except OSError as exc:
-                self.close()
-                raise FencekitError(f"telemetry.audit: cannot open {path}: {exc}") from exc
+            fd = os.open(
+                path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NONBLOCK | os.O_CLOEXEC, 0o666
+            )
+        except (OSError, ValueError) as exc:
+            reason = os_reason(exc) if isinstance(exc, OSError) else str(exc)
+            raise FencekitError(f"telemetry.audit: cannot open {shown}: {reason}") from None
+        self._fd = fd
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise FencekitError(
+                    f"telemetry.audit: {shown} is not a regular file (a FIFO, socket or device); "
+                    "the audit log must be a file"
+                )
+            os.set_blocking(fd, True)
+            self._take_lock(fd, shown)
+            self._fence_torn_tail(path)
+        except OSError as exc:
+            self._release()
+            raise FencekitError(f"telemetry.audit: cannot open {shown}: {os_reason(exc)}") from None
+        except BaseException:
+            self._release()
+            raise
+
+    @staticmethod
+    def _take_lock(fd: int, shown: str) -> None:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _flock_holder(fd)
+            by = f" (pid {holder})" if holder else ""
+            raise FencekitError(
+                f"telemetry.audit: {shown} is in use by another run{by}; "
+                "give each run its own audit log"
+            ) from None
 
     def _fence_torn_tail(self, path: str) -> None:
         """End a torn last line and say so, durably, before this run writes anything."""
         offset, size = _last_line_start(path)
         if size > offset:
-            record = _line("torn_tail", {"bytes": size - offset, "offset": offset})
+            record = _line("torn_tail", self.run_id, {"bytes": size - offset, "offset": offset})
             self._append("\n" + record, fsync=True)
 
     def write(self, kind: str, **fields: Any) -> None:
-        """Append one record; raises OSError if it cannot be made durable."""
-        if self._out is not None:
-            self._append(_line(kind, fields), self.fsync)
+        """Append one record; raises AuditWriteError (an OSError) if it cannot be made durable."""
+        if self._fd is not None:
+            self._append(_line(kind, self.run_id, fields), self.fsync)
 
     def _append(self, text: str, fsync: bool) -> None:
         with self._lock:
-            if self._out is None:  # closed by another thread meanwhile
+            if self._fd is None:  # closed by another thread meanwhile
                 return
-            self._out.write(text)
-            self._out.flush()
-            if fsync:
-                os.fsync(self._out.fileno())
+            data = memoryview((("\n" if self._torn else "") + text).encode("utf-8"))
+            started = False
+            try:
+                while data:
+                    written = os.write(self._fd, data)
+                    if written == 0:
+                        raise OSError(errno.EIO, "write wrote nothing")
+                    started = True
+                    data = data[written:]
+                self._torn = False
+                if fsync:
+                    os.fsync(self._fd)
+            except OSError as exc:
+                self._torn = self._torn or started
+                raise AuditWriteError(
+                    exc.errno, f"cannot write {shown_path(self.path)}: {os_reason(exc)}"
+                ) from exc
 
     def close(self) -> None:
+        """Release the log; never raises (a failure is logged: the records are what they are)."""
         with self._lock:
-            if self._out is not None:
-                self._out.close()
-                self._out = None
+            self._release()
+
+    def _release(self) -> None:
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            try:
+                os.close(fd)  # the lock goes with it
+            except OSError as exc:
+                log.critical(
+                    "audit log %s: closing failed (%s); its last records may not be on disk",
+                    shown_path(self.path),
+                    os_reason(exc),
+                )
 
 
-def _line(kind: str, fields: dict[str, Any]) -> str:
-    record = {"kind": kind, "mono": time.monotonic(), "wall": time.time(), **fields}
+def _flock_holder(fd: int) -> int | None:
+    """The pid holding an flock on `fd`'s file, from /proc/locks (Linux), or None."""
+    info = os.fstat(fd)
+    wanted = f"{os.major(info.st_dev):02x}:{os.minor(info.st_dev):02x}:{info.st_ino}"
+    try:
+        with open("/proc/locks", encoding="ascii", errors="replace") as f:
+            for line in f:
+                fields = line.split()
+                if len(fields) >= 6 and fields[1] == "FLOCK" and fields[5] == wanted:
+                    return int(fields[4]) if fields[4].isdigit() and fields[4] != "0" else None
+    except OSError:
+        return None
+    return None
+
+
+def _line(kind: str, run: str, fields: dict[str, Any]) -> str:
+    record = {"kind": kind, "run": run, "mono": time.monotonic(), "wall": time.time(), **fields}
     return json.dumps(record, separators=(",", ":"), default=str) + "\n"
 
 
@@ -162,8 +274,12 @@ def read_audit(path: str | Path) -> AuditRead:
     records: list[dict[str, Any]] = []
     damage: list[Damage] = []
     previous: tuple[int, bool] | None = None  # length of the last line, parsed as a record?
+    shown = shown_path(path)
     try:
-        with open(path, "rb") as f:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)  # a FIFO must not hang
+        with open(fd, "rb") as f:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                raise FencekitError(f"{shown}: not a regular file; an audit log is a file")
             offset = 0
             for number, line in enumerate(_lines(f), 1):
                 parsed = _parse(line)
@@ -176,7 +292,9 @@ def read_audit(path: str | Path) -> AuditRead:
                 previous = (line.length, not isinstance(parsed, str))
                 offset += line.length + line.newline
     except OSError as exc:
-        raise FencekitError(f"cannot read audit log {path}: {exc}") from exc
+        raise FencekitError(f"cannot read audit log {shown}: {os_reason(exc)}") from None
+    except ValueError as exc:  # a NUL byte in the path
+        raise FencekitError(f"cannot read audit log {shown}: {exc}") from None
     return AuditRead(records, damage)
 
 
@@ -200,13 +318,30 @@ def _fenced(
         damage[-1].problem = problem
 
 
-def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
-    """Time per mode, faults and stops, for an operator.
+def runs_of(records: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """Each run's records, by run id, in the order the runs first appear.
 
-    Each run's clock starts afresh, so a mode's time ends at the next mode or at its
-    run's end record; a killed run's last mode is not counted. Fields of the wrong
-    type (a damaged or foreign record) are skipped, never fatal.
-    """
+    Records without a run id (logs written before every record had one) are split at each
+    `start`, and at a `torn_tail` (which the next run writes at open, before its start); each
+    such run is named `(no run id) N`."""
+    runs: dict[str, list[dict[str, Any]]] = {}
+    legacy, fenced = 0, False
+    for r in records:
+        run = r.get("run")
+        if not isinstance(run, str):
+            if r["kind"] == "torn_tail" or (r["kind"] == "start" and not fenced):
+                legacy += 1
+            fenced = r["kind"] == "torn_tail"
+            run = f"{LEGACY_RUN} {legacy}"
+        runs.setdefault(run, []).append(r)
+    return runs
+
+
+def summarise_run(run: str, records: list[dict[str, Any]]) -> dict[str, Any]:
+    """One run's time per mode, commands, stops, faults and end.
+
+    A mode's time ends at the next mode or at the run's end record; a killed run's last mode
+    is not counted. Fields of the wrong type (a damaged or foreign record) are skipped."""
     mode_time: defaultdict[str, float] = defaultdict(float)
     faults: Counter[str] = Counter()
     stops = commands = 0
@@ -225,18 +360,49 @@ def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
             stops += int(isinstance(command, dict) and command.get("mode") == "stop")
         elif kind == "fault":
             faults[str(r.get("cause")).split(":")[0]] += 1
-    starts = [r for r in records if r["kind"] == "start"]
-    end = records[-1] if records and records[-1]["kind"] == "end" else None
+    start = next((r for r in records if r["kind"] == "start"), None)
+    end = next((r for r in reversed(records) if r["kind"] == "end"), None)
+    wall = records[0].get("wall")
     return {
-        "runs": len(starts),
-        "config_sha256": starts[-1].get("config_sha256") if starts else None,
-        "plugins": starts[-1].get("plugins") if starts else None,
+        "run": run,
+        "started_wall": wall if isinstance(wall, int | float) else None,
+        "records": len(records),
+        "config_sha256": start.get("config_sha256") if start else None,
+        "plugins": start.get("plugins") if start else None,
         "commands": commands,
         "stops": stops,
         "time_per_mode_s": {k: round(v, 3) for k, v in sorted(mode_time.items())},
         "faults": dict(faults),
         "torn_tails_fenced": sum(r["kind"] == "torn_tail" for r in records),
-        "ended": end.get("reason") if end else "no end record (killed or still running)",
+        "ended": str(end.get("reason")) if end else "no end record (killed or still running)",
+    }
+
+
+def summarise(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Each run's summary (`per_run`, in the order the runs started), and their totals.
+
+    Each run's clock starts afresh, so times are summed per run, never across runs' records
+    (two runs writing one log, in versions without the lock, interleave their records). The
+    config, plugins and end at the top are the last run's."""
+    per_run = [summarise_run(run, rs) for run, rs in runs_of(records).items()]
+    mode_time: defaultdict[str, float] = defaultdict(float)
+    faults: Counter[str] = Counter()
+    for run in per_run:
+        for mode, seconds in run["time_per_mode_s"].items():
+            mode_time[mode] += seconds
+        faults.update(run["faults"])
+    last = per_run[-1] if per_run else None
+    return {
+        "runs": len(per_run),
+        "config_sha256": last["config_sha256"] if last else None,
+        "plugins": last["plugins"] if last else None,
+        "commands": sum(run["commands"] for run in per_run),
+        "stops": sum(run["stops"] for run in per_run),
+        "time_per_mode_s": {k: round(v, 3) for k, v in sorted(mode_time.items())},
+        "faults": dict(faults),
+        "torn_tails_fenced": sum(run["torn_tails_fenced"] for run in per_run),
+        "ended": last["ended"] if last else "no end record (killed or still running)",
+        "per_run": per_run,
     }
 
 

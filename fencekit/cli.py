@@ -197,17 +197,24 @@ def stop_on_signals(pipeline: Any) -> Iterator[None]:
 
 
 @cli.command()
-@click.argument("log_path", metavar="LOG", type=click.Path(dir_okay=False))
+@click.argument("log_path", metavar="LOG", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @user_errors
 def audit(log_path: str, as_json: bool) -> None:
-    """Summarise an audit log for an operator: time per mode, faults, stops, damage.
+    """Summarise an audit log for an operator, run by run: time per mode, faults, stops, damage.
 
-    Damaged lines (torn by a power cut, not UTF-8, not JSON, not a record) are listed
-    with their line and byte offset; the records around them are still summarised.
+    Every record names the run that wrote it, so the runs a log holds are summarised apart
+    (a log from before run ids is split at each start). Damaged lines (torn by a power cut,
+    not UTF-8, not JSON, not a record) are listed with their line and byte offset; the
+    records around them are still summarised. What the log says is printed escaped, one
+    line per item (a record cannot forge a line).
     """
-    from fencekit.audit import read_audit, summarise
+    from datetime import UTC, datetime
 
+    from fencekit.audit import read_audit, summarise
+    from fencekit.errors import one_line, shown_path
+
+    shown_runs = 20  # the newest; --json lists all
     read = read_audit(log_path)
     records, damage, torn = read.records, read.damage, read.torn_last_line
     summary: dict[str, Any] = summarise(records) | {
@@ -218,21 +225,47 @@ def audit(log_path: str, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(summary, indent=2))
         return
-    click.echo(
-        f"{log_path}: {summary['records']} records, {summary['runs']} run(s), "
+
+    def say(text: str) -> None:
+        click.echo(one_line(text, 300))
+
+    def modes_and_faults(part: dict[str, Any], indent: str) -> None:
+        for mode, seconds in part["time_per_mode_s"].items():
+            say(f"{indent}{mode:<7} {seconds:10.2f} s")
+        say(f"{indent}commands {part['commands']}, stops {part['stops']}")
+        faults = ", ".join(f"{cause} x{n}" for cause, n in part["faults"].items()) or "none"
+        say(f"{indent}faults: {faults}")
+
+    runs = summary["per_run"]
+    say(
+        f"{shown_path(log_path)}: {summary['records']} records, {summary['runs']} run(s), "
         f"config {str(summary['config_sha256'])[:12]}"
     )
-    for mode, seconds in summary["time_per_mode_s"].items():
-        click.echo(f"  {mode:<7} {seconds:10.2f} s")
-    click.echo(f"  commands {summary['commands']}, stops {summary['stops']}")
-    faults = ", ".join(f"{cause} x{n}" for cause, n in summary["faults"].items()) or "none"
-    click.echo(f"  faults: {faults}")
-    click.echo(f"  ended: {summary['ended']}" + ("  (torn last line dropped)" if torn else ""))
-    click.echo(f"  damage: {len(damage)} line(s)" if damage else "  damage: none")
+    if len(runs) > shown_runs:
+        say(f"  ... {len(runs) - shown_runs} earlier run(s) (--json lists all)")
+    for run in runs[-shown_runs:]:
+        wall = run["started_wall"]
+        started = (
+            datetime.fromtimestamp(wall, UTC).strftime("%Y-%m-%d %H:%M:%SZ")
+            if isinstance(wall, int | float) and abs(wall) < 1e11
+            else "?"
+        )
+        say(
+            f"  run {run['run']} (started {started}, config {str(run['config_sha256'])[:12]}, "
+            f"{run['records']} records)"
+        )
+        modes_and_faults(run, "    ")
+        say(f"    ended: {run['ended']}")
+    if len(runs) > 1:
+        say("  all runs:")
+        modes_and_faults(summary, "    ")
+    if torn:
+        say("  torn last line dropped (its write did not finish)")
+    say(f"  damage: {len(damage)} line(s)" if damage else "  damage: none")
     for d in damage[:20]:
-        click.echo(f"    line {d.line} (byte {d.offset}, {d.bytes} bytes): {d.problem}")
+        say(f"    line {d.line} (byte {d.offset}, {d.bytes} bytes): {d.problem}")
     if len(damage) > 20:
-        click.echo(f"    ... and {len(damage) - 20} more (--json lists all)")
+        say(f"    ... and {len(damage) - 20} more (--json lists all)")
 
 
 def _add_commands() -> None:
