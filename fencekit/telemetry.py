@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import math
@@ -12,6 +13,7 @@ import select
 import stat
 import sys
 import threading
+import time
 from array import array
 from collections import defaultdict
 from collections.abc import Callable
@@ -20,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from fencekit.errors import FencekitError, os_reason, shown_path
 from fencekit.types import Mode
 
 EVENT_BACKLOG = 16
@@ -33,11 +36,43 @@ CLOSE_WAIT_S = 2.0
 alive longer than CLOSE_WAIT_S + WAIT_S by its events (a stdout that blocks is left to its
 writer after CLOSE_WAIT_S)."""
 
+FIFO_READER_WAIT_S = 5.0
+"""How long opening a FIFO waits for its reader before the run is refused."""
+
 log = logging.getLogger(__name__)
 
 
 def _go_on() -> None:
     return None
+
+
+def _open_events(target: str) -> int:
+    """The events file opened for writing (a FIFO, socket or device non-blocking), or one
+    line naming it. A FIFO gets FIFO_READER_WAIT_S for its reader to open it."""
+    shown = shown_path(target)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC | os.O_NONBLOCK
+    deadline = time.monotonic() + FIFO_READER_WAIT_S
+    try:
+        Path(target).parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            try:
+                fd = os.open(target, flags, 0o666)
+                break
+            except OSError as exc:  # ENXIO: a FIFO nobody reads yet
+                if exc.errno != errno.ENXIO or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
+        if stat.S_ISREG(os.fstat(fd).st_mode):
+            os.set_blocking(fd, True)
+        return fd
+    except OSError as exc:
+        if exc.errno == errno.ENXIO:
+            reason = f"a FIFO nobody opened for reading within {FIFO_READER_WAIT_S:g} s"
+        else:
+            reason = os_reason(exc)
+        raise FencekitError(f"telemetry.events: cannot open {shown}: {reason}") from None
+    except ValueError as exc:  # a NUL byte in the path
+        raise FencekitError(f"telemetry.events: cannot open {shown}: {exc}") from None
 
 
 class _GaveUp(Exception):
@@ -76,11 +111,8 @@ class EventSink:
             sys.stdout.flush()
             self._fd = sys.stdout.fileno()
         elif target:
-            Path(target).parent.mkdir(parents=True, exist_ok=True)
-            self._fd = os.open(target, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o666)
+            self._fd = _open_events(target)
             self._owned = True
-            if not stat.S_ISREG(os.fstat(self._fd).st_mode):
-                os.set_blocking(self._fd, False)
         self._events: queue.Queue[Callable[[], dict[str, Any]] | None] = queue.Queue(EVENT_BACKLOG)
         """Events to write; None (when there is room for it) wakes the writer to end."""
         self._closing = threading.Event()

@@ -23,7 +23,7 @@ from yaml.events import StreamEndEvent
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 from yaml.resolver import Resolver
 
-from fencekit.errors import ConfigError
+from fencekit.errors import ConfigError, os_reason, shown_path
 
 try:
     from yaml._yaml import CParser
@@ -60,8 +60,8 @@ _KEY_CHARS = 40
 
 def read_yaml_file(path: str | Path) -> Any:
     """The one YAML document in a config file, or ConfigError with one line per problem."""
-    p = Path(path)
-    return loads(_decode(p, _read_bytes(p)), str(p))
+    p = Path(os.fsdecode(path))
+    return loads(_decode(shown_path(p), _read_bytes(p)), shown_path(p))
 
 
 def loads(text: str, name: str = "<config>") -> Any:
@@ -95,34 +95,46 @@ def path_text(parts: tuple[object, ...]) -> str:
 
 
 def _read_bytes(p: Path) -> bytes:
-    """At most MAX_BYTES + 1 bytes of a regular file; never opens a FIFO or a device."""
+    """At most MAX_BYTES + 1 bytes of a regular file; never opens a FIFO or a device.
+
+    Every way a path can fail (missing, a directory, a loop of symlinks, too long, a NUL in
+    it, a /proc file whose read says EIO or EINVAL) is one line naming the path, escaped and
+    bounded (errors.shown_path)."""
+    shown = shown_path(p)
     try:
-        _check_regular(p, os.stat(p))
-        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)
+        _check_regular(shown, os.stat(p))
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
     except FileNotFoundError:
-        raise ConfigError([f"{p}: config file not found"]) from None
+        raise ConfigError([f"{shown}: config file not found"]) from None
     except OSError as exc:
-        raise ConfigError([f"{p}: cannot read config: {exc.strerror or exc}"]) from None
-    with os.fdopen(fd, "rb") as file:
-        _check_regular(p, os.fstat(file.fileno()))
-        data = file.read(MAX_BYTES + 1)
+        raise ConfigError([f"{shown}: cannot read config: {os_reason(exc)}"]) from None
+    except ValueError as exc:  # a NUL byte in the path
+        raise ConfigError([f"{shown}: not a usable path: {exc}"]) from None
+    try:
+        with os.fdopen(fd, "rb") as file:
+            _check_regular(shown, os.fstat(file.fileno()))
+            data = file.read(MAX_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError([f"{shown}: cannot read config: {os_reason(exc)}"]) from None
     if len(data) > MAX_BYTES:
-        raise ConfigError([f"{p}: config file larger than {MAX_BYTES} bytes (MAX_BYTES)"])
+        raise ConfigError([f"{shown}: config file larger than {MAX_BYTES} bytes (MAX_BYTES)"])
     return data
 
 
-def _check_regular(p: Path, info: os.stat_result) -> None:
+def _check_regular(shown: str, info: os.stat_result) -> None:
     if stat.S_ISDIR(info.st_mode):
-        raise ConfigError([f"{p}: is a directory, not a config file"])
+        raise ConfigError([f"{shown}: is a directory, not a config file"])
     if not stat.S_ISREG(info.st_mode):
-        raise ConfigError([f"{p}: not a regular file (a FIFO, socket or device); give a YAML file"])
+        raise ConfigError(
+            [f"{shown}: not a regular file (a FIFO, socket or device); give a YAML file"]
+        )
     if info.st_size > MAX_BYTES:
         raise ConfigError(
-            [f"{p}: config file is {info.st_size} bytes, more than {MAX_BYTES} (MAX_BYTES)"]
+            [f"{shown}: config file is {info.st_size} bytes, more than {MAX_BYTES} (MAX_BYTES)"]
         )
 
 
-def _decode(p: Path, data: bytes) -> str:
+def _decode(p: str, data: bytes) -> str:
     for bom, encoding in _UNICODE_BOMS.items():
         if data.startswith(bom):
             raise ConfigError([f"{p}: the file is {encoding} text; save it as UTF-8"])
