@@ -46,6 +46,20 @@ def _go_on() -> None:
     return None
 
 
+_STREAM = -1
+"""Stands for a stdout that has no file descriptor: it is written through sys.stdout."""
+
+
+def _stdout_fd() -> int:
+    """stdout's file descriptor, written unbuffered (nothing left to flush at exit), or
+    _STREAM. Never set non-blocking: the description is shared with the shell."""
+    try:
+        sys.stdout.flush()
+        return sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        return _STREAM
+
+
 def _open_events(target: str) -> int:
     """The events file opened for writing (a FIFO, socket or device non-blocking), or one
     line naming it. A FIFO gets FIFO_READER_WAIT_S for its reader to open it."""
@@ -108,8 +122,7 @@ class EventSink:
         self._fd: int | None = None
         self._owned = False
         if target == "-":
-            sys.stdout.flush()
-            self._fd = sys.stdout.fileno()
+            self._fd = _stdout_fd()
         elif target:
             self._fd = _open_events(target)
             self._owned = True
@@ -197,6 +210,10 @@ class EventSink:
 
     def _write_all(self, fd: int, data: bytes) -> None:
         """Write all of `data`, waiting on a reader that does not read until closing gives up."""
+        if fd == _STREAM:  # a stdout without a file descriptor (a test runner's)
+            sys.stdout.write(data.decode("utf-8"))
+            sys.stdout.flush()
+            return
         view = memoryview(data)
         while view:
             if self._give_up.is_set():
