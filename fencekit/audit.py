@@ -24,6 +24,7 @@ import stat
 import threading
 import time
 import uuid
+import weakref
 from collections import Counter, defaultdict
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass
@@ -92,6 +93,9 @@ class AuditLog:
             reason = os_reason(exc) if isinstance(exc, OSError) else str(exc)
             raise FencekitError(f"telemetry.audit: cannot open {shown}: {reason}") from None
         self._fd = fd
+        self._finalizer = weakref.finalize(self, _close_quietly, fd)
+        """A log dropped unclosed (a pipeline whose construction failed after it) lets go of
+        its file and lock when it is collected, not at the process's exit."""
         try:
             if not stat.S_ISREG(os.fstat(fd).st_mode):
                 raise FencekitError(
@@ -162,6 +166,7 @@ class AuditLog:
     def _release(self) -> None:
         fd, self._fd = self._fd, None
         if fd is not None:
+            self._finalizer.detach()
             try:
                 os.close(fd)  # the lock goes with it
             except OSError as exc:
@@ -170,6 +175,11 @@ class AuditLog:
                     shown_path(self.path),
                     os_reason(exc),
                 )
+
+
+def _close_quietly(fd: int) -> None:
+    with contextlib.suppress(OSError):
+        os.close(fd)
 
 
 def _flock_holder(fd: int) -> int | None:

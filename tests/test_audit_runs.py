@@ -9,6 +9,7 @@ mount one), no mocks.
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import os
 import re
@@ -74,6 +75,21 @@ def test_a_second_writer_is_refused_naming_the_file_and_the_holder(tmp_path: Pat
     AuditLog(str(path)).close()  # the lock ended with its holder, even killed
     [record] = read_audit(path).records
     assert record["kind"] == "start", "the refused run wrote nothing"
+
+
+def test_a_log_dropped_unclosed_lets_go_of_its_lock(tmp_path: Path) -> None:
+    """A pipeline whose construction fails after opening its log does not keep the file
+    locked for the rest of the process (a test session, a long-lived host)."""
+    path = tmp_path / "audit.jsonl"
+
+    def half_built() -> None:
+        AuditLog(str(path)).write("start")
+        raise RuntimeError("a later stage failed")
+
+    with pytest.raises(RuntimeError):
+        half_built()
+    gc.collect()
+    AuditLog(str(path)).close()
 
 
 def config_file(tmp_path: Path, audit: Path, duration: float = 240) -> Path:
