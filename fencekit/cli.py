@@ -66,7 +66,7 @@ def load(config_path: str) -> tuple[Registry, Config]:
 
 
 @cli.command()
-@click.argument("config_path", metavar="CONFIG", type=click.Path(dir_okay=False))
+@click.argument("config_path", metavar="CONFIG", type=click.Path())
 @click.option("--realtime", is_flag=True, help="Pace a replay at the file's frame rate.")
 @click.option("--max-frames", type=click.IntRange(min=1), help="Stop after this many frames.")
 @click.option(
@@ -131,7 +131,7 @@ def _run(
 
 
 @cli.command()
-@click.argument("config_path", metavar="CONFIG", type=click.Path(dir_okay=False))
+@click.argument("config_path", metavar="CONFIG", type=click.Path())
 @click.option("--max-frames", type=click.IntRange(min=1), help="Stop after this many frames.")
 @click.pass_context
 def view(ctx: click.Context, config_path: str, max_frames: int | None) -> None:
@@ -145,7 +145,7 @@ def view(ctx: click.Context, config_path: str, max_frames: int | None) -> None:
 
 
 @cli.command()
-@click.argument("config_path", metavar="CONFIG", type=click.Path(dir_okay=False))
+@click.argument("config_path", metavar="CONFIG", type=click.Path())
 @click.option(
     "--print", "show", is_flag=True, help="Print the effective config, every default filled in."
 )

@@ -208,10 +208,17 @@ class Pipeline:
         self.on_frame = on_frame
         self.clock = clock
         self.stats = RunStats()
-        events = EventSink(config.telemetry.events, config.telemetry.events_every)
+        self.audit = AuditLog(config.telemetry.audit, config.telemetry.audit_fsync)
+        """Opened first: a run refused the log (another run holds it) truncates no events file."""
+        try:
+            events = EventSink(config.telemetry.events, config.telemetry.events_every)
+        except BaseException:
+            self.audit.close()
+            raise
+        self.event_sink = events
+        """The sink itself (`events` may be a fault drill's wrapper around it)."""
         counter = self.stages.frame_counter
         self.events = faults.wrap({"events": events}, config.faults, counter)["events"]
-        self.audit = AuditLog(config.telemetry.audit, config.telemetry.audit_fsync)
         self.fault_records = FaultRecords(self._audit)
         self.mode: Mode | None = None
         self.robot_state = RobotState(t=0.0)
@@ -314,6 +321,7 @@ class Pipeline:
         summary = self.stats.summary(time.perf_counter() - wall0)
         summary["end"] = end_reason
         summary["dropped_frames"] = self.dropped_frames
+        summary["events_dropped"] = self.event_sink.dropped
         if len(self.lanes) > 1:
             summary["cameras"] = {
                 lane.camera.name: {
@@ -375,7 +383,8 @@ class Pipeline:
         with contextlib.suppress(RunEnded):  # the audit failure is already recorded
             self.fault_records.end_run(self.robot_state.t, -1)
         t, frames = self.robot_state.t, self.stats.frames
-        self._audit_or_log("end", reason=end_reason, t=t, frames=frames)
+        dropped = self.event_sink.dropped
+        self._audit_or_log("end", reason=end_reason, t=t, frames=frames, events_dropped=dropped)
 
     def _open_sources(self) -> None:
         """Open every camera's source (closing those opened if one fails) and its capture."""

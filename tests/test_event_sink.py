@@ -285,10 +285,10 @@ def test_a_fifo_read_a_line_a_second_never_stalls_the_fence(tmp_path: Path) -> N
     assert summary["frames"] == frames and summary["end"] == f"max_frames {frames} reached"
     assert all(mode == "stop" for mode, _, _ in seen[1:]), "the person is seen on every frame"
     assert seen[-1][2] < frames, "the loop went on while the reader had read fewer lines"
-    assert pipeline.events.dropped > 0
+    assert pipeline.events.dropped > 0 and summary["events_dropped"] == pipeline.events.dropped
     assert max(ms for _, ms, _ in seen) < telemetry.CLOSE_WAIT_S * 1e3, "emit never waits"
     robot = [json.loads(line) for line in (tmp_path / "robot.jsonl").read_text().splitlines()]
     assert robot[-1]["command"]["mode"] == "stop"
     records, _ = read_audit(tmp_path / "audit.jsonl")
-    assert records[-1]["kind"] == "end"
+    assert records[-1]["kind"] == "end" and records[-1]["events_dropped"] > 0
     assert any("queued events not written" in str(r.get("cause", "")) for r in records)

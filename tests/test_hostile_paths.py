@@ -133,12 +133,6 @@ def test_a_proc_file_whose_read_fails_is_one_line(path: str, command: str) -> No
     assert line.startswith(f"error: {path}: cannot read config: "), line
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="click's own check of CONFIG (click.Path(dir_okay=False) in cli.py's validate and "
-    "run) prints a four-line usage error before fencekit sees the path; yamlfile refuses a "
-    "directory in one line once that check is dropped",
-)
 @pytest.mark.parametrize("command", ["validate", "run"])
 def test_a_directory_as_the_config_is_one_line(root: Path, command: str) -> None:
     one_line(CliRunner().invoke(cli, [command, hostile(root, "a\nb", "dir")]))
