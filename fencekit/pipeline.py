@@ -41,6 +41,7 @@ from fencekit.contracts import (
 )
 from fencekit.controller import MotionController
 from fencekit.fault_records import FaultRecords, cause_key
+from fencekit.observers import FrameObserver, Observers, RunContext
 from fencekit.perception import Camera, Lane, Seen
 from fencekit.telemetry import EventSink, RunStats
 from fencekit.timeline import Pacer, ReplayClock
@@ -193,6 +194,7 @@ class Pipeline:
         max_frames: int | None = None,
         on_frame: Callable[[FrameResult], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        observers: Sequence[FrameObserver] = (),
     ):
         self.config = config
         self.stages = stages or build_stages(config)
@@ -203,6 +205,11 @@ class Pipeline:
             from fencekit.views.hub import Views
 
             self.views = Views(config.telemetry, self.stages.zoner, self.stages.source, self.counts)
+        self.observers = Observers(list(observers))
+        """Told of every result after each frame (fencekit.observers): recorders, publishers."""
+        self.holds: tuple[str, ...] = ()
+        """Stops an observer asked for (`hold_stop`): every move is refused until the run ends."""
+        self._holds_halted = 0
         self.realtime = realtime
         self.max_frames = max_frames
         self.on_frame = on_frame
@@ -284,6 +291,15 @@ class Pipeline:
             self._stop_at = time.monotonic()
             self.stop_requested = reason
 
+    def hold_stop(self, reason: str) -> None:
+        """Halt the arm now and refuse every move for the rest of the run (an observer's
+        stop command: integrations may make the cell stricter, never release it)."""
+        if reason not in self.holds:
+            self.holds = (*self.holds, reason)
+            log.warning("stop held for the rest of the run: %s", reason)
+        # the stop thread halts for it (within STOP_POLL_S): after the loop has ended it is
+        # gone, so nothing reaches the robot after the final STOP
+
     def run(self) -> dict[str, Any]:
         wall0 = time.perf_counter()
         end_reason = "run aborted"
@@ -301,6 +317,7 @@ class Pipeline:
                 halter.start()
                 self.watchdog = self._start_watchdog()
                 try:
+                    self.observers.start(self._run_context())
                     end_reason = self._loop()
                 finally:
                     if self.watchdog is not None:
@@ -308,6 +325,7 @@ class Pipeline:
                     self._stop_halter(halter)
                     self._final_stop(end_reason)
                     self._close_robot()
+                    self.observers.close()
             finally:
                 self._close_sources()
         finally:
@@ -332,6 +350,9 @@ class Pipeline:
                 for lane in self.lanes
             }
         return summary
+
+    def _run_context(self) -> RunContext:
+        return RunContext(self.config, self.stages.source, self.stages.zoner, self.hold_stop)
 
     def _retire_workers(self) -> list[str]:
         """Let every stage call still in flight finish and end the workers' threads; the
@@ -366,9 +387,17 @@ class Pipeline:
     def _halt_on_stop(self) -> None:
         """The stop thread: polls, so that a signal handler needs no lock to wake it."""
         while not (self._ended or self._halter_off):
+            self._halt_for_holds()
             if self._halt_for_stop_request():
                 return
             time.sleep(STOP_POLL_S)
+
+    def _halt_for_holds(self) -> None:
+        """Halt once for each stop an observer has asked to hold since the last look."""
+        holds = self.holds
+        for reason in holds[self._holds_halted :]:
+            self._trip(f"stop held: {reason}")
+        self._holds_halted = len(holds)
 
     def _halt_for_stop_request(self) -> bool:
         """Halt for the stop request, if there is one and nobody has yet; True if there is."""
@@ -527,6 +556,7 @@ class Pipeline:
             result = self.step(first, (time.perf_counter() - t0) * 1e3, frames[1:])
             if self.views is not None:
                 self.views.publish(result)  # stores it and returns: never blocks, never raises
+            self.observers.observe(result)
             if self.on_frame is not None:
                 self.on_frame(result)
         return f"max_frames {self.max_frames} reached"
@@ -594,6 +624,7 @@ class Pipeline:
         trips, latched = self._trips, self._latch
         if latched:
             faults.append(latched)
+        faults.extend(f"stop held: {reason}" for reason in self.holds)
         faults.extend(self._unheard.values())
         state = self._poll(now, faults, timings)
         seen: list[Seen] = []
@@ -827,7 +858,9 @@ class Pipeline:
 
     def _refusal(self, faults: list[str], born: float | None) -> list[str]:
         """Why a move may not leave now (the one rule): the active faults, or []."""
-        active = [*faults, *([self._latch] if self._latch else []), *self._unheard.values()]
+        held = [f"stop held: {reason}" for reason in self.holds]
+        latch = [self._latch] if self._latch else []
+        active = [*faults, *latch, *held, *self._unheard.values()]
         if self.stop_requested:
             active.append(f"run ending: {self.stop_requested}")
         if (old := self._too_old(born)) is not None:
