@@ -105,6 +105,7 @@ def _run(
     every: str | None,
     web: bool,
 ) -> None:
+    from fencekit.integrations import observers_for
     from fencekit.pipeline import Pipeline
     from fencekit.views.progress import for_run
 
@@ -116,7 +117,8 @@ def _run(
 
             web_on = {"web": WebConfig()}
             config = replace(config, telemetry=config.telemetry.model_copy(update=web_on))
-        pipeline = Pipeline(config, realtime=realtime, max_frames=max_frames)
+        observers = observers_for(config)
+        pipeline = Pipeline(config, realtime=realtime, max_frames=max_frames, observers=observers)
         stop.target = pipeline
         if pipeline.views is not None and pipeline.views.url:
             click.echo(f"live view: {pipeline.views.url}", err=True)
