@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
     from fencekit.config import Config
-    from fencekit.pipeline import FrameResult
+    from fencekit.results import FrameResult
     from fencekit.types import Source, Zoner
 
 log = logging.getLogger("fencekit.observers")

@@ -40,15 +40,17 @@ from fencekit.contracts import (
     what,
 )
 from fencekit.controller import MotionController
-from fencekit.fault_records import FaultRecords, cause_key
+from fencekit.fault_records import FaultRecords
+from fencekit.gate import SEND_WAIT_S, RobotGate
 from fencekit.observers import FrameObserver, Observers, RunContext
-from fencekit.perception import Camera, Lane, Seen
+from fencekit.perception import Camera, Lane
+from fencekit.results import FrameResult, frame_event
 from fencekit.telemetry import EventSink, RunStats
+from fencekit.tick import Tick, guarded
 from fencekit.timeline import Pacer, ReplayClock
 from fencekit.types import (
     Command,
     Decision,
-    Detection,
     Detector,
     DurationProblem,
     DurationSolver,
@@ -72,8 +74,6 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("fencekit")
 T = TypeVar("T")
-SEND_WAIT_S = 0.05
-"""A halt from another thread waits at most this long for a command being sent."""
 SOLVER_GRACE_S = 0.2
 """A solve still running this long after a stop request is abandoned."""
 STOP_POLL_S = 0.01
@@ -164,23 +164,6 @@ def _build(
     return faults.wrap(built, config.faults, counter, camera)
 
 
-@dataclass
-class FrameResult:
-    frame: Frame
-    now: float
-    detections: list[Detection]
-    hits: list[ZoneHit]
-    decision: Decision
-    command: Command | None
-    robot: RobotState
-    faults: list[str]
-    timings_ms: dict[str, float] = field(default_factory=dict)
-    cameras: dict[str, Frame] = field(default_factory=dict)
-    """Every camera's frame, when there are several (`frame` is the first camera's)."""
-    camera_of: list[str] = field(default_factory=list)
-    """The camera of each detection, when there are several."""
-
-
 class RunEnded(Exception):
     """Raised inside the loop when the run cannot go on (e.g. the event sink failed)."""
 
@@ -207,8 +190,6 @@ class Pipeline:
             self.views = Views(config.telemetry, self.stages.zoner, self.stages.source, self.counts)
         self.observers = Observers(list(observers))
         """Told of every result after each frame (fencekit.observers): recorders, publishers."""
-        self.holds: tuple[str, ...] = ()
-        """Stops an observer asked for (`hold_stop`): every move is refused until the run ends."""
         self._holds_halted = 0
         self.realtime = realtime
         self.max_frames = max_frames
@@ -245,13 +226,20 @@ class Pipeline:
         """A tracker is handed the latency; without one it is not kept."""
         self._solver_worker = StageWorker("optimizer", clock)
         self._stop_at: float | None = None
-        self._send_lock = threading.Lock()
-        self._latch: str | None = None
-        """A watchdog trip: STOP until a fresh frame has passed the whole pipeline."""
-        self._trips = 0
         self.watchdog_trips = 0
-        self._unheard: dict[str, str] = {}
-        """Faults the policy has not been told of yet (it must, for its holds to start)."""
+        self.gate = RobotGate(
+            self.stages.robot,
+            self._labels["robot"],
+            self._force_stop,
+            self._audit,
+            self._audit_or_log,
+            self.fault_records,
+            clock,
+            self.decision_bound,
+            lambda: self.stop_requested,
+            self._raised,
+        )
+        """The only door to the robot (fencekit/gate.py)."""
         self._ended = False
         self._halter_off = False
         self.abandoned: list[str] = []
@@ -294,8 +282,7 @@ class Pipeline:
     def hold_stop(self, reason: str) -> None:
         """Halt the arm now and refuse every move for the rest of the run (an observer's
         stop command: integrations may make the cell stricter, never release it)."""
-        if reason not in self.holds:
-            self.holds = (*self.holds, reason)
+        if self.gate.hold(reason):
             log.warning("stop held for the rest of the run: %s", reason)
         # the stop thread halts for it (within STOP_POLL_S): after the loop has ended it is
         # gone, so nothing reaches the robot after the final STOP
@@ -323,7 +310,7 @@ class Pipeline:
                     if self.watchdog is not None:
                         self.watchdog.stop()
                     self._stop_halter(halter)
-                    self._final_stop(end_reason)
+                    self.gate.final_stop(end_reason, self.robot_state.t)
                     self._close_robot()
                     self.observers.close()
             finally:
@@ -394,9 +381,9 @@ class Pipeline:
 
     def _halt_for_holds(self) -> None:
         """Halt once for each stop an observer has asked to hold since the last look."""
-        holds = self.holds
+        holds = self.gate.holds
         for reason in holds[self._holds_halted :]:
-            self._trip(f"stop held: {reason}")
+            self.gate.trip(f"stop held: {reason}")
         self._holds_halted = len(holds)
 
     def _halt_for_stop_request(self) -> bool:
@@ -405,7 +392,7 @@ class Pipeline:
         if reason is None:
             return False
         if self._stop_halt_claim.acquire(blocking=False):
-            self._trip(f"stop requested: {reason}")
+            self.gate.trip(f"stop requested: {reason}")
         return True
 
     def _end_records(self, end_reason: str) -> None:
@@ -566,12 +553,12 @@ class Pipeline:
         now = self.clock()
         self.fault_records.note([cause], now, -1)
         self.fault_records.end_frame(now, -1)
-        self._hear_later([cause])
+        self.gate.tell_policy_later([cause])
         self.stats.faults[cause.split(":")[0]] += 1
         lane.faults += 1
         if self.stages.controller.last is None or self.stages.controller.last.mode != Mode.STOP:
             stop = self.stages.controller.force_stop(f"fault: {cause}", -1, now)
-            self._execute(stop, [cause], None, {})
+            self.gate.send(stop, [cause], None, {})
         delay = 0.05
         self._stop_capture(lane)
         source = lane.camera.source
@@ -597,80 +584,200 @@ class Pipeline:
         self, frame: object, read_ms: float = 0.0, others: Sequence[object] = ()
     ) -> FrameResult:
         """Run one frame (and one of every other camera, `others`) through every stage after
-        the sources."""
-        t_step = time.perf_counter() - read_ms / 1e3
-        given = self._lane_frames([frame, *others])
-        bound = self.decision_bound()
+        the sources: phases of one record (fencekit/tick.py), each adding to what the ones
+        before it found. The rule about what may reach the robot is the gate's alone."""
+        tick = self._begin([frame, *others], read_ms)
+        self._poll(tick)
+        self._perceive(tick)
+        self._decide(tick)
+        self._control(tick)
+        self._send(tick)
+        return self._finish(tick)
+
+    def _begin(self, given: list[object], read_ms: float) -> Tick:
+        """The frame's clock and checks, and the faults that stand before it (the gate's)."""
+        given = self._lane_frames(given)
         live = bool(self.stages.source.live)
-        born = _born(given) if live else self.clock()
-        deadline = None if bound is None or born is None else born + bound
-        faults: list[str] = []
-        timings: dict[str, float] = {"source": read_ms}
-        problems: list[str] = []
-        now = self._clock(given, problems)
-        problems += [
+        started = time.perf_counter() - read_ms / 1e3
+        captured = _born(given) if live else self.clock()
+        clock_problems: list[str] = []
+        now = self._clock(given, clock_problems)
+        problems = [
             p
             for lane, f in zip(self.lanes, given, strict=True)
             if (p := self._check_frame(lane, f, now))
         ]
+        problems += clock_problems
         frames = [
             f if isinstance(f, Frame) and isinstance(f.index, int) else Frame(_NO_PIXELS, -1, now)
             for f in given
         ]
         if self.replay_clock is not None and self.replay_clock.rebased:
             frames = [self.replay_clock.on_pipeline_clock(f) for f in frames]
-        index = frames[0].index
-        self.stages.frame_counter.frame = index
-        trips, latched = self._trips, self._latch
-        if latched:
-            faults.append(latched)
-        faults.extend(f"stop held: {reason}" for reason in self.holds)
-        faults.extend(self._unheard.values())
-        state = self._poll(now, faults, timings)
-        seen: list[Seen] = []
-        faults.extend(problems)
-        if faults == ([latched] if latched else []):  # any other fault means STOP anyway
-            seen = self._perceive(frames, deadline, faults, timings, now)
-        hits = [h for one in seen for h in one.hits]
+        tick = Tick(frames, now, captured, self.decision_bound(), started, frame_problems=problems)
+        tick.timings_ms["source"] = read_ms
+        self.stages.frame_counter.frame = tick.index
+        tick.trips, tick.tripped = self.gate.trips, self.gate.tripped
+        tick.faults.extend(self.gate.standing())
+        return tick
+
+    def _poll(self, tick: Tick) -> None:
+        """The robot's state; one it cannot give, or gives wrong, is a fault."""
+        label = f"{self._labels['robot']} poll"
+        with tick.timed("robot_poll"):
+            state = guarded(
+                tick,
+                label,
+                lambda: check_robot_state(self.stages.robot.poll(tick.now)),
+                self._raised,
+            )
+        if state is None:
+            state = RobotState(t=tick.now, fault="robot state unavailable")
+        elif state.fault:
+            tick.fault(f"robot: {state.fault}")
+        tick.state = self.robot_state = state
+
+    def _perceive(self, tick: Tick) -> None:
+        """Every camera's chain, started together and collected in camera order, when the
+        frame can be used at all (any fault but a standing trip means STOP anyway); with
+        one camera its chain ends with the policy's decision."""
+        tick.faults.extend(tick.frame_problems)
+        if not tick.only_the_trip():
+            return
+        latency = statistics.median(self._latencies) if self._latencies else 0.0
+        decide = None
+        if len(self.lanes) == 1:
+            policy, now, cause = self.stages.policy, tick.now, "; ".join(tick.faults) or None
+            decide = lambda hits: _policy_decision(policy, hits, now, cause)  # noqa: E731
+        t0 = time.perf_counter()
+        tickets = [
+            lane.start(f, latency, decide) for lane, f in zip(self.lanes, tick.frames, strict=True)
+        ]
+        tick.seen = [
+            lane.finish(t, tick.deadline, self._keep_waiting)
+            for lane, t in zip(self.lanes, tickets, strict=True)
+        ]
+        for one in tick.seen:
+            tick.timings_ms.update(one.timings)
+            if one.fault is not None:
+                tick.fault(one.fault)
+        if len(self.lanes) > 1:
+            tick.timings_ms["perceive"] = (time.perf_counter() - t0) * 1e3
+
+    def _decide(self, tick: Tick) -> None:
+        """The policy's decision: the one the camera's job made, else asked now (with the
+        faults as the cause); STOP when it gives none, and it hears the faults later."""
+        seen = tick.seen
+        decision = seen[0].decision if len(seen) == 1 else None
+        if decision is None and len(seen) == 1 and seen[0].policy_fault is not None:
+            tick.fault(seen[0].policy_fault)
+        elif decision is None:
+            cause = "; ".join(tick.faults) if tick.faults else None
+            deadline = tick.deadline
+            if cause is not None and tick.bound is not None:
+                deadline = self.clock() + tick.bound  # the policy must hear of the fault
+            policy, hits, now = self.stages.policy, tick.hits, tick.now
+            decision = self._call_policy(
+                tick, lambda: _policy_decision(policy, hits, now, cause), deadline
+            )
+        if decision is None:
+            self.gate.tell_policy_later(tick.faults)
+            decision = Decision(Mode.STOP, f"fault: {'; '.join(tick.faults)}")
+        else:
+            self.gate.policy_told()
+        tick.decision = decision
+
+    def _call_policy(
+        self, tick: Tick, fn: Callable[[], Decision], deadline: float | None
+    ) -> Decision | None:
+        """fn() on the policy's worker, guarded: any failure is a fault naming the plugin
+        (or, when the policy shares a busy camera worker, the stage that worker is stuck in,
+        unless the camera has said so this frame)."""
+        label = self._labels["policy"]
+        lane = self.lanes[0]
+        shared = self.policy_worker is lane.worker
+        job = lane.policy_job(fn) if shared else fn
+        with tick.timed("policy"):
+            try:
+                return self.policy_worker.call(job, deadline, self._keep_waiting)
+            except RunEnded:
+                raise
+            except StageBusy as exc:
+                stuck = lane.labels[lane.stage] if shared else label
+                if not any(f.startswith(f"{stuck} still busy") for f in tick.faults):
+                    tick.fault(f"{stuck} {exc}")
+            except StageHung as exc:
+                tick.fault(f"{label} {exc}")
+            except ContractViolation as exc:
+                tick.fault(f"{label} returned {exc}")
+            except Exception as exc:
+                tick.fault(f"{label} raised {what(exc)}")
+        return None
+
+    def _control(self, tick: Tick) -> None:
+        """The controller's command for the decision; a controller failure is a STOP."""
+        assert tick.decision is not None
         self._guard_solver()
-        decision = self._policy_decision(seen, hits, now, faults, timings, deadline, bound)
-        decision, command = self._control(decision, index, now, faults, timings)
-        self.fault_records.note(faults, now, index)
-        if command is not None:
-            decided = len(faults)
-            command = self._execute(command, faults, born, timings)
-            if decision.mode != Mode.STOP and len(faults) > decided:
-                decision = Decision(Mode.STOP, f"fault: {'; '.join(faults[decided:])}")
-            elif decision.mode != Mode.STOP and command.mode == Mode.STOP:
-                decision = Decision(Mode.STOP, command.reason)
-        self.fault_records.note(faults, now, index)
-        self.fault_records.end_frame(now, index)
-        if latched and faults == [latched] and self._too_old(born) is None:
-            self._clear_latch(trips)
-        self._note_mode(decision, now, index)
+        controller = self.stages.controller
+        with tick.timed("control"):
+            try:
+                tick.command = controller.step(
+                    tick.decision, self.robot_state, tick.index, tick.now
+                )
+            except BaseException as exc:
+                ours = isinstance(exc, FencekitError)
+                failure = (
+                    str(exc) if ours else f"controller raised {self._raised(exc, 'controller')}"
+                )
+                tick.fault(show(failure, 300))
+                self.gate.tell_policy_later(tick.faults[-1:])
+                tick.decision = Decision(Mode.STOP, f"fault: {tick.faults[-1]}")
+                tick.command = controller.force_stop(tick.decision.reason, tick.index, tick.now)
+
+    def _send(self, tick: Tick) -> None:
+        """Through the gate; the frame's decision then says what the robot was told."""
+        assert tick.decision is not None
+        self.fault_records.note(tick.faults, tick.now, tick.index)
+        if tick.command is None:
+            return
+        decided = len(tick.faults)
+        tick.command = self.gate.send(tick.command, tick.faults, tick.captured, tick.timings_ms)
+        if tick.decision.mode != Mode.STOP and len(tick.faults) > decided:
+            tick.decision = Decision(Mode.STOP, f"fault: {'; '.join(tick.faults[decided:])}")
+        elif tick.decision.mode != Mode.STOP and tick.command.mode == Mode.STOP:
+            tick.decision = Decision(Mode.STOP, tick.command.reason)
+
+    def _finish(self, tick: Tick) -> FrameResult:
+        """Records, the trip a clean frame clears, the result, the event, the watchdog."""
+        assert tick.decision is not None and tick.state is not None
+        self.fault_records.note(tick.faults, tick.now, tick.index)
+        self.fault_records.end_frame(tick.now, tick.index)
+        if tick.tripped and tick.only_the_trip() and self.gate.too_old(tick.captured) is None:
+            self.gate.clear_trip(tick.trips)
+        self._note_mode(tick.decision, tick.now, tick.index)
         result = FrameResult(
-            frames[0],
-            now,
-            [d for one in seen for d in one.detections],
-            hits,
-            decision,
-            command,
-            state,
-            faults,
-            timings,
+            tick.frames[0],
+            tick.now,
+            [d for one in tick.seen for d in one.detections],
+            tick.hits,
+            tick.decision,
+            tick.command,
+            tick.state,
+            tick.faults,
+            tick.timings_ms,
         )
         if len(self.lanes) > 1:
             result.cameras = {
-                lane.camera.name: f for lane, f in zip(self.lanes, frames, strict=True)
+                lane.camera.name: f for lane, f in zip(self.lanes, tick.frames, strict=True)
             }
             result.camera_of = [
                 lane.camera.name
-                for lane, one in zip(self.lanes, seen, strict=False)
+                for lane, one in zip(self.lanes, tick.seen, strict=False)
                 for _ in one.detections
             ]
         self._record(result)
         if self._tracking:
-            self._latencies.append(self._latency(frames, t_step))
+            self._latencies.append(self._latency(tick.frames, tick.started))
         if self.watchdog is not None:
             self.watchdog.beat()
         return result
@@ -688,228 +795,9 @@ class Pipeline:
             return max(self.clock() - t, 0.0)
         return time.perf_counter() - t_step
 
-    def _perceive(
-        self,
-        frames: list[Frame],
-        deadline: float | None,
-        faults: list[str],
-        timings: dict[str, float],
-        now: float,
-    ) -> list[Seen]:
-        """Every camera's chain, started together and collected in camera order; one
-        camera's chain ends with the policy's decision (`faults` is [] or the latch here)."""
-        latency = statistics.median(self._latencies) if self._latencies else 0.0
-        decide = None
-        if len(self.lanes) == 1:
-            policy, cause = self.stages.policy, "; ".join(faults) or None
-            decide = lambda hits: _policy_decision(policy, hits, now, cause)  # noqa: E731
-        t0 = time.perf_counter()
-        tickets = [
-            lane.start(f, latency, decide) for lane, f in zip(self.lanes, frames, strict=True)
-        ]
-        seen = [
-            lane.finish(t, deadline, self._keep_waiting)
-            for lane, t in zip(self.lanes, tickets, strict=True)
-        ]
-        for one in seen:
-            timings.update(one.timings)
-            if one.fault is not None:
-                faults.append(one.fault)
-        if len(self.lanes) > 1:
-            timings["perceive"] = (time.perf_counter() - t0) * 1e3
-        return seen
-
-    def _poll(self, now: float, faults: list[str], timings: dict[str, float]) -> RobotState:
-        t0 = time.perf_counter()
-        label = self._labels["robot"]
-        try:
-            state = check_robot_state(self.stages.robot.poll(now))
-            if state.fault:
-                faults.append(f"robot: {state.fault}")
-        except ContractViolation as exc:
-            faults.append(f"{label} poll returned {exc}")
-            state = RobotState(t=now, fault="robot state unavailable")
-        except BaseException as exc:
-            faults.append(f"{label} poll raised {self._raised(exc, f'{label} poll')}")
-            state = RobotState(t=now, fault="robot state unavailable")
-        timings["robot_poll"] = (time.perf_counter() - t0) * 1e3
-        self.robot_state = state
-        return state
-
-    def _call_policy(
-        self,
-        fn: Callable[[], Decision],
-        deadline: float | None,
-        faults: list[str],
-        timings: dict[str, float],
-    ) -> Decision | None:
-        """fn() on the policy's worker, guarded: any failure is a fault naming the plugin
-        (or, when the policy shares a busy camera worker, the stage that worker is stuck in,
-        unless the camera has said so this frame)."""
-        label = self._labels["policy"]
-        lane = self.lanes[0]
-        shared = self.policy_worker is lane.worker
-        t0 = time.perf_counter()
-        try:
-            return self.policy_worker.call(
-                lane.policy_job(fn) if shared else fn, deadline, self._keep_waiting
-            )
-        except RunEnded:
-            raise
-        except StageBusy as exc:
-            stuck = lane.labels[lane.stage] if shared else label
-            if not any(f.startswith(f"{stuck} still busy") for f in faults):
-                faults.append(f"{stuck} {exc}")
-        except StageHung as exc:
-            faults.append(f"{label} {exc}")
-        except ContractViolation as exc:
-            faults.append(f"{label} returned {exc}")
-        except Exception as exc:
-            faults.append(f"{label} raised {what(exc)}")
-        finally:
-            timings["policy"] = (time.perf_counter() - t0) * 1e3
-        return None
-
-    def _policy_decision(
-        self,
-        seen: list[Seen],
-        hits: list[ZoneHit],
-        now: float,
-        faults: list[str],
-        timings: dict[str, float],
-        deadline: float | None,
-        bound: float | None,
-    ) -> Decision:
-        """The policy's decision: the one the camera's job made, else asked now (with the
-        faults as the cause); STOP when it gives none, and it hears the faults later."""
-        decision = seen[0].decision if len(seen) == 1 else None
-        if decision is None and len(seen) == 1 and seen[0].policy_fault is not None:
-            faults.append(seen[0].policy_fault)
-        elif decision is None:
-            cause = "; ".join(faults) if faults else None
-            if cause is not None and bound is not None:
-                deadline = self.clock() + bound  # the policy must hear of the fault: its holds
-            policy = self.stages.policy
-            decision = self._call_policy(
-                lambda: _policy_decision(policy, hits, now, cause), deadline, faults, timings
-            )
-        if decision is None:
-            self._hear_later(faults)
-            return Decision(Mode.STOP, f"fault: {'; '.join(faults)}")
-        self._unheard.clear()
-        return decision
-
-    def _control(
-        self,
-        decision: Decision,
-        index: int,
-        now: float,
-        faults: list[str],
-        timings: dict[str, float],
-    ) -> tuple[Decision, Command | None]:
-        """The controller's command for the decision; a controller failure is a STOP."""
-        s = self.stages
-        t1 = time.perf_counter()
-        try:
-            command = s.controller.step(decision, self.robot_state, index, now)
-        except BaseException as exc:
-            raised = isinstance(exc, FencekitError)
-            failure = str(exc) if raised else f"controller raised {self._raised(exc, 'controller')}"
-            faults.append(show(failure, 300))
-            self._hear_later(faults[-1:])
-            decision = Decision(Mode.STOP, f"fault: {faults[-1]}")
-            command = s.controller.force_stop(decision.reason, index, now)
-        timings["control"] = (time.perf_counter() - t1) * 1e3
-        return decision, command
-
-    def _execute(
-        self,
-        command: Command,
-        faults: list[str],
-        born: float | None,
-        timings: dict[str, float],
-    ) -> Command:
-        """The only door to the robot; what was sent.
-
-        A move leaves only while no fault is active (this frame's, a watchdog latch,
-        one the policy has not heard of, a stop request) and while the frame it was
-        decided on is within the bound; otherwise a STOP leaves instead. The command is
-        in the audit log before the backend sees it.
-        """
-        t0 = time.perf_counter()
-        with self._send_lock:
-            if command.mode != Mode.STOP and (refusal := self._refusal(faults, born)):
-                command = self._refuse(command, refusal, faults)
-            self._audit("command", command=command.as_dict())
-            try:
-                self.stages.robot.execute(command)
-                failure = None
-            except BaseException as exc:
-                label = f"{self._labels['robot']} execute"
-                failure = f"{label} raised {self._raised(exc, label)}"
-        if failure is not None:
-            log.error("%s; halting", failure)
-            self._add_faults([failure], faults, command)
-            self._halt(failure)
-            self.stages.controller.force_stop(f"fault: {failure}", command.frame_index, -1.0)
-        self.stats.commands += 1
-        timings["robot_send"] = (time.perf_counter() - t0) * 1e3
-        return command
-
-    def _refusal(self, faults: list[str], born: float | None) -> list[str]:
-        """Why a move may not leave now (the one rule): the active faults, or []."""
-        held = [f"stop held: {reason}" for reason in self.holds]
-        latch = [self._latch] if self._latch else []
-        active = [*faults, *latch, *held, *self._unheard.values()]
-        if self.stop_requested:
-            active.append(f"run ending: {self.stop_requested}")
-        if (old := self._too_old(born)) is not None:
-            active.append(old)
-        return list(dict.fromkeys(active))
-
-    def _too_old(self, born: float | None) -> str | None:
-        bound = self.decision_bound()
-        if bound is not None and born is not None and (age := self.clock() - born) > bound:
-            return f"decision is {age:.3f} s old when sent (bound {bound:g} s)"
-        return None
-
-    def _refuse(self, move: Command, refusal: list[str], faults: list[str]) -> Command:
-        """The STOP sent instead of a move the rule forbids; the new causes become faults."""
-        ending = [c for c in refusal if c.startswith("run ending: ")]
-        self._add_faults([c for c in refusal if c not in faults and c not in ending], faults, move)
-        reason = ending[0] if ending else f"fault: {'; '.join(refusal)}"
-        return self.stages.controller.force_stop(reason, move.frame_index, move.t_decided)
-
-    def _add_faults(self, new: list[str], faults: list[str], command: Command) -> None:
-        """Faults found while sending: in the frame's list, the audit, and for the policy."""
-        faults.extend(new)
-        self._hear_later(new)
-        self.fault_records.note(new, command.t_decided, command.frame_index)
-
-    def _hear_later(self, causes: list[str]) -> None:
-        for cause in causes:
-            self._unheard.setdefault(cause_key(cause), cause)
-
     def _watchdog_trip(self, cause: str) -> None:
         self.watchdog_trips += 1
-        self._trip(cause)
-
-    def _trip(self, cause: str) -> None:
-        """Halt from another thread (watchdog, stop request) and latch STOP in the loop."""
-        locked = self._send_lock.acquire(timeout=SEND_WAIT_S)
-        try:
-            self._latch = cause
-            self._trips += 1
-        finally:
-            if locked:
-                self._send_lock.release()
-        self._halt(cause)
-
-    def _clear_latch(self, trips: int) -> None:
-        """A fresh frame passed the whole pipeline with no other fault since the trip."""
-        with self._send_lock:
-            if self._trips == trips:
-                self._latch = None
+        self.gate.trip(cause)
 
     def _clock(self, frames: list[object], faults: list[str]) -> float:
         """Wall-monotonic for live sources; for replays the file's timeline (the latest of
@@ -943,7 +831,7 @@ class Pipeline:
         except OSError as exc:
             cause = f"audit log failed: {exc}"
             log.critical("%s; halting", cause)
-            self._halt(cause)
+            self.gate.halt(cause)
             raise RunEnded(cause) from exc
 
     def _audit_or_log(self, kind: str, **fields: Any) -> None:
@@ -953,23 +841,8 @@ class Pipeline:
         except OSError as exc:
             log.critical("audit log failed writing a %s record: %s", kind, exc)
 
-    def _halt(self, reason: str) -> None:
-        """Halt the robot directly (also from the watchdog thread); never raises."""
-        self._audit_or_log("halt", reason=reason)
-        try:
-            self.stages.robot.halt(reason)
-        except BaseException as exc:
-            log.critical("robot halt failed (%s): %s", reason, self._raised(exc, "robot halt"))
-
-    def _final_stop(self, reason: str) -> None:
-        cmd = self.stages.controller.force_stop(f"run ended: {reason}", -1, self.robot_state.t)
-        log.info("stopping the robot: %s", reason)
-        self._audit_or_log("command", command=cmd.as_dict())
-        try:
-            self.stages.robot.execute(cmd)
-        except BaseException as exc:
-            log.error("final STOP failed (%s); halting", self._raised(exc, "robot execute"))
-            self._halt(cmd.reason)
+    def _force_stop(self, reason: str, frame_index: int, now: float) -> Command:
+        return self.stages.controller.force_stop(reason, frame_index, now)
 
     def _raised(self, exc: BaseException, call: str) -> str:
         """`Type: message` of what a plugin raised in `call` on the loop's thread, whatever
@@ -1018,7 +891,7 @@ class Pipeline:
                 return f"source: frame {frame.index} out of order (captured before the last one)"
             lane.last_live_capture = t
         max_age = self._max_age()
-        latest = now if self.replay_clock is None else self.replay_clock.latest_stamp
+        latest = now if self.replay_clock is None else self.replay_clock.age_reference
         if max_age is not None and latest - t > max_age:
             return f"source: stale frame {frame.index}: {latest - t:.3f} s old"
         return None
@@ -1046,49 +919,9 @@ class Pipeline:
             cause = f"event sink failed: {exc}"
             log.critical("%s; stopping", cause)
             self._audit("fault", cause=cause, t=r.now, frame=r.frame.index)
-            self._halt(cause)
+            self.gate.halt(cause)
             raise RunEnded(cause) from exc
         r.timings_ms["events"] = (time.perf_counter() - t0) * 1e3
-
-
-def frame_event(r: FrameResult, timings_ms: dict[str, float] | None = None) -> dict[str, Any]:
-    """The frame's JSON event; `timings_ms` stands for r.timings_ms when given."""
-    timings_ms = r.timings_ms if timings_ms is None else timings_ms
-    index = {id(d): i for i, d in enumerate(r.detections)}
-    detections = [d.as_dict() for d in r.detections]
-    for d, camera in zip(detections, r.camera_of, strict=False):
-        d["camera"] = camera
-    event: dict[str, Any] = {
-        "frame": r.frame.index,
-        "item": r.frame.item,
-        "t": round(r.now, 6),
-        "mode": str(r.decision.mode),
-        "reason": r.decision.reason,
-        **({"speed": round(r.decision.speed, 4)} if r.decision.speed < 1.0 else {}),
-        "detections": detections,
-        "zones": [_hit_event(h, index) for h in r.hits],
-        "command": r.command.as_dict() if r.command else None,
-        "robot": r.robot.as_dict(),
-        "faults": r.faults,
-        "timings_ms": {k: round(v, 3) for k, v in timings_ms.items()},
-    }
-    if r.cameras:
-        event["cameras"] = {
-            name: {"frame": f.index, "item": f.item, "t_capture": round(f.t_capture, 6)}
-            for name, f in r.cameras.items()
-        }
-    return event
-
-
-def _hit_event(hit: ZoneHit, index: dict[int, int]) -> dict[str, Any]:
-    out: dict[str, Any] = {
-        "det": index.get(id(hit.detection)),
-        "zone": hit.zone,
-        "level": str(hit.level),
-    }
-    if hit.speed < 1.0:
-        out["speed"] = round(hit.speed, 4)
-    return out
 
 
 def _policy_decision(

@@ -31,12 +31,14 @@ class ReplayClock:
         self.now = -math.inf
         self.rebased = False
         """True once the clock has stepped over a jump: it no longer equals the stamps."""
+        self.age_reference = -math.inf
+        """What this frame's age counts from, on the file's timeline: the newest of its own
+        stamp and the one before it (a frame stamped back in time is that much old)."""
         self._last: float | None = None
 
     @property
     def latest_stamp(self) -> float:
-        """The stamp of the frame the clock moved to last, on the file's own timeline (what
-        frame ages in a replay count from)."""
+        """The stamp of the frame the clock moved to last, on the file's own timeline."""
         return -math.inf if self._last is None else self._last
 
     def on_pipeline_clock(self, frame: Frame) -> Frame:
@@ -55,6 +57,7 @@ class ReplayClock:
         if stamp is None:
             self.now = self.now + self.period_s if started else 0.0
             return None
+        self.age_reference = stamp if self._last is None else max(self._last, stamp)
         if self._last is None:  # the first stamp starts the timeline, after what came before
             self._last = stamp
             self._step_over() if started else self._follow(stamp, 0.0)

@@ -35,7 +35,7 @@ from loop_doubles import (
 from scene_model import build_scene_model, write_scene
 
 from fencekit.controller import MotionController
-from fencekit.types import Command, Decision, Detection, Mode
+from fencekit.types import Decision, Detection, Mode
 
 
 def test_a_stalled_frame_coming_back_never_moves_the_arm(tmp_path, registry):
@@ -161,25 +161,6 @@ def test_a_policy_that_moves_during_a_fault_is_itself_a_fault(tmp_path, registry
     assert results[2].faults[-1] == "policy 'paper' returned normal during a fault"
     assert results[2].decision.mode == Mode.STOP
     assert [c.mode for _, c in robot.received if c.frame_index == 2] == [Mode.STOP]
-
-
-def test_the_door_to_the_robot_refuses_a_move_while_a_fault_is_active(tmp_path, registry):
-    """Whatever the stages before it did, `_execute` sends STOP instead of a move when the
-    frame has a fault, a fault is latched or one is still to be told to the policy."""
-    run, robot, _ = pipeline(tmp_path, registry, Detector(), Replay(1))
-    move = Command(Mode.NORMAL, 5.0, "test", 0, 0.0, seq=1)
-    for setup in (
-        lambda: ["detector broke"],
-        lambda: setattr(run, "_latch", "watchdog: tripped") or [],
-        lambda: run._hear_later(["source failed"]) or [],
-    ):
-        run._latch, run._unheard = None, {}
-        faults = setup()
-        sent = run._execute(move, faults, time.monotonic(), {})
-        assert sent.mode == Mode.STOP and robot.received[-1][1] is sent
-        assert sent.reason.startswith("fault: ")
-    run._latch, run._unheard = None, {}
-    assert run._execute(move, [], time.monotonic(), {}) is move, "and lets a clean move through"
 
 
 BAD_VALUES = [

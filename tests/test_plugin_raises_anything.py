@@ -155,7 +155,7 @@ def build(tmp_path, registry, stage: str, exc_type):
         run.stages.controller = MotionController(RaisingSolver(exc_type, source), run.config.motion)
     if stage.startswith("robot."):
         robot = RaisingRobot(tmp_path / "audit.jsonl", exc_type, stage.split(".")[1], source)
-        run.stages.robot = robot
+        run.stages.robot = run.gate.robot = robot
     else:
         robot.awaiting = True  # a move is solved every frame: the optimizer is asked
     return run, robot, results

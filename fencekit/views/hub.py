@@ -30,7 +30,7 @@ from fencekit.views.overlay import Person, Scene
 
 if TYPE_CHECKING:
     from fencekit.config import TelemetryConfig
-    from fencekit.pipeline import FrameResult
+    from fencekit.results import FrameResult
     from fencekit.types import Source, Zoner
     from fencekit.views.metrics import PipelineMetrics
     from fencekit.views.video import VideoRecorder
