@@ -188,8 +188,9 @@ class Pipeline:
             from fencekit.views.hub import Views
 
             self.views = Views(config.telemetry, self.stages.zoner, self.stages.source, self.counts)
-        self.observers = Observers(list(observers))
-        """Told of every result after each frame (fencekit.observers): recorders, publishers."""
+        self.observers = Observers([*([self.views] if self.views else []), *observers])
+        """Told of every result after each frame (fencekit.observers): the views, recorders,
+        publishers; each guarded, none can hold up the loop."""
         self._holds_halted = 0
         self.realtime = realtime
         self.max_frames = max_frames
@@ -312,7 +313,6 @@ class Pipeline:
                     self._stop_halter(halter)
                     self.gate.final_stop(end_reason, self.robot_state.t)
                     self._close_robot()
-                    self.observers.close()
             finally:
                 self._close_sources()
         finally:
@@ -321,8 +321,7 @@ class Pipeline:
             self._close_events()
             self._end_records(end_reason)
             self.audit.close()
-            if self.views is not None:
-                self.views.close()
+            self.observers.close()
         summary = self.stats.summary(time.perf_counter() - wall0)
         summary["end"] = end_reason
         summary["dropped_frames"] = self.dropped_frames
@@ -541,8 +540,6 @@ class Pipeline:
             if self.realtime and not live and (stamp := _capture_time(first)) is not None:
                 pacer.wait_for(stamp)
             result = self.step(first, (time.perf_counter() - t0) * 1e3, frames[1:])
-            if self.views is not None:
-                self.views.publish(result)  # stores it and returns: never blocks, never raises
             self.observers.observe(result)
             if self.on_frame is not None:
                 self.on_frame(result)

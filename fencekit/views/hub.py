@@ -30,6 +30,7 @@ from fencekit.views.overlay import Person, Scene
 
 if TYPE_CHECKING:
     from fencekit.config import TelemetryConfig
+    from fencekit.observers import RunContext
     from fencekit.results import FrameResult
     from fencekit.types import Source, Zoner
     from fencekit.views.metrics import PipelineMetrics
@@ -118,7 +119,15 @@ class Views:
         self._thread = threading.Thread(target=self._run, name="fencekit-view", daemon=True)
         self._thread.start()
 
-    # --- the control thread ----------------------------------------------------------
+    # --- the control thread: a FrameObserver (fencekit.observers) ---------------------
+    name = "views"
+
+    def start(self, run: RunContext) -> None:
+        """Built and serving already (the live view's address is printed before the run)."""
+
+    def observe(self, result: FrameResult) -> None:
+        self.publish(result)
+
     def publish(self, result: FrameResult) -> None:
         """Hand over one frame's result: stores it, never blocks, never raises."""
         if self._dead:
