@@ -107,7 +107,7 @@ def _run(
 ) -> None:
     from fencekit.integrations import observers_for
     from fencekit.pipeline import Pipeline
-    from fencekit.views.progress import for_run
+    from fencekit.views.progress import ProgressObserver
 
     with stop_on_signals() as stop:
         _, config = load(config_path)
@@ -117,14 +117,13 @@ def _run(
 
             web_on = {"web": WebConfig()}
             config = replace(config, telemetry=config.telemetry.model_copy(update=web_on))
-        observers = observers_for(config)
+        quiet = bool(click.get_current_context().find_root().params.get("quiet"))
+        observers = [ProgressObserver(quiet, max_frames), *observers_for(config)]
         pipeline = Pipeline(config, realtime=realtime, max_frames=max_frames, observers=observers)
         stop.target = pipeline
         if pipeline.views is not None and pipeline.views.url:
             click.echo(f"live view: {pipeline.views.url}", err=True)
-        quiet = bool(click.get_current_context().find_root().params.get("quiet"))
-        with for_run(pipeline, quiet, max_frames):
-            summary = pipeline.run()
+        summary = pipeline.run()
         if config.telemetry.summary:
             out = json.dumps({"summary": summary}, indent=2)
             click.echo(out, err=config.telemetry.events == "-")

@@ -53,3 +53,28 @@ def test_the_length_of_a_file_or_folder_source(tmp_path):
     scene = ScenarioSource(ScenarioSettings.model_validate({"people": walk, "fps": 10}))
     assert progress.source_length(images) == 3
     assert progress.source_length(scene) == 10
+
+
+def test_the_progress_line_counts_what_the_loop_hands_it_and_draws_the_last_frame(tmp_path):
+    """As a frame observer the progress line keeps its own counters (the loop no longer
+    polls its stats for it) and draws the final count when the run closes it."""
+    import io
+    from types import SimpleNamespace
+
+    out = io.StringIO()
+    observer = progress.ProgressObserver(quiet=False, max_frames=None, out=out)
+    run = SimpleNamespace(
+        source=SimpleNamespace(live=False, files=[1, 2, 3]),
+        config=SimpleNamespace(telemetry=SimpleNamespace(events=None)),
+    )
+    observer.start(run)
+    if observer.line is None:  # pytest captures stdout: not a terminal
+        observer.line = progress.Progress(
+            lambda: (observer.frames, observer.mode), lambda: 3, out, 0.01
+        ).__enter__()
+    for _ in range(3):
+        observer.observe(SimpleNamespace(decision=SimpleNamespace(mode=Mode.SLOW)))
+    observer.close()
+    assert observer.frames == 3 and observer.mode == Mode.SLOW
+    last = out.getvalue().rstrip().split("\r")[-1]
+    assert ("3/3 frames" in last or "3 frames" in last) and "SLOW" in last, last

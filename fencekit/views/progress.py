@@ -12,7 +12,6 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from contextlib import AbstractContextManager, nullcontext
 from typing import IO, Any
 
 BAR = 24
@@ -26,17 +25,40 @@ def wanted(quiet: bool, source: Any) -> bool:
     return not quiet and not source.live and sys.stdout.isatty() and sys.stderr.isatty()
 
 
-def for_run(pipeline: Any, quiet: bool, max_frames: int | None) -> AbstractContextManager[Any]:
-    """The progress line for a `fencekit run` when it is wanted, else nothing."""
-    source = pipeline.stages.source
-    if not wanted(quiet, source) or pipeline.config.telemetry.events == "-":
-        return nullcontext()
+class ProgressObserver:
+    """The progress line as a frame observer: the loop's only cost is two assignments per
+    frame; the line is drawn by `Progress`'s own thread from these counters. Off (it does
+    nothing) unless `wanted` at the start of the run and the events do not go to stdout."""
 
-    def total() -> int | None:
-        frames = source_length(source)
-        return min(frames, max_frames) if frames and max_frames else frames or max_frames
+    name = "progress"
 
-    return Progress(lambda: (pipeline.stats.frames, pipeline.mode), total)
+    def __init__(self, quiet: bool, max_frames: int | None, out: IO[str] | None = None):
+        self.quiet, self.max_frames, self.out = quiet, max_frames, out
+        self.frames = 0
+        self.mode: object = None
+        self.line: Progress | None = None
+
+    def start(self, run: Any) -> None:
+        source = run.source
+        if not wanted(self.quiet, source) or run.config.telemetry.events == "-":
+            return
+
+        def total() -> int | None:
+            frames = source_length(source)
+            limit = self.max_frames
+            return min(frames, limit) if frames and limit else frames or limit
+
+        self.line = Progress(lambda: (self.frames, self.mode), total, self.out)
+        self.line.__enter__()
+
+    def observe(self, result: Any) -> None:
+        self.frames += 1
+        self.mode = result.decision.mode
+
+    def close(self) -> None:
+        if self.line is not None:
+            self.line.__exit__()
+            self.line = None
 
 
 def source_length(source: Any) -> int | None:
