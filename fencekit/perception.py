@@ -51,7 +51,7 @@ class Camera:
 
 
 @dataclass
-class Seen:
+class Sighting:
     """What one camera's chain made of a frame; `fault` is set when any stage failed."""
 
     detections: list[Detection] = field(default_factory=list)
@@ -64,7 +64,7 @@ class Seen:
     """Why the policy gave no decision (it raised or broke its contract)."""
 
 
-class Lane:
+class CameraLane:
     """A camera in the loop: its worker, its capture thread, the last live capture time."""
 
     def __init__(
@@ -100,7 +100,7 @@ class Lane:
         frame: Frame,
         latency_s: float,
         decide: Callable[[list[ZoneHit]], Decision] | None = None,
-    ) -> int | Seen:
+    ) -> int | Sighting:
         """Hand the frame to the worker; a ticket, or the fault if the worker is stuck.
 
         `decide` (the policy on the hits) runs at the end of the job when no stage failed,
@@ -110,16 +110,16 @@ class Lane:
         try:
             return self.worker.start(lambda: self._chain(frame, latency_s, decide))
         except StageHung as exc:
-            return Seen(fault=f"{self.labels[self.stage]} {exc}")
+            return Sighting(fault=f"{self.labels[self.stage]} {exc}")
 
     def finish(
-        self, ticket: int | Seen, deadline: float | None, keep_waiting: Callable[[], None]
-    ) -> Seen:
+        self, ticket: int | Sighting, deadline: float | None, keep_waiting: Callable[[], None]
+    ) -> Sighting:
         """The chain's answer; a hang past `deadline` is a fault naming the stage it was in.
 
         What `keep_waiting` raises (a stop request) goes through.
         """
-        if isinstance(ticket, Seen):
+        if isinstance(ticket, Sighting):
             return self._count(ticket)
         t0 = time.perf_counter()
         try:
@@ -127,10 +127,10 @@ class Lane:
         except StageHung as exc:
             stage = self.stage
             waited = {self.key(TIMING_KEYS[stage]): (time.perf_counter() - t0) * 1e3}
-            return self._count(Seen(timings=waited, fault=f"{self.labels[stage]} {exc}"))
+            return self._count(Sighting(timings=waited, fault=f"{self.labels[stage]} {exc}"))
         except StageFault as exc:  # a BaseException the plugin raised, handed over
-            return self._count(Seen(fault=f"{self.labels[self.stage]} raised {what(exc)}"))
-        assert isinstance(seen, Seen)
+            return self._count(Sighting(fault=f"{self.labels[self.stage]} raised {what(exc)}"))
+        assert isinstance(seen, Sighting)
         return self._count(seen)
 
     def policy_job(self, decide: Callable[[], Decision]) -> Callable[[], Decision]:
@@ -143,7 +143,7 @@ class Lane:
 
         return job
 
-    def _count(self, seen: Seen) -> Seen:
+    def _count(self, seen: Sighting) -> Sighting:
         self.frames += 1
         self.faults += seen.fault is not None
         self.people += any(d.origin == "seen" for d in seen.detections)
@@ -154,10 +154,10 @@ class Lane:
         frame: Frame,
         latency_s: float,
         decide: Callable[[list[ZoneHit]], Decision] | None,
-    ) -> Seen:
+    ) -> Sighting:
         """detect -> track -> zone (-> policy), on the worker; every answer checked, every
         stage timed."""
-        cam, seen = self.camera, Seen()
+        cam, seen = self.camera, Sighting()
         w, h = frame.width, frame.height
         try:
             found = self._timed(
@@ -185,7 +185,7 @@ class Lane:
             self._decide(decide, seen)
         return seen
 
-    def _decide(self, decide: Callable[[list[ZoneHit]], Decision], seen: Seen) -> None:
+    def _decide(self, decide: Callable[[list[ZoneHit]], Decision], seen: Sighting) -> None:
         """The policy's decision on the hits, or why there is none (never a perception
         fault: the camera saw the frame)."""
         try:
@@ -223,7 +223,7 @@ class Lane:
     def _named_zone(self, zone: str) -> str:
         return f"{self.camera.name}:{zone}"
 
-    def _timed(self, stage: str, seen: Seen, fn: Callable[[], T]) -> T:
+    def _timed(self, stage: str, seen: Sighting, fn: Callable[[], T]) -> T:
         self.stage = stage
         t0 = time.perf_counter()
         try:

@@ -43,7 +43,7 @@ from fencekit.controller import MotionController
 from fencekit.fault_records import FaultRecords
 from fencekit.gate import SEND_WAIT_S, RobotGate
 from fencekit.observers import FrameObserver, Observers, RunContext
-from fencekit.perception import Camera, Lane
+from fencekit.perception import Camera, CameraLane
 from fencekit.results import FrameResult, frame_event
 from fencekit.telemetry import EventSink, RunStats
 from fencekit.tick import Tick, guarded
@@ -242,7 +242,7 @@ class Pipeline:
         )
         """The only door to the robot (fencekit/gate.py)."""
         self._ended = False
-        self._halter_off = False
+        self._stop_thread_off = False
         self.abandoned: list[str] = []
         """Stage threads still inside a plugin when the run ended (fencekit run then exits
         without waiting for them)."""
@@ -250,13 +250,13 @@ class Pipeline:
         """Taken, never released, by whoever sends a stop request's halt: it is owed once.
         Claimed without blocking, so it cannot hold up a halt (unlike the send lock)."""
 
-    def _lanes(self, clock: Callable[[], float]) -> list[Lane]:
+    def _lanes(self, clock: Callable[[], float]) -> list[CameraLane]:
         cameras = self.stages.cameras()
         if len({bool(c.source.live) for c in cameras}) > 1:
             raise FencekitError("cameras: all live or all replays (a replay's clock is its file)")
         several = len(cameras) > 1
         policy = {"policy": self._labels["policy"]}
-        return [Lane(c, self._camera_labels(c) | policy, several, clock) for c in cameras]
+        return [CameraLane(c, self._camera_labels(c) | policy, several, clock) for c in cameras]
 
     def _camera_labels(self, camera: Camera) -> dict[str, str]:
         """`detector 'yolov8-onnx'`: each perception stage by the plugin the config chose."""
@@ -365,14 +365,14 @@ class Pipeline:
         """The loop is over: the stop thread ends (a halt it is sending finishes first), so
         nothing reaches the robot or the audit log after the final STOP and the end. A stop
         request the loop saw before the stop thread did is halted for here, before that STOP."""
-        self._halter_off = True
+        self._stop_thread_off = True
         if halter.is_alive():
             halter.join(timeout=2 * SEND_WAIT_S)
         self._halt_for_stop_request()
 
     def _halt_on_stop(self) -> None:
         """The stop thread: polls, so that a signal handler needs no lock to wake it."""
-        while not (self._ended or self._halter_off):
+        while not (self._ended or self._stop_thread_off):
             self._halt_for_holds()
             if self._halt_for_stop_request():
                 return
@@ -403,7 +403,7 @@ class Pipeline:
 
     def _open_sources(self) -> None:
         """Open every camera's source (closing those opened if one fails) and its capture."""
-        opened: list[Lane] = []
+        opened: list[CameraLane] = []
         try:
             for lane in self.lanes:
                 lane.camera.source.open()
@@ -440,7 +440,7 @@ class Pipeline:
             except BaseException as exc:
                 log.error("%s close raised %s", lane.labels["source"], self._raised(exc, "source"))
 
-    def _start_capture(self, lane: Lane) -> None:
+    def _start_capture(self, lane: CameraLane) -> None:
         wanted = self.config.runtime.capture_thread
         source = lane.camera.source
         if wanted or (wanted is None and source.live):
@@ -448,13 +448,13 @@ class Pipeline:
             lane.capture = CaptureThread(source, prefetch, _preparer(lane.camera.detector))
             lane.capture.start()
 
-    def _stop_capture(self, lane: Lane) -> None:
+    def _stop_capture(self, lane: CameraLane) -> None:
         if lane.capture is not None:
             self.dropped_frames += lane.capture.dropped
             lane.capture.close()
             lane.capture = None
 
-    def _read(self, lane: Lane) -> Frame | None:
+    def _read(self, lane: CameraLane) -> Frame | None:
         """The camera's next frame, from its capture thread if it has one; None at the end."""
         if lane.capture is None:
             return lane.camera.source.read()
@@ -545,7 +545,7 @@ class Pipeline:
                 self.on_frame(result)
         return f"max_frames {self.max_frames} reached"
 
-    def _source_fault(self, lane: Lane, cause: str) -> None:
+    def _source_fault(self, lane: CameraLane, cause: str) -> None:
         """A live source failed: STOP now, then reopen it with back-off."""
         now = self.clock()
         self.fault_records.note([cause], now, -1)
@@ -591,23 +591,23 @@ class Pipeline:
         self._send(tick)
         return self._finish(tick)
 
-    def _begin(self, given: list[object], read_ms: float) -> Tick:
+    def _begin(self, read: list[object], read_ms: float) -> Tick:
         """The frame's clock and checks, and the faults that stand before it (the gate's)."""
-        given = self._lane_frames(given)
+        arrived = self._lane_frames(read)
         live = bool(self.stages.source.live)
         started = time.perf_counter() - read_ms / 1e3
-        captured = _born(given) if live else self.clock()
+        captured = _oldest_capture(arrived) if live else self.clock()
         clock_problems: list[str] = []
-        now = self._clock(given, clock_problems)
+        now = self._clock(arrived, clock_problems)
         problems = [
             p
-            for lane, f in zip(self.lanes, given, strict=True)
+            for lane, f in zip(self.lanes, arrived, strict=True)
             if (p := self._check_frame(lane, f, now))
         ]
         problems += clock_problems
         frames = [
             f if isinstance(f, Frame) and isinstance(f.index, int) else Frame(_NO_PIXELS, -1, now)
-            for f in given
+            for f in arrived
         ]
         if self.replay_clock is not None and self.replay_clock.rebased:
             frames = [self.replay_clock.on_pipeline_clock(f) for f in frames]
@@ -645,7 +645,7 @@ class Pipeline:
         decide = None
         if len(self.lanes) == 1:
             policy, now, cause = self.stages.policy, tick.now, "; ".join(tick.faults) or None
-            decide = lambda hits: _policy_decision(policy, hits, now, cause)  # noqa: E731
+            decide = lambda hits: checked_decision(policy, hits, now, cause)  # noqa: E731
         t0 = time.perf_counter()
         tickets = [
             lane.start(f, latency, decide) for lane, f in zip(self.lanes, tick.frames, strict=True)
@@ -675,7 +675,7 @@ class Pipeline:
                 deadline = self.clock() + tick.bound  # the policy must hear of the fault
             policy, hits, now = self.stages.policy, tick.hits, tick.now
             decision = self._call_policy(
-                tick, lambda: _policy_decision(policy, hits, now, cause), deadline
+                tick, lambda: checked_decision(policy, hits, now, cause), deadline
             )
         if decision is None:
             self.gate.tell_policy_later(tick.faults)
@@ -788,7 +788,7 @@ class Pipeline:
     def _latency(self, frames: Sequence[object], t_step: float) -> float:
         """Capture to command: from the oldest capture stamp for a live source; for a replay,
         whose stamps are the file's timeline, the frame's processing time (read and step)."""
-        if self.stages.source.live and (t := _born(frames)) is not None:
+        if self.stages.source.live and (t := _oldest_capture(frames)) is not None:
             return max(self.clock() - t, 0.0)
         return time.perf_counter() - t_step
 
@@ -796,7 +796,7 @@ class Pipeline:
         self.watchdog_trips += 1
         self.gate.trip(cause)
 
-    def _clock(self, frames: list[object], faults: list[str]) -> float:
+    def _clock(self, frames: list[object], problems: list[str]) -> float:
         """Wall-monotonic for live sources; for replays the file's timeline (the latest of
         the cameras' stamps), where a stamp out of order or too far ahead is a fault."""
         if self.stages.source.live:
@@ -808,7 +808,7 @@ class Pipeline:
         problem = self.replay_clock.advance(max(stamps) if stamps else None)
         if problem is not None:
             index = getattr(frames[0], "index", None)
-            faults.append(f"source: replay frame {show(index)} {problem}")
+            problems.append(f"source: replay frame {show(index)} {problem}")
         return self.replay_clock.now
 
     def replay_step_bound(self) -> float:
@@ -868,12 +868,12 @@ class Pipeline:
             label = self._labels["robot"]
             log.error("%s close raised %s", label, self._raised(exc, f"{label} close"))
 
-    def _check_frame(self, lane: Lane, frame: object, now: float) -> str | None:
+    def _check_frame(self, lane: CameraLane, frame: object, now: float) -> str | None:
         """Why this frame cannot be used, or None (camera-named when there are several)."""
         problem = self._frame_problem(lane, frame, now)
         return lane.named(problem) if problem is not None else None
 
-    def _frame_problem(self, lane: Lane, frame: object, now: float) -> str | None:
+    def _frame_problem(self, lane: CameraLane, frame: object, now: float) -> str | None:
         if not isinstance(frame, Frame):
             return f"source returned {type(frame).__name__}, not a Frame: {show(frame)}"
         t = _capture_time(frame)
@@ -921,7 +921,7 @@ class Pipeline:
         r.timings_ms["events"] = (time.perf_counter() - t0) * 1e3
 
 
-def _policy_decision(
+def checked_decision(
     policy: Policy, hits: list[ZoneHit], now: float, cause: str | None
 ) -> Decision:
     decision = check_decision_floor(check_decision(policy.decide(hits, now, cause)), hits)
@@ -935,7 +935,7 @@ def _period(source: Source) -> float:
     return 1.0 / fps if isinstance(fps, int | float) and math.isfinite(fps) and fps > 0 else 0.1
 
 
-def _born(frames: Sequence[object]) -> float | None:
+def _oldest_capture(frames: Sequence[object]) -> float | None:
     """When the oldest of the frames was captured; None if any stamp is unusable."""
     stamps = [_capture_time(f) for f in frames]
     return None if any(t is None for t in stamps) else min(stamps)  # type: ignore[type-var]

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, TypeVar
 from fencekit.contracts import ContractViolation
 
 if TYPE_CHECKING:
-    from fencekit.perception import Seen
+    from fencekit.perception import Sighting
     from fencekit.types import Command, Decision, Frame, RobotState, ZoneHit
 
 T = TypeVar("T")
@@ -46,7 +46,7 @@ class Tick:
     tripped: str | None = None
     """The gate's standing trip when the frame began (a clean frame clears exactly it)."""
     trips: int = 0
-    seen: list[Seen] = field(default_factory=list)
+    seen: list[Sighting] = field(default_factory=list)
     state: RobotState | None = None
     decision: Decision | None = None
     command: Command | None = None

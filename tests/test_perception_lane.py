@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from fencekit_plugins.zoners.vertical_three import VerticalThreeSettings, VerticalThreeZoner
 
-from fencekit.perception import Camera, Lane
+from fencekit.perception import Camera, CameraLane
 from fencekit.types import Decision, Detection, Frame, Mode, ZoneHit
 
 PIXELS = np.zeros((360, 640, 3), np.uint8)
@@ -60,12 +60,12 @@ class Policy:
         return self.answer or Decision(Mode.STOP, f"{len(hits)} hits")
 
 
-def lane(detector: Detector) -> Lane:
+def lane(detector: Detector) -> CameraLane:
     camera = Camera("main", None, detector, VerticalThreeZoner(VerticalThreeSettings()))  # type: ignore[arg-type]
-    return Lane(camera, LABELS, several=False)
+    return CameraLane(camera, LABELS, several=False)
 
 
-def run(one: Lane, decide: Policy, deadline: float = FAR) -> Any:
+def run(one: CameraLane, decide: Policy, deadline: float = FAR) -> Any:
     ticket = one.start(Frame(PIXELS, 0, 0.0), 0.0, decide)
     return one.finish(ticket, time.monotonic() + deadline, never)
 
@@ -94,7 +94,7 @@ def test_no_decision_on_a_frame_a_stage_failed(answer: Any) -> None:
     [(ValueError("bad policy"), "raised ValueError: bad policy"), ("STOP", "returned")],
 )
 def test_a_policy_failure_is_the_policys_not_the_cameras(answer: Any, says: str) -> None:
-    from fencekit.pipeline import _policy_decision
+    from fencekit.pipeline import checked_decision
 
     class Plugin:
         def decide(self, hits: list[ZoneHit], now: float, fault: str | None) -> Any:
@@ -102,12 +102,12 @@ def test_a_policy_failure_is_the_policys_not_the_cameras(answer: Any, says: str)
                 raise answer
             return answer
 
-    seen = run(lane(Detector()), lambda hits: _policy_decision(Plugin(), hits, 0.0, None))  # type: ignore[arg-type]
+    seen = run(lane(Detector()), lambda hits: checked_decision(Plugin(), hits, 0.0, None))  # type: ignore[arg-type]
     assert seen.fault is None and seen.decision is None
     assert seen.policy_fault is not None and seen.policy_fault.startswith(f"policy 'test' {says}")
 
 
-def hung_job() -> tuple[Lane, Policy, threading.Event, int]:
+def hung_job() -> tuple[CameraLane, Policy, threading.Event, int]:
     """A lane whose job is stuck in the detector until the gate opens, and its ticket."""
     gate = threading.Event()
     detector = Detector(gate=gate)
@@ -117,7 +117,7 @@ def hung_job() -> tuple[Lane, Policy, threading.Event, int]:
     return one, decide, gate, ticket
 
 
-def wait_idle(one: Lane) -> None:
+def wait_idle(one: CameraLane) -> None:
     deadline = time.monotonic() + FAR
     while one.worker.busy and time.monotonic() < deadline:
         time.sleep(0.002)
