@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from fencekit import hookimpl
 from fencekit.controller import SPEED_STEP
@@ -78,12 +78,21 @@ class GradedPolicySettings(PluginSettings):
     )
     speed_step: float = Field(
         0.06,
-        gt=SPEED_STEP,
+        ge=0,
         le=0.5,
         allow_inf_nan=False,
         description=f"decided speeds are rounded down to 1 - k x step (> {SPEED_STEP}: the "
-        "controller re-issues every drop)",
+        "controller re-issues every drop); 0: unrounded, only with motion.d_prev_update "
+        "per_frame (which re-issues every change of d)",
     )
+
+    @field_validator("speed_step")
+    @classmethod
+    def _re_issues(cls, step: float) -> float:
+        if 0 < step <= SPEED_STEP:
+            raise ValueError(f"must be 0 or > {SPEED_STEP}, got {step:g}")
+        return step
+
     settle_s: float = Field(
         0.0,
         ge=0,
@@ -154,6 +163,8 @@ class GradedPolicy:
         s = self.settings
         if speed >= 1.0:
             return 1.0
+        if s.speed_step == 0:
+            return speed
         k = math.ceil((1.0 - speed) / s.speed_step - 1e-9)
         return round(1.0 - k * s.speed_step, 9)
 

@@ -83,17 +83,20 @@ class ApproachSettings(PluginSettings):
     )
     speed_step: float = Field(
         0.06,
-        gt=SPEED_STEP,
+        ge=0,
         le=0.5,
         allow_inf_nan=False,
         description=f"speeds are rounded down to 1 - k x step (> {SPEED_STEP}, the "
-        "controller's re-issue threshold, so each drop re-issues the running move)",
+        "controller's re-issue threshold, so each drop re-issues the running move); 0: "
+        "unrounded (with motion.d_prev_update per_frame, which re-issues every change)",
     )
 
     @model_validator(mode="after")
     def _ordered(self) -> ApproachSettings:
         if self.critical_left >= self.critical_right:
             raise ValueError("critical_left must be < critical_right")
+        if 0 < self.speed_step <= SPEED_STEP:
+            raise ValueError(f"speed_step must be 0 or > {SPEED_STEP}, got {self.speed_step:g}")
         return self
 
 
@@ -102,11 +105,13 @@ class ApproachZoner:
 
     def __init__(self, settings: ApproachSettings):
         self.settings = s = settings
-        self.levels = [
-            round(1 - k * s.speed_step, 9)
-            for k in range(1, math.floor((1 - s.min_speed) / s.speed_step + 1e-9) + 1)
-        ]
-        """The speeds a limit can take, falling; empty when min_speed is 1 (STOP or nothing)."""
+        if s.speed_step > 0:
+            count = math.floor((1 - s.min_speed) / s.speed_step + 1e-9)
+            self.levels = [round(1 - k * s.speed_step, 9) for k in range(1, count + 1)]
+        else:
+            self.levels = [] if s.min_speed >= 1 else [s.min_speed]
+        """The speeds a rounded limit can take, falling (unrounded: just the lowest); empty
+        when min_speed is 1 (STOP or nothing)."""
         self.full_px = self.gap_px(1.0)
         """From this gap on nothing is limited."""
         self.stop_px = self.gap_px(self.levels[-1]) if self.levels else self.full_px
@@ -127,6 +132,12 @@ class ApproachZoner:
             return 0.0
         if gap_px >= self.full_px:
             return 1.0
+        if self.settings.speed_step == 0 and self.levels:
+            st = self.settings
+            exact = (
+                gap_px / (st.v_human_m_s * st.px_per_m) - st.reaction_time_s
+            ) / st.stopping_time_s
+            return min(exact, math.nextafter(1.0, 0.0)) if exact >= self.levels[-1] else 0.0
         for level in self.levels:
             if gap_px >= self.gap_px(level):
                 return level

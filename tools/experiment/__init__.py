@@ -42,6 +42,8 @@ from fencekit.pipeline import Pipeline, build_stages
 from fencekit.registry import Registry, load_registry
 from fencekit.types import FencekitError, Mode, Zoner
 
+from .frontier import FrontierConfig
+from .frontier import points as frontier_points
 from .metrics import (
     ArmTrace,
     FrameLog,
@@ -169,6 +171,9 @@ class ExperimentConfig(_Model):
     events: bool = Field(False, description="write each method's events (changes) to the output")
     monte_carlo: MonteCarloConfig = Field(default_factory=MonteCarloConfig)
     sweep: SweepConfig = Field(default_factory=SweepConfig)
+    frontier: FrontierConfig | None = Field(
+        None, description="--frontier: the grid of methods and settings (docs/EXPERIMENT.md)"
+    )
 
 
 @dataclass
@@ -818,6 +823,14 @@ def experiment_command() -> click.Command:
         help="CAR and OE vs walking speed x detector latency x miss rate, with the physical "
         "bound per cell (config: sweep; writes prediction-sweep.md and .png).",
     )
+    @click.option(
+        "--frontier",
+        "frontier",
+        is_flag=True,
+        help="OE against CAR (no reaction budget) for every point of `frontier:` on the "
+        "paper's scene, Monte-Carlo scenes and the sweep's walks; the Pareto front "
+        "(writes frontier.md, frontier.png; rewrites frontier.docs' block if set).",
+    )
     @click.option("--time-limit", type=click.FloatRange(min=0, min_open=True), help="Sim seconds.")
     @click.option("--no-figures", is_flag=True, help="Skip the PNG figures.")
     def experiment(
@@ -827,6 +840,7 @@ def experiment_command() -> click.Command:
         seed: int,
         sweep_miss: bool,
         sweep_prediction: bool,
+        frontier: bool,
         time_limit: float | None,
         no_figures: bool,
     ) -> None:
@@ -840,7 +854,15 @@ def experiment_command() -> click.Command:
         with the physical bound per cell.
         """
         user_errors(_experiment)(
-            config_path, out_dir, runs, seed, sweep_miss, time_limit, no_figures, sweep_prediction
+            config_path,
+            out_dir,
+            runs,
+            seed,
+            sweep_miss,
+            time_limit,
+            no_figures,
+            sweep_prediction,
+            frontier,
         )
 
     return experiment
@@ -855,6 +877,7 @@ def _experiment(
     time_limit: float | None,
     no_figures: bool,
     predict_sweep: bool = False,
+    frontier: bool = False,
 ) -> None:
     registry = load_registry()
     for problem in registry.errors:
@@ -864,6 +887,11 @@ def _experiment(
         exp.spec = exp.spec.model_copy(update={"time_limit_s": time_limit})
     if predict_sweep and (problems := walk_errors(exp)):
         raise ConfigError(problems)
+    grid = None
+    if frontier:
+        if exp.spec.frontier is None:
+            raise ConfigError(["frontier: --frontier needs a `frontier:` section in the file"])
+        grid = frontier_points(exp)
     out = Path(out_dir) if out_dir else _default_out()
     out.mkdir(parents=True, exist_ok=True)
     extra: dict[str, Any] = {}
@@ -910,12 +938,41 @@ def _experiment(
             (out / "prediction-sweep.md").write_text(text + "\n", encoding="utf-8")
             click.echo(f"\nCAR and OE vs speed, latency, miss rate ({result['wall_s']:g} s):")
             click.echo(text)
+        if grid is not None:
+            extra["frontier"] = _frontier(exp, grid, out, no_figures)
     if not no_figures:
         from . import plots
 
         extra["figures"] = [str(p) for p in plots.write_all(exp, results, extra, out)]
     write_results(exp, out, results, extra)
     click.echo(f"\nresults and figures: {out}")
+
+
+def _frontier(exp: Experiment, grid: list[Any], out: Path, no_figures: bool) -> dict[str, Any]:
+    from . import frontier as fr
+
+    started = time.perf_counter()
+    result = _with_bar(
+        "frontier",
+        fr.grid_runs(exp, len(grid)),
+        lambda tick: fr.run_frontier(exp, grid, tick),
+    )
+    result["wall_s"] = round(time.perf_counter() - started, 1)
+    text = fr.markdown(result)
+    (out / "frontier.md").write_text(text + "\n", encoding="utf-8")
+    click.echo(f"\nThe frontier: {len(grid)} points ({result['wall_s']:g} s)")
+    click.echo(text)
+    spec = exp.spec.frontier
+    assert spec is not None
+    if not no_figures:
+        fr.figure(result, out / "frontier.png")
+        if spec.figure:
+            fr.figure(result, exp.path.parent / spec.figure)
+    if spec.docs:
+        fr.write_docs(exp.path.parent / spec.docs, text)
+    for problem in fr.check_invariants(result):
+        click.echo(f"warning: frontier: {problem}", err=True)
+    return result
 
 
 def _with_bar(

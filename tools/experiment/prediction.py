@@ -227,6 +227,14 @@ def _predicts(method: Method) -> bool:
     )
 
 
+REACTING_ZONERS = frozenset({"approach", "separation"})
+"""Zoners whose `reaction_time_s` (frame period + latency + delay) the sweep sets per cell."""
+
+
+def _reacts(method: Method) -> bool:
+    return method.config.stages["zoner"].plugin.name in REACTING_ZONERS
+
+
 def sweep_prediction(
     exp: Experiment,
     runs: int,
@@ -276,9 +284,13 @@ def sweep_prediction(
             extras: dict[str, dict[str, Any]] = {}
             for method in methods:
                 extras[method.id] = {}
-                if sw.horizon == "needed" and _predicts(method):
+                if sw.horizon == "needed" and _predicts(method) and not _reacts(method):
                     scale = sw.horizon_scale.get(method.id, 1.0)
                     extras[method.id]["tracker"] = {"horizon_s": round(scale * needed + margin, 6)}
+                if sw.horizon == "needed" and _reacts(method):
+                    # the zoner's T_r: what the arm needs before its stop (frame, latency,
+                    # delay); its tracker keeps the method's horizon (the zoner covers the rest)
+                    extras[method.id]["zoner"] = {"reaction_time_s": round(needed - arm.stop_s, 6)}
             for miss in sw.miss_rates:
                 for method in methods:
                     extra = extras[method.id]
