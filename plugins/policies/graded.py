@@ -169,7 +169,11 @@ class GradedPolicy:
         return round(1.0 - k * s.speed_step, 9)
 
     def _limit(self, hits: list[ZoneHit], now: float) -> float:
-        while self._limits and now - self._limits[0][0] >= self.settings.limit_hold_s:
+        while (
+            self._limits
+            and now - self._limits[0][0] >= self.settings.limit_hold_s
+            and now > self._limits[0][0]  # a limit holds at least for the instant it came
+        ):
             self._limits.popleft()
         lowest = min((h.speed for h in hits), default=1.0)
         if lowest < 1.0:
@@ -197,7 +201,7 @@ class GradedPolicy:
         if demanded == Mode.SLOW or limit < 1.0:
             self.last_limited = now
         since = now - self.last_stop_hit
-        if since < s.stop_release_s:
+        if since < s.stop_release_s or since <= 0.0:  # never released within the instant
             self._stopping(now)
             return Decision(
                 Mode.STOP, f"holding STOP: clear {since:.2f} s of {s.stop_release_s:g} s"
@@ -217,7 +221,8 @@ class GradedPolicy:
                 Mode.STOP, f"the arm may still be at {arm:.0%}, above the limit {limit:.0%}"
             )
         self._moving_at(limit, now)
-        limited = demanded == Mode.SLOW or now - self.last_limited < s.limit_hold_s or limit < 1
+        held = now - self.last_limited < s.limit_hold_s or now <= self.last_limited
+        limited = demanded == Mode.SLOW or held or limit < 1
         if not limited:
             return Decision(Mode.NORMAL, "no person near the critical band")
         mode = Mode.SLOW if demanded == Mode.SLOW or s.limited_mode == "slow" else Mode.NORMAL
