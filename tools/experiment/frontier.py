@@ -485,26 +485,30 @@ def markdown(result: dict[str, Any]) -> str:
 
 
 def figure(result: dict[str, Any], path: Path) -> Path:
-    """OE on the file's scene against CAR over every possible encounter; the front joined."""
+    """Left: OE on the file's scene against CAR over every possible encounter, the front
+    joined. Right: the safe points only, OE on the file's scene against OE over the
+    Monte-Carlo scenes (where CAR cannot tell them apart)."""
     from .plots import _pyplot
 
     plt = _pyplot()
     rows = [r for r in result["points"] if r.get("paper", {}).get("oe") is not None]
-    fig, ax = plt.subplots(figsize=(9, 6))
+    fig, (ax, right) = plt.subplots(1, 2, figsize=(13, 5.5))
     for r in rows:
         x, y = 100 * r["paper"]["oe"], 100 * (r["car_all"] or 0.0)
         colour = "#2e7d32" if r["safe"] else "#c62828"
         ax.scatter(
             [x],
             [y],
-            s=60 if r["front"] else 30,
+            s=90 if r["front"] else 30,
+            marker="*" if r["front"] else "o",
             facecolors=colour if r["safe"] else "none",
             edgecolors=colour,
             zorder=3,
         )
-        ax.annotate(r["id"], (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        if r["front"] or not r["safe"]:
+            ax.annotate(r["id"], (x, y), fontsize=7, xytext=(4, -10), textcoords="offset points")
     front = sorted((r for r in rows if r["front"]), key=lambda r: r["paper"]["oe"])
-    if front:
+    if len(front) > 1:
         ax.plot(
             [100 * r["paper"]["oe"] for r in front],
             [100 * (r["car_all"] or 0.0) for r in front],
@@ -512,18 +516,34 @@ def figure(result: dict[str, Any], path: Path) -> Path:
             lw=1,
             label="Pareto front",
         )
-    bounds = {round(r["paper"]["oe_bound"], 6) for r in rows}
-    for b in bounds:
-        ax.axvline(100 * b, color="grey", lw=1, ls=":", label=f"OE bound {100 * b:.1f} %")
-    ax.scatter(
-        [], [], facecolors="#2e7d32", edgecolors="#2e7d32", label="safe (CAR 100 % everywhere)"
-    )
+    for b in sorted({round(r["paper"]["oe_bound"], 6) for r in rows}):
+        for a in (ax, right):
+            a.axvline(100 * b, color="grey", lw=1, ls=":", label=f"OE bound {100 * b:.1f} %")
+    ax.scatter([], [], marker="*", s=90, color="#2e7d32", label="on the front")
+    ax.scatter([], [], color="#2e7d32", label="safe: CAR 100 % on every scene")
     ax.scatter([], [], facecolors="none", edgecolors="#c62828", label="not safe")
     ax.set_xlabel("OE on the paper's scene (%)")
-    ax.set_ylabel("CAR, no reaction budget, possible encounters of every scene (%)")
-    ax.set_title("The productivity frontier: OE against collision avoidance")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower left")
+    ax.set_ylabel("CAR, no reaction budget, every possible encounter (%)")
+    ax.set_title("OE against collision avoidance, every point")
+    ax.legend(fontsize=7, loc="center left")
+    safe = [r for r in rows if r["safe"] and r.get("monte_carlo", {}).get("oe_mean") is not None]
+    for r in safe:
+        x, y = 100 * r["paper"]["oe"], 100 * r["monte_carlo"]["oe_mean"]
+        right.scatter(
+            [x],
+            [y],
+            s=90 if r["front"] else 30,
+            marker="*" if r["front"] else "o",
+            color="#2e7d32",
+            zorder=3,
+        )
+        right.annotate(r["id"], (x, y), fontsize=6, xytext=(4, 2), textcoords="offset points")
+    right.set_xlabel("OE on the paper's scene (%)")
+    right.set_ylabel("mean OE over the Monte-Carlo scenes (%)")
+    right.set_title("the safe points")
+    for a in (ax, right):
+        a.grid(alpha=0.3)
+    fig.suptitle("The productivity frontier (CAR with no reaction budget)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
