@@ -128,7 +128,7 @@ def test_failed_plugin_is_named_in_config_errors(site, monkeypatch):
         parse_config({**SIM_STAGES, "zoner": "broken"}, load_registry())
     assert info.value.errors == [
         "zoner.plugin: unknown zoner 'broken'; it failed to load: RuntimeError: boom; "
-        "installed: polygons, separation, vertical-three, whole-frame"
+        "installed: approach, polygons, separation, vertical-three, whole-frame"
     ]
 
 
