@@ -128,6 +128,43 @@ class WebConfig(Section):
             return False
 
 
+class MetricsConfig(Section):
+    """The Prometheus port: read-only, loopback unless serving other machines is asked for
+    (the web view's rules: `allow_remote` and a token)."""
+
+    allow_remote: bool = Field(
+        False, description="serve other machines (a non-loopback host); needs a token"
+    )
+    host: str = Field("127.0.0.1", min_length=1, description="address to listen on")
+    port: int = Field(9108, ge=0, le=65535, description="TCP port; 0 = any free port")
+    token: SecretStr | None = Field(
+        None,
+        validate_default=True,
+        description="bearer token every scrape must carry (Prometheus: "
+        "`authorization: {credentials: ...}`); required for a non-loopback host",
+    )
+
+    @field_validator("host")
+    @classmethod
+    def _loopback_unless_allowed(cls, host: str, info: ValidationInfo) -> str:
+        if not WebConfig.is_loopback(host) and not info.data.get("allow_remote"):
+            raise ValueError(
+                f"{host!r} is not a loopback address; to serve other machines set "
+                "telemetry.metrics.allow_remote: true and a telemetry.metrics.token"
+            )
+        return host
+
+    @field_validator("token")
+    @classmethod
+    def _token_for_remote(cls, token: SecretStr | None, info: ValidationInfo) -> SecretStr | None:
+        host = info.data.get("host")
+        if token is None and host is not None and not WebConfig.is_loopback(host):
+            raise ValueError(f"required to serve a non-loopback host ({host!r})")
+        if token is not None and len(token.get_secret_value()) < 16:
+            raise ValueError("must be at least 16 characters (the token itself is not shown)")
+        return token
+
+
 class TelemetryConfig(Section):
     events: str | None = Field(
         None, description="JSON-lines event file; '-' for stdout; null for none"
@@ -145,6 +182,20 @@ class TelemetryConfig(Section):
         None,
         description="serve the live view, /status and /metrics over HTTP ({} = the "
         "defaults); null = off",
+    )
+
+    cell: str | None = Field(
+        None,
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:-]*$",
+        description="the cell's name: the `cell` label on every metric; null = this "
+        "machine's host name (one cell per machine)",
+    )
+    metrics: MetricsConfig | None = Field(
+        None,
+        description="serve Prometheus /metrics on a port of its own, without the web page "
+        "({} = 127.0.0.1:9108); null = off",
     )
 
     @field_validator("video")

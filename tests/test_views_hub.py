@@ -11,6 +11,7 @@ from test_views_web import decisions, recorded, request, scenario, watched
 
 from fencekit.pipeline import Pipeline
 from fencekit.views import overlay
+from fencekit.views.metrics import default_cell
 
 
 def settle(views, results, timeout_s: float = 10.0) -> None:
@@ -40,7 +41,8 @@ def test_the_view_draws_the_newest_frame_and_accounts_every_one(tmp_path):
     assert status["published"] == len(results) == 400
     assert 1 <= status["rendered"] < len(results), "a fast replay outruns drawing: frames skipped"
     assert status["lost"] == 0 and status["mode"] == str(results[-1].decision.mode)
-    assert f"fencekit_frames_total {len(results)}.0" in metrics, "every frame in the metrics"
+    frames = f'fencekit_frames_total{{cell="{default_cell()}"}} {len(results)}.0'
+    assert frames in metrics, "every frame in the metrics"
 
 
 def test_the_video_keeps_the_sources_rate_and_length(tmp_path):
@@ -128,8 +130,10 @@ def test_the_loops_own_counts_reach_the_metrics(tmp_path):
     settle(views, results)
     metrics = request(views.url + "metrics")[2].decode()
     views.close()
-    assert 'fencekit_dropped_frames_total{where="capture"} 7.0' in metrics
-    assert "fencekit_watchdog_trips_total 3.0" in metrics
+    cell = default_cell()
+    dropped = f'fencekit_dropped_frames_total{{camera="main",cell="{cell}",where="capture"}} 7.0'
+    assert dropped in metrics
+    assert f'fencekit_watchdog_trips_total{{cell="{cell}"}} 3.0' in metrics
 
 
 def test_the_pipeline_feeds_its_own_views_and_closes_them_at_the_end(tmp_path):

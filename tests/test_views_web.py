@@ -20,6 +20,7 @@ from fencekit.config import Config, ConfigError, parse_config
 from fencekit.pipeline import FrameResult, Pipeline
 from fencekit.registry import load_registry
 from fencekit.views.hub import Views
+from fencekit.views.metrics import default_cell
 
 TOKEN = "a-test-token-0123456789"
 WALK = [  # in from the left, 1 s in the critical band, out to the right
@@ -150,14 +151,18 @@ def test_metrics_parse_with_prometheus_own_parser(finished):
     assert families["fencekit_stage_latency_seconds"].type == "histogram"
     stages = {s.labels["stage"] for s in families["fencekit_stage_latency_seconds"].samples}
     assert {"detect", "zone", "policy", "control"} <= stages
-    count = value[("fencekit_stage_latency_seconds_count", (("stage", "control"),))]
+    cell = (("cell", default_cell()),)
+    shared, main = (("camera", ""), *cell), (("camera", "main"), *cell)
+    count = value[("fencekit_stage_latency_seconds_count", (*shared, ("stage", "control")))]
     assert count == len(results)
-    assert value[("fencekit_frames_total", ())] == len(results)
-    assert value[("fencekit_mode", ())] == int(results[-1].decision.mode)
-    assert value[("fencekit_detections_total", ())] == sum(len(r.detections) for r in results)
-    assert value[("fencekit_faults_total", (("stage", "detector"),))] >= 2
-    assert ("fencekit_dropped_frames_total", (("where", "capture"),)) in value
-    assert ("fencekit_watchdog_trips_total", ()) in value
+    assert value[("fencekit_stage_latency_seconds_count", (*main, ("stage", "detect")))] > 0
+    assert value[("fencekit_frames_total", cell)] == len(results)
+    assert value[("fencekit_mode", cell)] == int(results[-1].decision.mode)
+    detections = sum(len(r.detections) for r in results)
+    assert value[("fencekit_detections_total", main)] == detections
+    assert value[("fencekit_faults_total", (*main, ("stage", "detector")))] >= 2
+    assert ("fencekit_dropped_frames_total", (*main, ("where", "capture"))) in value
+    assert ("fencekit_watchdog_trips_total", cell) in value
     assert families["fencekit_mode"].type == "gauge"
 
 

@@ -18,4 +18,8 @@ if TYPE_CHECKING:
 def observers_for(config: Config) -> list[FrameObserver]:
     """The observers the config's `telemetry` section names, built (none opened yet)."""
     observers: list[FrameObserver] = []
+    if config.telemetry.metrics is not None:
+        from fencekit.integrations.metrics import MetricsObserver
+
+        observers.append(MetricsObserver(config))
     return observers

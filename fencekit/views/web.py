@@ -268,19 +268,10 @@ class _Handler(BaseHTTPRequestHandler):
 
     def _admitted(self, query: str) -> bool:
         web = self.server.web
-        if web.check_host and not _loopback_host(self.headers.get("Host", "")):
-            self._reply(403, b"the Host header must name a loopback address\n", "text/plain")
-            return False
-        if web.token is None:
-            return True
-        header = self.headers.get("Authorization", "")
-        given = header[7:].strip() if header[:7].lower() == "bearer " else ""
-        given = given or (parse_qs(query).get("token") or [""])[0]
-        if hmac.compare_digest(given.encode(), web.token):
-            return True
-        self._reply(401, b"a bearer token is required\n", "text/plain",
-                    {"WWW-Authenticate": 'Bearer realm="fencekit"'})  # fmt: skip
-        return False
+        refused = refusal(self.headers, query, web.token, web.check_host)
+        if refused is not None:
+            self._reply(*refused)
+        return refused is None
 
     def _stream(self, fanout: Fanout, part: Any, content_type: str) -> None:
         web = self.server.web
@@ -345,6 +336,30 @@ class _Handler(BaseHTTPRequestHandler):
 
     def log_message(self, format: str, *args: Any) -> None:
         log.debug("web %s: " + format, self.address_string(), *args)
+
+
+def refusal(
+    headers: Any, query: str, token: bytes | None, check_host: bool
+) -> tuple[int, bytes, str, dict[str, str]] | None:
+    """Why a request is refused (status, body, type, headers), or None to serve it: on a
+    loopback address the Host header must name one (no DNS rebinding); with a token, the
+    request must carry it (Authorization: Bearer, or ?token=). Shared by the web view and
+    the metrics port."""
+    if check_host and not _loopback_host(headers.get("Host", "")):
+        return 403, b"the Host header must name a loopback address\n", "text/plain", {}
+    if token is None:
+        return None
+    header = headers.get("Authorization", "")
+    given = header[7:].strip() if header[:7].lower() == "bearer " else ""
+    given = given or (parse_qs(query).get("token") or [""])[0]
+    if hmac.compare_digest(given.encode(), token):
+        return None
+    return (
+        401,
+        b"a bearer token is required\n",
+        "text/plain",
+        {"WWW-Authenticate": 'Bearer realm="fencekit"'},
+    )
 
 
 def _loopback_host(host: str) -> bool:

@@ -1,0 +1,222 @@
+"""`telemetry.metrics`: Prometheus /metrics on a port of its own, without the web page.
+
+A frame observer: the control thread only queues each FrameResult (QueuedObserver), and
+the observer's thread turns it into PipelineMetrics (the web view's metrics, the same
+names and labels), so a slow scrape or a stalled scraper cannot slow the loop. The server
+is read-only (GET /metrics, nothing else) and follows the web view's rules: loopback by
+default, with the Host header checked; another host only with `allow_remote` and a token.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+from collections import Counter
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import TYPE_CHECKING, Any
+from urllib.parse import urlsplit
+
+from prometheus_client import CONTENT_TYPE_LATEST
+
+from fencekit.config import MetricsConfig, WebConfig
+from fencekit.errors import FencekitError
+from fencekit.observers import QueuedObserver
+from fencekit.types import Frame
+from fencekit.views.hub import lower_priority
+from fencekit.views.metrics import SHARED, FrameFacts, PipelineMetrics
+from fencekit.views.web import HEADERS, refusal
+
+if TYPE_CHECKING:
+    from fencekit.config import Config
+    from fencekit.observers import RunContext
+    from fencekit.pipeline import FrameResult
+
+log = logging.getLogger("fencekit.metrics")
+
+MAX_CONNECTIONS = 8
+"""Scrapes served at once; more are closed unanswered (a scraper needs one)."""
+REQUEST_TIMEOUT_S = 10.0
+
+
+class MetricsObserver(QueuedObserver):
+    """Feeds PipelineMetrics from every frame's result and serves them on `settings.port`."""
+
+    name = "metrics"
+
+    def __init__(self, config: Config, settings: MetricsConfig | None = None):
+        super().__init__()
+        self.settings = settings or config.telemetry.metrics or MetricsConfig()
+        self.cameras = list(config.perception())
+        self.metrics = PipelineMetrics(config.telemetry.cell, self.cameras)
+        self.server: MetricsServer | None = None
+        self.live = False
+        self._watchdog_cause: str | None = None
+        self._trips = 0
+
+    @property
+    def url(self) -> str | None:
+        return self.server.url if self.server is not None else None
+
+    def begin(self, run: RunContext) -> None:
+        self.live = bool(run.source.live)
+        self.server = MetricsServer(self.settings, self.metrics)
+
+    def handle(self, result: FrameResult) -> None:
+        self.metrics.record(self.facts(result))
+        self.metrics.count_trips(self._trips)
+        self.metrics.count_dropped(SHARED, "metrics", self.dropped)
+
+    def finish(self) -> None:
+        if self.server is not None:
+            self.server.close()
+
+    def facts(self, result: FrameResult) -> FrameFacts:
+        """The result split by camera. The watchdog's trips are counted from the frames
+        that carry a new trip's cause (a trip latches STOP with its cause until a fresh
+        frame clears it), and a live camera's dropped frames from the gaps in its frame
+        numbers: the loop's own totals are not part of a FrameResult."""
+        frames: dict[str, Frame] = result.cameras or {self.cameras[0]: result.frame}
+        several = len(self.cameras) > 1
+        if several:
+            seen = Counter(result.camera_of)
+            people = {camera: seen.get(camera, 0) for camera in frames}
+        else:
+            people = {self.cameras[0]: len(result.detections)}
+        work_s = sum(ms for stage, ms in result.timings_ms.items() if stage != "source") / 1e3
+        ages: dict[str, float] = {}
+        indices: dict[str, int] = {}
+        for camera, frame in frames.items():
+            if frame.index < 0:
+                continue  # no frame of this camera in the set
+            if self.live:
+                ages[camera] = max(result.now - frame.t_capture, 0.0) + work_s
+                indices[camera] = frame.index
+            else:
+                ages[camera] = work_s
+        troubled = {
+            self.metrics.fault_of(cause)[0]
+            for cause in result.faults
+            if self.metrics.fault_of(cause)[1] == "source"
+        }
+        good = [c for c in frames if frames[c].index >= 0 and c not in troubled]
+        watchdog = next((f for f in result.faults if f.startswith("watchdog:")), None)
+        if watchdog is not None and watchdog != self._watchdog_cause:
+            self._trips += 1
+        self._watchdog_cause = watchdog
+        return FrameFacts(
+            result.decision.mode,
+            result.faults,
+            result.timings_ms,
+            result.command,
+            people,
+            ages,
+            good,
+            indices,
+        )
+
+
+class MetricsServer:
+    """GET /metrics from a ThreadingHTTPServer on a thread of its own (lower priority)."""
+
+    def __init__(self, settings: MetricsConfig, metrics: PipelineMetrics):
+        self.settings = settings
+        self.metrics = metrics
+        self.token = settings.token.get_secret_value().encode() if settings.token else None
+        self.check_host = WebConfig.is_loopback(settings.host)
+        try:
+            self.httpd = _Server(settings.host, settings.port, self)
+        except OSError as exc:
+            raise FencekitError(
+                f"telemetry.metrics: cannot listen on {settings.host}:{settings.port}: "
+                f"{exc.strerror or exc}"
+            ) from None
+        self.port = int(self.httpd.server_address[1])
+        self._thread = threading.Thread(target=self._serve, name="fencekit-metrics-http")
+        self._thread.daemon = True
+        self._thread.start()
+        log.info("metrics on %smetrics", self.url)
+
+    @property
+    def url(self) -> str:
+        host = self.settings.host
+        host = f"[{host}]" if ":" in host else host
+        return f"http://{host}:{self.port}/"
+
+    def _serve(self) -> None:
+        lower_priority()  # and so every request thread started from here
+        self.httpd.serve_forever(poll_interval=0.2)
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+        self._thread.join(2.0)
+
+
+class _Server(ThreadingHTTPServer):
+    daemon_threads = True
+    allow_reuse_address = True
+
+    def __init__(self, host: str, port: int, owner: MetricsServer):
+        self.address_family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.owner = owner
+        self.connections = threading.BoundedSemaphore(MAX_CONNECTIONS)
+        super().__init__((host.strip("[]"), port), _Handler)
+
+    def process_request(self, request: Any, client_address: Any) -> None:
+        if not self.connections.acquire(blocking=False):
+            self.shutdown_request(request)  # too many at once: closed unanswered
+            return
+        super().process_request(request, client_address)
+
+    def process_request_thread(self, request: Any, client_address: Any) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self.connections.release()
+
+
+class _Handler(BaseHTTPRequestHandler):
+    server: _Server
+    timeout = REQUEST_TIMEOUT_S
+    server_version = "fencekit"
+    sys_version = ""
+
+    def do_GET(self) -> None:
+        url = urlsplit(self.path)
+        if not self._admitted(url.query):
+            return
+        if url.path == "/metrics":
+            self._reply(200, self.server.owner.metrics.text(), CONTENT_TYPE_LATEST)
+        elif url.path == "/":
+            self._reply(200, b"fencekit: Prometheus metrics at /metrics\n", "text/plain")
+        else:
+            self._reply(404, b"not found\n", "text/plain")
+
+    def _refuse(self) -> None:
+        """Read-only: nothing but GET."""
+        if self._admitted(urlsplit(self.path).query):
+            self._reply(405, b"read-only: only GET is served\n", "text/plain", {"Allow": "GET"})
+
+    do_POST = do_PUT = do_DELETE = do_PATCH = do_HEAD = do_OPTIONS = do_CONNECT = _refuse
+
+    def _admitted(self, query: str) -> bool:
+        owner = self.server.owner
+        refused = refusal(self.headers, query, owner.token, owner.check_host)
+        if refused is not None:
+            self._reply(*refused)
+        return refused is None
+
+    def _reply(
+        self, code: int, body: bytes, content_type: str, extra: dict[str, str] | None = None
+    ) -> None:
+        self.send_response(code)
+        self.send_header("Content-Type", content_type)
+        for name, value in {**HEADERS, "Content-Length": str(len(body)), **(extra or {})}.items():
+            self.send_header(name, value)
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def log_message(self, format: str, *args: Any) -> None:
+        log.debug("metrics %s: " + format, self.address_string(), *args)
