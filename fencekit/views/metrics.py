@@ -171,6 +171,7 @@ class PipelineMetrics:
         r.register(self.online)
         for camera in self.cameras:
             self.dropped.labels(c, camera, "capture")
+            self.detections.labels(c, camera)
             self.people.labels(c, camera)
         self._fault_labels: set[str] = set()
         self._camera_labels: set[str] = set(self.cameras)
