@@ -657,3 +657,14 @@ def test_every_dashboard_query_runs_on_prometheus_and_finds_data(prometheus):
         result = poll(expr, lambda promql=promql: query(prometheus, promql))
         cells = {r["metric"].get("cell") for r in result}
         assert cells <= {"cell-a", "cell-b", None}, (expr, cells)
+
+
+def test_docs_list_exactly_the_metrics_fencekit_exports():
+    """docs/FLEET.md's table is the reference: a metric added or renamed without it fails."""
+    text = (ROOT / "docs" / "FLEET.md").read_text()
+    section = text.split("## Fleet metrics", 1)[1].split("\n## ", 1)[0]
+    documented = set(re.findall(r"^\| `(fencekit_[a-z_]+)` \|", section, re.M))
+    exported = set()
+    for family in PipelineMetrics("docs").registry.collect():
+        exported.add(f"{family.name}_total" if family.type == "counter" else family.name)
+    assert documented == exported, (documented - exported, exported - documented)
