@@ -6,6 +6,7 @@ fencekit exports."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -22,6 +23,7 @@ import urllib.error
 import urllib.parse
 import urllib.request
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +38,7 @@ from test_views_web import TOKEN, scenario
 from fencekit.config import ConfigError, MetricsConfig, parse_config
 from fencekit.integrations import observers_for
 from fencekit.integrations.metrics import MetricsObserver, MetricsServer
+from fencekit.observers import RunContext
 from fencekit.pipeline import FrameResult, Pipeline
 from fencekit.registry import load_registry
 from fencekit.types import Command, Decision, Detection, Frame, Mode, RobotState
@@ -237,6 +240,32 @@ def test_a_stalled_metrics_thread_never_holds_up_the_loop(tmp_path):
     metrics_dropped = ("camera", ""), ("cell", default_cell()), ("where", "metrics")
     assert value[("fencekit_dropped_frames_total", metrics_dropped)] == observer.dropped
     assert value[("fencekit_frames_total", (("cell", default_cell()),))] == 40 - observer.dropped
+
+
+@dataclasses.dataclass(frozen=True)
+class CountingContext(RunContext):
+    """A run context that also gives the loop's own totals (dropped frames, trips)."""
+
+    counts: Callable[[], tuple[int, int]] | None = None
+
+
+def test_with_the_loops_totals_a_trip_shows_at_the_next_scrape_while_no_frame_comes(tmp_path):
+    config = scenario(tmp_path, cell="cell-stalled", metrics={"port": 0})
+    observer = MetricsObserver(config)
+    totals = [0, 0]
+    source, zoner = config.stages["source"].build(), config.stages["zoner"].build()
+    context = CountingContext(config, source, zoner, lambda reason: None, lambda: (0, totals[1]))
+    observer.start(context)
+    try:
+        assert observer.url is not None
+        trips = ("fencekit_watchdog_trips_total", (("cell", "cell-stalled"),))
+        assert samples(request(observer.url + "metrics")[2].decode())[trips] == 0
+        totals[1] = 2  # the watchdog tripped twice; the loop is stalled: no frame comes
+        assert samples(request(observer.url + "metrics")[2].decode())[trips] == 2
+        assert samples(request(observer.url + "metrics")[2].decode())[trips] == 2, "once"
+    finally:
+        observer.close()
+    assert observer.handled == 0
 
 
 # --- the invariants ----------------------------------------------------------------------

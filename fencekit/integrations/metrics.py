@@ -13,6 +13,7 @@ import logging
 import socket
 import threading
 from collections import Counter
+from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
@@ -53,6 +54,9 @@ class MetricsObserver(QueuedObserver):
         self.live = False
         self._watchdog_cause: str | None = None
         self._trips = 0
+        self.loop_counts: Callable[[], tuple[int, int]] | None = None
+        """The loop's own totals (frames dropped by the captures, watchdog trips), when the
+        run context offers them: then trips are read, also at every scrape, not derived."""
 
     @property
     def url(self) -> str | None:
@@ -60,11 +64,19 @@ class MetricsObserver(QueuedObserver):
 
     def begin(self, run: RunContext) -> None:
         self.live = bool(run.source.live)
-        self.server = MetricsServer(self.settings, self.metrics)
+        counts = getattr(run, "counts", None)
+        self.loop_counts = counts if callable(counts) else None
+        self.server = MetricsServer(self.settings, self.metrics, self.refresh)
 
     def handle(self, result: FrameResult) -> None:
         self.metrics.record(self.facts(result))
-        self.metrics.count_trips(self._trips)
+        self.refresh()
+
+    def refresh(self) -> None:
+        """The running totals into the counters: on the observer's thread after each frame,
+        and on the server's before each scrape (so a trip shows while the loop is stalled)."""
+        trips = self._trips if self.loop_counts is None else self.loop_counts()[1]
+        self.metrics.count_trips(trips)
         self.metrics.count_dropped(SHARED, "metrics", self.dropped)
 
     def finish(self) -> None:
@@ -72,10 +84,11 @@ class MetricsObserver(QueuedObserver):
             self.server.close()
 
     def facts(self, result: FrameResult) -> FrameFacts:
-        """The result split by camera. The watchdog's trips are counted from the frames
-        that carry a new trip's cause (a trip latches STOP with its cause until a fresh
-        frame clears it), and a live camera's dropped frames from the gaps in its frame
-        numbers: the loop's own totals are not part of a FrameResult."""
+        """The result split by camera. Unless the run context gives the loop's own totals,
+        the watchdog's trips are counted from the frames that carry a new trip's cause (a
+        trip latches STOP with its cause until a fresh frame clears it). A live camera's
+        dropped frames are the gaps in its frame numbers (the loop's total is every
+        camera's together)."""
         frames: dict[str, Frame] = result.cameras or {self.cameras[0]: result.frame}
         several = len(self.cameras) > 1
         if several:
@@ -119,9 +132,15 @@ class MetricsObserver(QueuedObserver):
 class MetricsServer:
     """GET /metrics from a ThreadingHTTPServer on a thread of its own (lower priority)."""
 
-    def __init__(self, settings: MetricsConfig, metrics: PipelineMetrics):
+    def __init__(
+        self,
+        settings: MetricsConfig,
+        metrics: PipelineMetrics,
+        before_scrape: Callable[[], None] | None = None,
+    ):
         self.settings = settings
         self.metrics = metrics
+        self.before_scrape = before_scrape
         self.token = settings.token.get_secret_value().encode() if settings.token else None
         self.check_host = WebConfig.is_loopback(settings.host)
         try:
@@ -187,7 +206,13 @@ class _Handler(BaseHTTPRequestHandler):
         if not self._admitted(url.query):
             return
         if url.path == "/metrics":
-            self._reply(200, self.server.owner.metrics.text(), CONTENT_TYPE_LATEST)
+            owner = self.server.owner
+            if owner.before_scrape is not None:
+                try:
+                    owner.before_scrape()
+                except Exception as exc:  # the scrape still gets what the counters hold
+                    log.warning("metrics: the loop's totals unreadable: %s", exc)
+            self._reply(200, owner.metrics.text(), CONTENT_TYPE_LATEST)
         elif url.path == "/":
             self._reply(200, b"fencekit: Prometheus metrics at /metrics\n", "text/plain")
         else:

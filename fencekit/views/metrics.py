@@ -177,6 +177,9 @@ class PipelineMetrics:
         self._camera_labels: set[str] = set(self.cameras)
         self._seen: dict[tuple[str, str], int] = {}
         self._trips_seen = 0
+        self._totals = threading.Lock()
+        """Running totals may be turned into increments from two threads (a scrape's and
+        the feeding one's): each increment is counted once."""
         self._indices: dict[str, int] = {}
 
     # --- ways in -----------------------------------------------------------------------
@@ -239,15 +242,18 @@ class PipelineMetrics:
     def count_dropped(self, camera: str, where: str, total: int) -> None:
         """A running total of dropped frames, as the increments since the last call."""
         key = (camera, where)
-        seen = self._seen.get(key, 0)
-        if total > seen:
-            self.dropped.labels(self.cell, camera, where).inc(total - seen)
-            self._seen[key] = total
+        with self._totals:
+            seen = self._seen.get(key, 0)
+            if total > seen:
+                self.dropped.labels(self.cell, camera, where).inc(total - seen)
+                self._seen[key] = total
 
     def count_trips(self, total: int) -> None:
-        if total > self._trips_seen:
-            self.trips.inc(total - self._trips_seen)
-            self._trips_seen = total
+        """The watchdog's running total of trips, as the increments since the last call."""
+        with self._totals:
+            if total > self._trips_seen:
+                self.trips.inc(total - self._trips_seen)
+                self._trips_seen = total
 
     def text(self) -> bytes:
         return generate_latest(self.registry)
