@@ -43,6 +43,9 @@ class RunContext:
     hold_stop: Callable[[str], None]
     """Halt the arm now and refuse every move for the rest of the run; `reason` names who
     asked (e.g. `mqtt: stop command from plant/cell4/set`). Never blocks, never raises."""
+    counts: Callable[[], tuple[int, int]] | None = None
+    """The loop's running totals: (frames the live captures dropped, watchdog trips). Safe
+    to call from any thread (it reads two integers), also while the loop is stalled."""
 
 
 @runtime_checkable

@@ -187,7 +187,10 @@ class Pipeline:
         if config.telemetry.video or config.telemetry.web is not None:
             from fencekit.views.hub import Views
 
-            self.views = Views(config.telemetry, self.stages.zoner, self.stages.source, self.counts)
+            cameras = [camera.name for camera in self.stages.cameras()]
+            self.views = Views(
+                config.telemetry, self.stages.zoner, self.stages.source, self.counts, cameras
+            )
         self.observers = Observers([*([self.views] if self.views else []), *observers])
         """Told of every result after each frame (fencekit.observers): the views, recorders,
         publishers; each guarded, none can hold up the loop."""
@@ -338,7 +341,9 @@ class Pipeline:
         return summary
 
     def _run_context(self) -> RunContext:
-        return RunContext(self.config, self.stages.source, self.stages.zoner, self.hold_stop)
+        return RunContext(
+            self.config, self.stages.source, self.stages.zoner, self.hold_stop, self.counts
+        )
 
     def _retire_workers(self) -> list[str]:
         """Let every stage call still in flight finish and end the workers' threads; the

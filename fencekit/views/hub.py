@@ -18,7 +18,7 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -79,8 +79,10 @@ class Views:
         zoner: Zoner,
         source: Source,
         counts: Callable[[], tuple[int, int]] | None = None,
+        cameras: Sequence[str] = ("main",),
     ):
-        """`counts()` gives (frames dropped by the live capture, watchdog trips)."""
+        """`counts()` gives (frames dropped by the live capture, watchdog trips); `cameras`
+        the cameras' names (the metrics' `camera` label)."""
         self.zoner = zoner
         self.source = source
         self.counts = counts
@@ -112,7 +114,7 @@ class Views:
             from fencekit.views.metrics import PipelineMetrics
             from fencekit.views.web import WebServer
 
-            self.metrics = PipelineMetrics()
+            self.metrics = PipelineMetrics(telemetry.cell, cameras)
             self.web = WebServer(telemetry.web, self)
         web_fps = telemetry.web.fps if telemetry.web is not None else math.inf
         self._max_fps = math.inf if self.video is not None else web_fps
@@ -225,6 +227,7 @@ class Views:
     def _drain(self) -> None:
         """Account every digest published since the last call (metrics, events, fps)."""
         backlog = self._backlog
+        drained = bool(backlog)
         while backlog:
             d = backlog.popleft()
             d = dataclasses.replace(d, age_s=self._age(d))
@@ -241,7 +244,8 @@ class Views:
                     self._guard("web", self.web.send_event, "change", event)
         if self._last is None:
             return  # no frame yet: the pipeline may still be being built
-        self._status = self._make_status(self._last)
+        if drained:  # the same status object while nothing new came (readers compare it)
+            self._status = self._make_status(self._last)
         if self.metrics is not None:
             dropped, trips = self.counts() if self.counts is not None else (0, 0)
             clients = self.web.clients() if self.web is not None else 0
