@@ -10,7 +10,9 @@ from fencekit import hookimpl
 from fencekit.errors import FencekitError, StageFault
 from fencekit.registry import PluginSettings
 from fencekit.types import (
+    ArmTrace,
     Command,
+    CommandEffect,
     Decision,
     Detection,
     Detector,
@@ -30,7 +32,9 @@ from fencekit.types import (
 )
 
 __all__ = [
+    "ArmTrace",
     "Command",
+    "CommandEffect",
     "Decision",
     "Detection",
     "Detector",

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, Literal, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from fencekit.types import FencekitError, StageFault
+from fencekit.plugin import FencekitError, StageFault
 
 if TYPE_CHECKING:
     import onnxruntime as ort

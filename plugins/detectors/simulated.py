@@ -11,9 +11,15 @@ from collections import deque
 import numpy as np
 from pydantic import Field, field_validator
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import Detection, Detector, Frame, Register, StageFault
+from fencekit.plugin import (
+    Detection,
+    Detector,
+    Frame,
+    PluginSettings,
+    Register,
+    StageFault,
+    hookimpl,
+)
 
 
 class SimulatedSettings(PluginSettings):

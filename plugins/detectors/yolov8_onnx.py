@@ -27,9 +27,16 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import Field, field_validator
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import Detection, Detector, FencekitError, Frame, Register, StageFault
+from fencekit.plugin import (
+    Detection,
+    Detector,
+    FencekitError,
+    Frame,
+    PluginSettings,
+    Register,
+    StageFault,
+    hookimpl,
+)
 
 from ._runtimes import EXPORT_HINT, OnnxRuntime, Runtime, choose_runtime, open_runtime
 

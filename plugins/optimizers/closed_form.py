@@ -23,9 +23,14 @@ from typing import NamedTuple
 
 from pydantic import Field
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import DurationProblem, DurationSolver, Register, Solution
+from fencekit.plugin import (
+    DurationProblem,
+    DurationSolver,
+    PluginSettings,
+    Register,
+    Solution,
+    hookimpl,
+)
 
 MAX_SECONDS = 1e9
 """Largest |d_des|, |d_prev|, d_max accepted (~31 years): beyond it no input is a duration."""

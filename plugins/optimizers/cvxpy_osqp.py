@@ -23,8 +23,14 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import Field
 
-from fencekit import hookimpl
-from fencekit.types import DurationProblem, DurationSolver, FencekitError, Register, Solution
+from fencekit.plugin import (
+    DurationProblem,
+    DurationSolver,
+    FencekitError,
+    Register,
+    Solution,
+    hookimpl,
+)
 
 from .closed_form import QPWeights, ScaledProblem, pinned, problem_fault
 

@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import DurationProblem, DurationSolver, Register, Solution
+from fencekit.plugin import (
+    DurationProblem,
+    DurationSolver,
+    PluginSettings,
+    Register,
+    Solution,
+    hookimpl,
+)
 
 from .closed_form import problem_fault, stationarity_multipliers
 

@@ -6,8 +6,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import Field
 
-from fencekit import hookimpl
-from fencekit.types import DurationProblem, DurationSolver, Register, Solution
+from fencekit.plugin import DurationProblem, DurationSolver, Register, Solution, hookimpl
 
 from .closed_form import (
     QPWeights,

@@ -25,10 +25,8 @@ from collections import deque
 
 from pydantic import Field, field_validator
 
-from fencekit import hookimpl
 from fencekit.controller import SPEED_STEP
-from fencekit.registry import PluginSettings
-from fencekit.types import Decision, Mode, Policy, Register, ZoneHit
+from fencekit.plugin import Decision, Mode, PluginSettings, Policy, Register, ZoneHit, hookimpl
 
 
 class GradedPolicySettings(PluginSettings):

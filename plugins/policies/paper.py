@@ -7,9 +7,7 @@ from collections import deque
 
 from pydantic import Field
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import Decision, Mode, Policy, Register, ZoneHit
+from fencekit.plugin import Decision, Mode, PluginSettings, Policy, Register, ZoneHit, hookimpl
 
 
 class PaperPolicySettings(PluginSettings):

@@ -10,9 +10,16 @@ from typing import IO
 
 from pydantic import Field
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import Command, Mode, Register, RobotBackend, RobotState, StageFault
+from fencekit.plugin import (
+    Command,
+    Mode,
+    PluginSettings,
+    Register,
+    RobotBackend,
+    RobotState,
+    StageFault,
+    hookimpl,
+)
 
 
 class LogRobotSettings(PluginSettings):

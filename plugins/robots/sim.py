@@ -22,17 +22,17 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import (
+from fencekit.plugin import (
     ArmTrace,
     Command,
     CommandEffect,
     Mode,
+    PluginSettings,
     Register,
     RobotBackend,
     RobotState,
     StageFault,
+    hookimpl,
 )
 
 Pose = tuple[float, float, float, float, float, float]

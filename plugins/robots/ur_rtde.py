@@ -26,16 +26,16 @@ from typing import Any, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import (
+from fencekit.plugin import (
     Command,
     FencekitError,
     Mode,
+    PluginSettings,
     Register,
     RobotBackend,
     RobotState,
     StageFault,
+    hookimpl,
 )
 
 RTDE_PORT = 30004

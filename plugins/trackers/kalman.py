@@ -16,10 +16,8 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from pydantic import Field, field_validator
 
-from fencekit import hookimpl
 from fencekit.contracts import show
-from fencekit.registry import PluginSettings
-from fencekit.types import Detection, Frame, Register, Tracker
+from fencekit.plugin import Detection, Frame, PluginSettings, Register, Tracker, hookimpl
 
 if TYPE_CHECKING:
     from filterpy.kalman import KalmanFilter

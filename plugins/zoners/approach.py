@@ -28,10 +28,8 @@ import math
 
 from pydantic import Field, model_validator
 
-from fencekit import hookimpl
 from fencekit.controller import SPEED_STEP
-from fencekit.registry import PluginSettings
-from fencekit.types import Detection, Mode, Register, ZoneHit, Zoner
+from fencekit.plugin import Detection, Mode, PluginSettings, Register, ZoneHit, Zoner, hookimpl
 
 
 class ApproachSettings(PluginSettings):

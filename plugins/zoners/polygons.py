@@ -24,10 +24,8 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from fencekit import hookimpl
 from fencekit.errors import FencekitError
-from fencekit.registry import PluginSettings
-from fencekit.types import Detection, Mode, Register, ZoneHit, Zoner
+from fencekit.plugin import Detection, Mode, PluginSettings, Register, ZoneHit, Zoner, hookimpl
 
 MAX_ZONES = 64
 MAX_POINTS = 256

@@ -24,10 +24,8 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
-from fencekit import hookimpl
 from fencekit.controller import SPEED_STEP
-from fencekit.registry import PluginSettings
-from fencekit.types import Detection, Mode, Register, ZoneHit, Zoner
+from fencekit.plugin import Detection, Mode, PluginSettings, Register, ZoneHit, Zoner, hookimpl
 
 Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 """A finite number; strict: `true` is not 1.0 (an int is fine, as is every YAML float)."""
