@@ -288,7 +288,7 @@ PLAIN_SECTIONS: dict[str, type[Section]] = {
     "faults": FaultsConfig,
     "runtime": RuntimeConfig,
 }
-CAMERA_SECTIONS = ("source", "detector", "tracker", "zoner")
+CAMERA_SECTIONS = tuple(k.section for k in STAGE_KINDS if k.per_camera)
 """The sections each camera of `cameras:` may set; the others are the cell's, shared."""
 SECTIONS = (*PLUGIN_SECTIONS, "cameras", *PLAIN_SECTIONS)
 MAX_CAMERAS = 8

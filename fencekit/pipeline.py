@@ -268,7 +268,7 @@ class Pipeline:
             stage: f"{stage} {choices[stage].plugin.name!r}"
             if stage in choices
             else f"{stage} {type(getattr(camera, stage)).__name__!r}"
-            for stage in ("source", "detector", "tracker", "zoner")
+            for stage in CAMERA_SECTIONS
         }
 
     def counts(self) -> tuple[int, int]:

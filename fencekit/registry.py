@@ -46,6 +46,8 @@ class Kind:
     protocol: type
     default: str | None
     """The plugin a config gets when it leaves the section out (None: the section is required)."""
+    per_camera: bool = False
+    """Each camera of `cameras:` has its own (source, detector, tracker, zoner)."""
 
     @property
     def hook(self) -> str:
@@ -53,10 +55,10 @@ class Kind:
 
 
 STAGE_KINDS: tuple[Kind, ...] = (
-    Kind("sources", "source", Source, None),
-    Kind("detectors", "detector", Detector, "yolov8-onnx"),
-    Kind("trackers", "tracker", Tracker, None),
-    Kind("zoners", "zoner", Zoner, "vertical-three"),
+    Kind("sources", "source", Source, None, per_camera=True),
+    Kind("detectors", "detector", Detector, "yolov8-onnx", per_camera=True),
+    Kind("trackers", "tracker", Tracker, None, per_camera=True),
+    Kind("zoners", "zoner", Zoner, "vertical-three", per_camera=True),
     Kind("policies", "policy", Policy, "paper"),
     Kind("optimizers", "optimizer", DurationSolver, "cvxpy-osqp"),
     Kind("robots", "robot", RobotBackend, "log"),

@@ -8,17 +8,9 @@ import weakref
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
-from fencekit.registry import LOAD_PLUGINS_ENV, Registry, load_registry
+from fencekit.registry import LOAD_PLUGINS_ENV, STAGE_KINDS, Registry, load_registry
 
-KIND_OF = {
-    "source": "sources",
-    "detector": "detectors",
-    "tracker": "trackers",
-    "zoner": "zoners",
-    "policy": "policies",
-    "optimizer": "optimizers",
-    "robot": "robots",
-}
+KIND_OF = {k.section: k.name for k in STAGE_KINDS}
 SINGULAR = {plural: singular for singular, plural in KIND_OF.items()}
 
 _labels: weakref.WeakKeyDictionary[object, str] = weakref.WeakKeyDictionary()
