@@ -561,6 +561,7 @@ class Pipeline:
         if self.stages.controller.last is None or self.stages.controller.last.mode != Mode.STOP:
             stop = self.stages.controller.force_stop(f"fault: {cause}", -1, now)
             self.gate.send(stop, [cause], None, {})
+            self.stats.commands += 1
         delay = 0.05
         self._stop_capture(lane)
         source = lane.camera.source
@@ -744,6 +745,7 @@ class Pipeline:
             return
         decided = len(tick.faults)
         tick.command = self.gate.send(tick.command, tick.faults, tick.captured, tick.timings_ms)
+        self.stats.commands += 1
         if tick.decision.mode != Mode.STOP and len(tick.faults) > decided:
             tick.decision = Decision(Mode.STOP, f"fault: {'; '.join(tick.faults[decided:])}")
         elif tick.decision.mode != Mode.STOP and tick.command.mode == Mode.STOP:

@@ -17,8 +17,9 @@ import ast
 import logging
 import math
 import os
+import time
 import weakref
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -512,6 +513,9 @@ class YoloV8Detector:
         self._nms_iou = np.float32(settings.nms_iou)
         self._unmaps: dict[tuple[int, int], tuple[F32, F32, F32]] = {}
         self._unmap_scalar_cache: dict[tuple[int, int], tuple[tuple[np.float32, ...], ...]] = {}
+        self.on_inference: Callable[[float, float], None] | None = None
+        """Told (start, end) in perf_counter seconds of every inference, when set: how the
+        benchmarks time the runtime inside a running pipeline."""
         self.reference: YoloV8Detector | None = self._open_reference(runtime)
         """The f32 detector at the model's own input size that `check_margin` asks."""
         self.checked_frames = 0
@@ -725,7 +729,14 @@ class YoloV8Detector:
 
     def run(self, tensor: F32) -> npt.NDArray[Any]:
         """The raw output; on OpenVINO it is valid until the next run."""
-        return self.runtime.run(tensor)
+        timer = self.on_inference
+        if timer is None:
+            return self.runtime.run(tensor)
+        t0 = time.perf_counter()
+        try:
+            return self.runtime.run(tensor)
+        finally:
+            timer(t0, time.perf_counter())
 
     def infer(self, tensor: F32, pixels: npt.NDArray[np.uint8]) -> list[Detection]:
         """Run and postprocess `tensor` (made from `pixels`), with the check when it is on.

@@ -309,17 +309,9 @@ def _time_session(pipeline: Pipeline) -> list[float]:
 
 
 def _time_detector(det: Any) -> list[float]:
-    inner = det.run
+    """Every inference's milliseconds, through the detector's `on_inference` hook."""
     runs: list[float] = []
-
-    def timed(tensor: Any) -> Any:
-        t0 = time.perf_counter()
-        try:
-            return inner(tensor)
-        finally:
-            runs.append((time.perf_counter() - t0) * 1e3)
-
-    det.run = timed
+    det.on_inference = lambda t0, t1: runs.append((t1 - t0) * 1e3)
     return runs
 
 

@@ -614,15 +614,7 @@ class EndToEnd:
         detector: Any = pipeline.stages.detector
         detector.detect(Frame(read_frames(self.shared, 1)[0], 0, 0.0))
         runs: list[tuple[float, float]] = []
-        run = detector.runtime.run
-
-        def timed_run(tensor: Any) -> Any:
-            t0 = time.perf_counter()
-            out = run(tensor)
-            runs.append((t0, time.perf_counter()))
-            return out
-
-        detector.runtime.run = timed_run
+        detector.on_inference = lambda t0, t1: runs.append((t0, t1))
         pipeline.run()
         runs = runs[3:]  # warmed up
         gap = statistics.median(b[0] - a[1] for a, b in itertools.pairwise(runs))
@@ -696,8 +688,8 @@ class Latency:
         self.det = det = self.pipeline.stages.detector
         self.runs: list[float] = []
         for runs in (det, getattr(det, "reference", None)):  # the check's runs are inference
-            if runs is not None and hasattr(runs, "run"):
-                runs.run = self._timed(runs.run)
+            if runs is not None and hasattr(runs, "on_inference"):
+                runs.on_inference = self._timed
         self.prepare = getattr(det, "prepare", None)
         self.pipeline.stages.robot.connect()
         self.index = 0
@@ -706,15 +698,8 @@ class Latency:
         self.prepared: list[float] = []
         self.inference: list[float] = []
 
-    def _timed(self, inner: Any) -> Any:
-        def timed(tensor: Any) -> Any:
-            t0 = time.perf_counter()
-            try:
-                return inner(tensor)
-            finally:
-                self.runs.append((time.perf_counter() - t0) * 1e3)
-
-        return timed
+    def _timed(self, t0: float, t1: float) -> None:
+        self.runs.append((t1 - t0) * 1e3)
 
     def step(self, frames: list[Any]) -> None:
         for px in frames:
