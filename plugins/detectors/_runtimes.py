@@ -22,8 +22,6 @@ if TYPE_CHECKING:
     import onnxruntime as ort
     import openvino as ov
 
-    from .yolov8_onnx import YoloV8Settings
-
 RuntimeName = Literal["onnxruntime", "openvino"]
 Precision = Literal["f32", "bf16", "f16"]
 F32 = npt.NDArray[np.float32]
@@ -125,7 +123,22 @@ def import_openvino() -> Any:
     return openvino
 
 
-def open_runtime(name: RuntimeName, path: Path, settings: YoloV8Settings) -> Runtime:
+@dataclass(frozen=True)
+class RuntimeOptions:
+    """What a runtime needs of the detector's settings (the detector builds it), so a
+    runtime knows nothing of the YAML section it came from."""
+
+    precision: Literal["auto", "f32", "bf16", "f16"]
+    input_size: tuple[int, int] | None
+    providers: tuple[str, ...]
+    intra_op_threads: int
+    inter_op_threads: int
+    graph_optimization: Literal["disable", "basic", "extended", "all"]
+    execution_mode: Literal["sequential", "parallel"]
+    allow_spinning: bool
+
+
+def open_runtime(name: RuntimeName, path: Path, settings: RuntimeOptions) -> Runtime:
     if name == "openvino":
         return OpenVinoRuntime(path, settings)
     if settings.precision not in ("auto", "f32"):
@@ -164,7 +177,7 @@ class OnnxRuntime:
 
     name: RuntimeName = "onnxruntime"
 
-    def __init__(self, path: Path, s: YoloV8Settings):
+    def __init__(self, path: Path, s: RuntimeOptions):
         import onnxruntime as ort
 
         self.settings = s
@@ -221,7 +234,7 @@ class OpenVinoRuntime:
 
     name: RuntimeName = "openvino"
 
-    def __init__(self, path: Path, s: YoloV8Settings):
+    def __init__(self, path: Path, s: RuntimeOptions):
         self.core: ov.Core = import_openvino().Core()
         capabilities = self.core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
         self.capabilities = [str(c) for c in capabilities]

@@ -39,7 +39,14 @@ from fencekit.plugin import (
     hookimpl,
 )
 
-from ._runtimes import EXPORT_HINT, OnnxRuntime, Runtime, choose_runtime, open_runtime
+from ._runtimes import (
+    EXPORT_HINT,
+    OnnxRuntime,
+    Runtime,
+    RuntimeOptions,
+    choose_runtime,
+    open_runtime,
+)
 
 log = logging.getLogger("fencekit.detector")
 
@@ -128,6 +135,19 @@ class YoloV8Settings(PluginSettings):
         description="onnxruntime worker threads busy-wait after a run (faster run, but they "
         "compete with the rest of the frame on few cores)",
     )
+
+    def runtime_options(self) -> RuntimeOptions:
+        """The settings a runtime reads (the runtimes know nothing of this section)."""
+        return RuntimeOptions(
+            self.precision,
+            self.input_size,
+            tuple(self.providers),
+            self.intra_op_threads,
+            self.inter_op_threads,
+            self.graph_optimization,
+            self.execution_mode,
+            self.allow_spinning,
+        )
 
     @field_validator("input_size")
     @classmethod
@@ -461,7 +481,7 @@ class YoloV8Detector:
         self._graph = self._read_graph(self.model_path)
         ops = None if isinstance(self._graph, str) else {n.op_type for n in self._graph.values()}
         runtime, self.runtime_reason = choose_runtime(settings.runtime, settings.precision, ops)
-        self.runtime: Runtime = open_runtime(runtime, self.model_path, settings)
+        self.runtime: Runtime = open_runtime(runtime, self.model_path, settings.runtime_options())
         where = f"detector.model: {self.model_path}"
         inp = self.runtime.inputs
         if len(inp) != 1 or not inp[0].float32:
