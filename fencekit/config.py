@@ -30,6 +30,8 @@ from pydantic import (
 
 from fencekit.contracts import show, what
 from fencekit.errors import ConfigError
+from fencekit.integrations.mqtt import MqttConfig
+from fencekit.integrations.opcua import OpcUaConfig
 from fencekit.registry import STAGE_KINDS, PluginInfo, Registry
 from fencekit.yamlfile import key_text, read_yaml_file
 
@@ -145,6 +147,15 @@ class TelemetryConfig(Section):
         None,
         description="serve the live view, /status and /metrics over HTTP ({} = the "
         "defaults); null = off",
+    )
+    mqtt: MqttConfig | None = Field(
+        None,
+        description="publish the mode, events and zone occupancy to an MQTT broker "
+        "(docs/FLEET.md); null = off",
+    )
+    opcua: OpcUaConfig | None = Field(
+        None,
+        description="serve the cell to PLCs as an OPC UA server (docs/FLEET.md); null = off",
     )
 
     @field_validator("video")
