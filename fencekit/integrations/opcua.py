@@ -310,7 +310,7 @@ class OpcUaCell(QueuedObserver):
         values: dict[str, Any] = {
             "Mode": int(decision.mode),
             "Reason": decision.reason,
-            "SpeedOverride": round(speed, 6),
+            "SpeedOverride": speed,
             "Faults": list(result.faults),
         }
         for key in self.node_ids:

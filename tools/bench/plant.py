@@ -111,9 +111,10 @@ class ClientProcess:
             self.lines.put(json.loads(line))
         self.lines.put({"event": "exit"})
 
-    def wait_for(self, event: str, timeout: float, **match: Any) -> dict[str, Any]:
+    def wait_for(self, event: str, timeout: float, since: int = 0, **match: Any) -> dict[str, Any]:
+        """The first `event` (with fields `match`) the client said at or after line `since`."""
         deadline = time.monotonic() + timeout
-        for got in self.seen:
+        for got in self.seen[since:]:
             if got["event"] == event and match.items() <= got.items():
                 return got
         while True:
