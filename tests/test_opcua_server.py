@@ -206,3 +206,67 @@ def test_a_remote_endpoint_validates_with_encryption_and_a_user_and_masks_the_pa
     config = parse_config(cell_config(tmp_path, opcua), registry)
     printed = yaml.safe_dump(config.as_dict())
     assert "horse" not in printed and "'**********'" in printed
+
+
+def test_a_secured_endpoint_takes_only_its_user_over_an_encrypted_channel(registry, tmp_path):
+    """Security policy and user as a remote endpoint needs them, served on loopback here."""
+    from asyncua import Client
+
+    from fencekit.observers import RunContext
+
+    cert, key = self_signed(tmp_path)
+    client_cert, client_key = tmp_path / "client.der", tmp_path / "client.pem"
+    from asyncua.crypto.cert_gen import setup_self_signed_certificate
+    from cryptography.x509.oid import ExtendedKeyUsageOID
+
+    asyncio.run(
+        setup_self_signed_certificate(
+            client_key,
+            client_cert,
+            "urn:fencekit:test-client",
+            "localhost",
+            [ExtendedKeyUsageOID.CLIENT_AUTH],
+            {"countryName": "DE", "organizationName": "fencekit tests"},
+        )
+    )
+    port = free_port()
+    settings = OpcUaConfig(
+        port=port,
+        security_policy="Basic256Sha256_SignAndEncrypt",
+        certificate=str(cert),
+        private_key=str(key),
+        username="plc",
+        password="correct horse battery",  # type: ignore[arg-type]
+    )
+    config = parse_config(cell_config(tmp_path, {}), registry)
+    holds: list[str] = []
+    cell = OpcUaCell(settings)
+    cell.start(RunContext(config, None, None, holds.append))  # type: ignore[arg-type]
+    url = f"opc.tcp://127.0.0.1:{port}/"
+    secure = f"Basic256Sha256,SignAndEncrypt,{client_cert},{client_key}"
+
+    async def attempt(user: str | None, password: str | None, security: bool) -> str:
+        client = Client(url, timeout=10)
+        if user is not None:
+            client.set_user(user)
+            client.set_password(password or "")
+        if security:
+            await client.set_security_string(secure)
+        try:
+            async with client:
+                idx = await client.get_namespace_index("urn:fencekit:cell")
+                await client.get_node(f"ns={idx};s=Cell").call_method(f"{idx}:RequestStop")
+                return "called"
+        except Exception as exc:
+            return type(exc).__name__
+
+    try:
+        assert asyncio.run(attempt(None, None, security=False)) != "called"  # no security
+        assert asyncio.run(attempt(None, None, security=True)) != "called"  # anonymous
+        assert asyncio.run(attempt("plc", "wrong password", security=True)) != "called"
+        assert asyncio.run(attempt("admin", "correct horse battery", security=True)) != "called"
+        assert holds == []
+        assert asyncio.run(attempt("plc", "correct horse battery", security=True)) == "called"
+        assert holds == ["opcua: RequestStop called"]
+    finally:
+        cell.close()
