@@ -270,3 +270,19 @@ def test_a_secured_endpoint_takes_only_its_user_over_an_encrypted_channel(regist
         assert holds == ["opcua: RequestStop called"]
     finally:
         cell.close()
+
+
+def test_a_server_that_cannot_listen_is_switched_off_and_the_run_goes_on(
+    tmp_path, registry, caplog
+):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        config = parse_config(cell_config(tmp_path, {"port": port}), registry)
+        (cell,) = observers_for(config)
+        pipeline = Pipeline(config, max_frames=20, observers=[cell])
+        summary = pipeline.run()
+    assert summary["frames"] == 20
+    assert "opcua" in pipeline.observers.off, pipeline.observers.off
+    assert "start raised" in pipeline.observers.off["opcua"]
