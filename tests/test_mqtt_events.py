@@ -7,6 +7,8 @@ loopback port with a config of its own; without it the tests skip and say so.
 
 from __future__ import annotations
 
+import datetime as dt
+import ipaddress
 import json
 import logging
 import os
@@ -49,11 +51,12 @@ class Broker:
     """A real mosquitto on 127.0.0.1:`port`, as root if the test runs as root (`user root`:
     otherwise it drops to the mosquitto user, which cannot read the test's tmp files)."""
 
-    def __init__(self, folder: Path, port: int):
+    def __init__(self, folder: Path, port: int, secured: list[str] | None = None):
         self.port = port
         self.conf = folder / "mosquitto.conf"
         self.log = folder / "mosquitto.log"
-        lines = [f"listener {port} 127.0.0.1", "allow_anonymous true", "persistence false"]
+        lines = [f"listener {port} 127.0.0.1", "persistence false"]
+        lines += secured if secured is not None else ["allow_anonymous true"]
         if os.geteuid() == 0:
             lines.insert(0, "user root")
         self.conf.write_text("\n".join(lines) + "\n")
@@ -111,8 +114,14 @@ class Listener:
     messages: list[Message] = field(default_factory=list)
     changed: threading.Condition = field(default_factory=threading.Condition)
 
+    tls: dict[str, str] | None = None
+    """With TLS and a user: {"ca_certs": ..., "username": ..., "password": ...}."""
+
     def __post_init__(self) -> None:
         self.client = paho.Client(paho.CallbackAPIVersion.VERSION2)
+        if self.tls is not None:
+            self.client.tls_set(ca_certs=self.tls["ca_certs"])
+            self.client.username_pw_set(self.tls["username"], self.tls["password"])
         self.client.on_message = self._on_message
         subscribed = threading.Event()
         self.client.on_subscribe = lambda *args: subscribed.set()
@@ -435,3 +444,102 @@ def test_the_password_is_masked_when_the_config_is_printed(registry, tmp_path):
     assert config.telemetry.mqtt is not None
     assert config.telemetry.mqtt.password is not None
     assert config.telemetry.mqtt.password.get_secret_value() == "hunter2-but-longer"
+
+
+def tls_files(folder: Path) -> tuple[Path, Path, Path]:
+    """A CA and a server certificate it signed for 127.0.0.1 (PEM), and the server's key."""
+    pytest.importorskip("cryptography", reason="cryptography makes the test's certificates")
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    def name(common: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common)])
+
+    now = dt.datetime.now(dt.UTC)
+    ca_key, key = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
+    ca = (
+        x509.CertificateBuilder()
+        .subject_name(name("fencekit test CA"))
+        .issuer_name(name("fencekit test CA"))
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=1))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )
+    server = (
+        x509.CertificateBuilder()
+        .subject_name(name("127.0.0.1"))
+        .issuer_name(ca.subject)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - dt.timedelta(minutes=5))
+        .not_valid_after(now + dt.timedelta(days=1))
+        .add_extension(
+            x509.SubjectAlternativeName([x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+            critical=False,
+        )
+        .sign(ca_key, hashes.SHA256())
+    )
+    paths = folder / "ca.pem", folder / "server.pem", folder / "server.key"
+    paths[0].write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    paths[1].write_bytes(server.public_bytes(serialization.Encoding.PEM))
+    paths[2].write_bytes(
+        key.private_bytes(
+            serialization.Encoding.PEM,
+            serialization.PrivateFormat.PKCS8,
+            serialization.NoEncryption(),
+        )
+    )
+    return paths
+
+
+def test_over_tls_with_a_user_the_cell_publishes_and_a_wrong_password_is_refused(
+    tmp_path, registry, caplog
+):
+    if not MOSQUITTO.exists():
+        pytest.skip(
+            "needs Debian's mosquitto (apt-get install mosquitto; .ci/apt-packages-plant.txt)"
+        )
+    ca, cert, key = tls_files(tmp_path)
+    passwords = tmp_path / "passwd"
+    subprocess.run(
+        ["mosquitto_passwd", "-b", "-c", str(passwords), "cell5", "a long test password"],
+        check=True,
+        capture_output=True,
+    )
+    secured = [
+        f"cafile {ca}",
+        f"certfile {cert}",
+        f"keyfile {key}",
+        "allow_anonymous false",
+        f"password_file {passwords}",
+    ]
+    broker = Broker(tmp_path, free_port(), secured)
+    broker.start()
+    prefix = "plant/cell5"
+    user = {"ca_certs": str(ca), "username": "cell5", "password": "a long test password"}
+    try:
+        listener = Listener(broker.port, prefix, tls=user)
+        mqtt = {"port": broker.port, "topic_prefix": prefix, "tls": {"ca_certs": str(ca)}}
+        mqtt |= {"username": "cell5", "password": "a long test password"}
+        config = parse_config(cell_config(tmp_path, mqtt, True, 2.0), registry)
+        Pipeline(config, observers=observers_for(config)).run()
+        listener.wait_for(lambda m: m.payload == "stopped", "stopped over TLS")
+        assert [c.json()["after"] for c in listener.on("events")][:2] == ["normal", "stop"]
+        listener.close()
+
+        caplog.set_level(logging.WARNING, logger="fencekit.mqtt")
+        mqtt["password"] = "not the password"
+        config = parse_config(cell_config(tmp_path, mqtt, True, 2.0), registry)
+        (refused,) = observers_for(config)
+        assert isinstance(refused, MqttEvents)
+        pipeline = Pipeline(config, realtime=True, observers=[refused])
+        summary = pipeline.run()
+        assert summary["frames"] == 60 and not refused.connected.is_set()
+        assert any("refused the connection" in r.getMessage() for r in caplog.records)
+    finally:
+        broker.stop()

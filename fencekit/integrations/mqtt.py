@@ -31,6 +31,7 @@ import logging
 import re
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -192,6 +193,8 @@ class MqttEvents(QueuedObserver):
         self._faults: dict[str, str] = {}
         self._zones: dict[str, int] = {}
         self._d: float | None = None
+        self._lock = threading.Lock()
+        self._backlog: deque[str] = deque(maxlen=settings.queue)
 
     def begin(self, run: RunContext) -> None:
         """Connect in paho's thread (this returns at once, broker or not)."""
@@ -271,6 +274,8 @@ class MqttEvents(QueuedObserver):
         republish = self._republish and self.connected.is_set()
         if republish:
             self._republish = False
+            with self._lock:
+                self._flush()
         if self._mode is None or self._mode[0] != decision.mode:
             before = None if self._mode is None else str(self._mode[0])
             self._event(
@@ -316,11 +321,28 @@ class MqttEvents(QueuedObserver):
                 self._publish(topic, str(len(who)), retain=True)
 
     def _event(self, body: dict[str, Any]) -> None:
-        self._publish(self.topics["events"], json.dumps(body), retain=False)
+        """Events keep their order: while the broker is away they wait here (the newest
+        `queue` of them), and go first once it is back."""
+        payload = json.dumps(body)
+        with self._lock:
+            if not self.connected.is_set():
+                if len(self._backlog) == self._backlog.maxlen:
+                    self.not_queued += 1
+                self._backlog.append(payload)
+                return
+            self._flush()
+            self._publish(self.topics["events"], payload, retain=False)
+
+    def _flush(self) -> None:
+        while self._backlog:
+            self._publish(self.topics["events"], self._backlog.popleft(), retain=False)
 
     def _publish(self, topic: str, payload: str, retain: bool) -> None:
+        """Hand a message to paho, only while connected: paho sends what it was given while
+        disconnected after what it is given once connected, out of order. The retained
+        topics need no backlog: the current state is published again on reconnecting."""
         client = self.client
-        if client is None:
+        if client is None or not self.connected.is_set():
             return
         import paho.mqtt.client as paho
 
@@ -335,7 +357,15 @@ class MqttEvents(QueuedObserver):
         if client is None:
             return
         try:
+            if not self.connected.is_set():  # a short run can end before the first connect
+                self.connected.wait(FINISH_WAIT_S)
             if self.connected.is_set():
+                with self._lock:
+                    self._flush()
+                if self._republish:  # connected after the last frame: the zones not yet sent
+                    for zone, people in self._zones.items():
+                        topic = f"{self.topics['zones']}/{_topic_level(zone)}"
+                        self._publish(topic, str(max(people, 0)), retain=True)
                 final = {"mode": "stop", "reason": "run ended", "speed": 0.0, "d": None}
                 stamp = {"frame": None, "t_capture": None, "time": round(time.time(), 6)}
                 client.publish(self.topics["mode"], json.dumps(final | stamp), qos=QOS, retain=True)
