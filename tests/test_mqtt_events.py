@@ -529,7 +529,8 @@ def test_over_tls_with_a_user_the_cell_publishes_and_a_wrong_password_is_refused
         config = parse_config(cell_config(tmp_path, mqtt, True, 2.0), registry)
         Pipeline(config, observers=observers_for(config)).run()
         listener.wait_for(lambda m: m.payload == "stopped", "stopped over TLS")
-        assert [c.json()["after"] for c in listener.on("events")][:2] == ["normal", "stop"]
+        events = [c.json()["after"] for c in listener.on("events")]
+        assert events[:2] == ["normal", "stop"], listener.topics()
         listener.close()
 
         caplog.set_level(logging.WARNING, logger="fencekit.mqtt")

@@ -353,7 +353,7 @@ class MqttEvents(QueuedObserver):
     def finish(self) -> None:
         """A clean exit: the retained mode reads STOP (the run's final command) and `stopped`
         reaches the broker if it can, then disconnect."""
-        client, self.client = self.client, None
+        client = self.client
         if client is None:
             return
         try:
@@ -374,6 +374,7 @@ class MqttEvents(QueuedObserver):
             client.disconnect()
         finally:
             client.loop_stop()
+            self.client = None
         if self.not_queued:
             log.warning(
                 "mqtt: %d messages dropped while %s:%d was away (queue %d)",
