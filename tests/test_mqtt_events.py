@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,13 +27,15 @@ import pytest
 import yaml
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
+from hypothesis.stateful import RuleBasedStateMachine, rule, run_state_machine_as_test
 
 from fencekit.config import parse_config
 from fencekit.errors import ConfigError
 from fencekit.integrations import observers_for
 from fencekit.integrations.mqtt import MqttConfig, MqttEvents
 from fencekit.observers import RunContext
-from fencekit.pipeline import Pipeline
+from fencekit.pipeline import FrameResult, Pipeline
+from fencekit.types import Decision, Detection, Frame, Mode, RobotState, ZoneHit
 
 paho = pytest.importorskip("paho.mqtt.client", reason="the mqtt extra (paho-mqtt) is not installed")
 
@@ -544,3 +547,86 @@ def test_over_tls_with_a_user_the_cell_publishes_and_a_wrong_password_is_refused
         assert any("refused the connection" in r.getMessage() for r in caplog.records)
     finally:
         broker.stop()
+
+
+FAULTS = ["detector raised ValueError: bad", "source stalled for 0.3 s", "robot: timeout"]
+
+
+def frame_result(index: int, mode: Mode, faults: list[str], zone: str | None) -> FrameResult:
+    person = Detection(300.0, 100.0, 340.0, 300.0, 0.9)
+    hits = [] if zone is None else [ZoneHit(person, zone, Mode.STOP)]
+    return FrameResult(
+        Frame(None, index, index / 30),  # type: ignore[arg-type]
+        index / 30,
+        [person] if zone else [],
+        hits,
+        Decision(mode, f"{mode} for {index} frames"),
+        None,
+        RobotState(t=index / 30),
+        faults,
+    )
+
+
+class Publisher(RuleBasedStateMachine):
+    """Any sequence of frames (modes, faults, people in zones) through a publisher connected
+    to the real broker: the events chain (each `before` is the last `after`), one per change,
+    in order, and the retained zones end at the last frame's counts."""
+
+    port = 0
+    listener: Listener
+    config: Any = None
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.prefix = f"machine/{uuid.uuid4().hex[:8]}"
+        self.observer = MqttEvents(MqttConfig(port=self.port, topic_prefix=self.prefix))
+        self.observer.start(Holds().context(self.config))
+        self.frames = 0
+        self.modes: list[tuple[str | None, str]] = []
+        self.faults: list[set[str]] = [set()]
+        self.zones: dict[str, int] = {}
+        self.last: Mode | None = None
+
+    @rule(
+        mode=st.sampled_from(list(Mode)),
+        faults=st.lists(st.sampled_from(FAULTS), max_size=2, unique=True),
+        zone=st.sampled_from([None, "critical", "attention-left"]),
+    )
+    def frame(self, mode: Mode, faults: list[str], zone: str | None) -> None:
+        self.observer.observe(frame_result(self.frames, mode, faults, zone))
+        self.frames += 1
+        if mode != self.last:
+            self.modes.append((None if self.last is None else str(self.last), str(mode)))
+            self.last = mode
+        if set(faults) != self.faults[-1]:
+            self.faults.append(set(faults))
+        for name in set(self.zones) | ({zone} if zone else set()):
+            self.zones[name] = int(name == zone)
+
+    def teardown(self) -> None:
+        self.observer.close()
+        mine = self.prefix + "/"
+        self.listener.wait_for(
+            lambda m: m.topic == mine + "available" and m.payload == "stopped", "stopped"
+        )
+        events = [m.json() for m in self.listener.messages if m.topic == mine + "events"]
+        assert [(e["before"], e["after"]) for e in events if e["type"] == "mode"] == self.modes
+        seen = [set(e["after"]) for e in events if e["type"] == "fault"]
+        assert [set(), *seen] == self.faults
+        assert [e["frame"] for e in events] == sorted(e["frame"] for e in events)
+        for name, people in self.zones.items():
+            counts = [m.payload for m in self.listener.messages if m.topic == f"{mine}zones/{name}"]
+            assert counts[-1] == str(people), (name, counts)
+        assert self.observer.dropped == 0 and self.observer.failed is None
+
+
+def test_any_sequence_of_frames_publishes_chained_ordered_events(broker, registry):
+    Publisher.port = broker.port
+    Publisher.listener = Listener(broker.port, "machine")
+    Publisher.config = parse_config(cell_config(Path("/nonexistent"), {}, False, 1.0), registry)
+    try:
+        run_state_machine_as_test(
+            Publisher, settings=settings(max_examples=12, stateful_step_count=25, deadline=None)
+        )
+    finally:
+        Publisher.listener.close()
