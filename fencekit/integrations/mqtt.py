@@ -198,7 +198,12 @@ class MqttEvents(QueuedObserver):
 
     def begin(self, run: RunContext) -> None:
         """Connect in paho's thread (this returns at once, broker or not)."""
-        import paho.mqtt.client as paho
+        try:
+            import paho.mqtt.client as paho
+        except ImportError:
+            raise RuntimeError(
+                "telemetry.mqtt needs paho-mqtt: pip install 'fencekit[mqtt]'"
+            ) from None
 
         s = self.settings
         client = paho.Client(

@@ -170,6 +170,7 @@ class OpcUaCell(QueuedObserver):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._server: Any = None
         self._ready: Future[None] = Future()
+        self._abandoned = threading.Event()
         self._stopped: asyncio.Event | None = None
         self._server_thread: threading.Thread | None = None
         self._written: dict[str, Any] = {}
@@ -190,9 +191,9 @@ class OpcUaCell(QueuedObserver):
         try:
             self._ready.result(timeout=START_WAIT_S)
         except FutureTimeout:
-            raise RuntimeError(
-                f"the OPC UA server did not start within {START_WAIT_S:g} s"
-            ) from None
+            self._abandoned.set()  # it stops as soon as it has started, if it ever does
+            why = f"the OPC UA server did not start within {START_WAIT_S:g} s"
+            raise RuntimeError(why) from None
         log.info("opcua: serving the cell at %s", self.settings.endpoint)
 
     @property
@@ -201,7 +202,11 @@ class OpcUaCell(QueuedObserver):
 
     async def _run_server(self, zones: list[str]) -> None:
         try:
-            from asyncua import Server, ua
+            try:
+                from asyncua import Server, ua
+            except ImportError:
+                why = "telemetry.opcua needs asyncua: pip install 'fencekit[opcua]'"
+                raise RuntimeError(why) from None
 
             s = self.settings
             server = Server(user_manager=cast(Any, _OneUser(s.username, s.password)))
@@ -221,6 +226,9 @@ class OpcUaCell(QueuedObserver):
             await server.start()
         except BaseException as exc:
             self._ready.set_exception(exc)
+            return
+        if self._abandoned.is_set():
+            await server.stop()
             return
         self._loop = asyncio.get_running_loop()
         self._server = server
