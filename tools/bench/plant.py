@@ -362,6 +362,7 @@ def bench(changes: int, period: float) -> dict[str, Any]:
             "date": dt.date.today().isoformat(),
             "cpu": cpu_name(),
             "cores": os.cpu_count(),
+            "load": [round(x, 2) for x in os.getloadavg()],
             "changes": len(decided),
             "frames": pipeline.stats.frames,
             "opcua_latency_ms": _stats(_pairs(decided, ua_seen[1:])),
@@ -395,10 +396,10 @@ def report(result: dict[str, Any], command: str) -> str:
     rendered = "\n".join(table)
     return f"""# Plant integrations: decision-to-client latency and per-frame cost, {result["date"]}
 
-Measured by `{command}` (tools/bench/plant.py) on {result["cpu"]} ({result["cores"]} cores,
-shared with other work while it ran). {result["frames"]} frames at {FPS:g} fps, paced, with
-{result["changes"]} mode changes; a real mosquitto and an asyncua client in another process
-attached the whole time.
+Measured by `{command}` (tools/bench/plant.py) on {result["cpu"]}
+({result["cores"]} cores, load average {result["load"]} at the end: shared with other work).
+{result["frames"]} frames at {FPS:g} fps, paced, with {result["changes"]} mode changes; a real
+mosquitto and an asyncua client in another process attached the whole time.
 
 {rendered}
 
@@ -411,7 +412,8 @@ default would sample every 50 ms) and the MQTT subscriber stamp `time.time()` on
 and the n-th decided change is matched with the n-th change of the same value the client saw.
 `observe()` is timed around each integration's call on the control thread; its work (JSON,
 paho, asyncua's writes and subscriptions) runs on their own threads, which still share the
-two cores and the GIL with the loop.
+two cores and the GIL with the loop. `put_nowait` itself never waits for the consumer, so a
+max far above the p90 is one frame where the control thread waited for the GIL.
 """
 
 
