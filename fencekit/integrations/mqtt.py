@@ -210,6 +210,7 @@ class MqttEvents(QueuedObserver):
             paho.CallbackAPIVersion.VERSION2, client_id=s.client_name, clean_session=True
         )
         client.enable_logger(logging.getLogger("fencekit.mqtt.paho"))
+        client.suppress_exceptions = True  # a callback that raises is logged; the link goes on
         client.will_set(self.topics["available"], "offline", qos=QOS, retain=True)
         if s.username is not None:
             secret = s.password.get_secret_value() if s.password is not None else None
