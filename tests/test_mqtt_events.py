@@ -229,28 +229,31 @@ def test_mode_changes_faults_and_zones_arrive_and_a_clean_exit_leaves_stop_and_s
     late.close()
 
 
-def test_a_sigkilled_fencekit_reads_offline_within_the_keepalive_bound_and_mode_is_retained(
-    tmp_path, broker
-):
-    prefix = "plant/cell2"
-    keepalive = 2
+def start_cell_process(tmp_path: Path, broker: Broker, prefix: str, keepalive: int):
+    """`fencekit run --realtime` of a long empty scene, publishing under `prefix`."""
     config = tmp_path / "cell.yaml"
     mqtt = {"port": broker.port, "topic_prefix": prefix, "keepalive_s": keepalive}
     config.write_text(yaml.safe_dump(cell_config(tmp_path, mqtt, False, 600.0)))
-    proc = subprocess.Popen(
+    return subprocess.Popen(
         [sys.executable, "-m", "fencekit", "-q", "run", "--realtime", str(config)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )
+
+
+def test_a_sigkilled_fencekit_reads_offline_within_the_keepalive_bound_and_mode_is_retained(
+    tmp_path, broker
+):
+    prefix, keepalive = "plant/cell2", 2
+    proc = start_cell_process(tmp_path, broker, prefix, keepalive)
     try:
         watcher = Listener(broker.port, prefix)
         watcher.wait_for(lambda m: m.topic.endswith("/mode"), "a mode from the running cell")
         late = Listener(broker.port, prefix)  # connects while the cell runs
         mode = late.wait_for(lambda m: m.topic.endswith("/mode") and m.retain, "retained mode")
         assert mode.json()["mode"] == "normal" and mode.json()["d"] == 5.0
-        assert (
-            late.wait_for(lambda m: m.topic.endswith("/available"), "available").payload == "online"
-        )
+        available = late.wait_for(lambda m: m.topic.endswith("/available"), "available")
+        assert available.payload == "online" and available.retain
         late.close()
         proc.send_signal(signal.SIGKILL)
         proc.wait(WAIT_S)
@@ -260,11 +263,32 @@ def test_a_sigkilled_fencekit_reads_offline_within_the_keepalive_bound_and_mode_
         assert offline.topic == f"{prefix}/available"
         watcher.close()
         after = Listener(broker.port, prefix)
-        assert (
-            after.wait_for(lambda m: m.topic.endswith("/available"), "available").payload
-            == "offline"
-        )
+        available = after.wait_for(lambda m: m.topic.endswith("/available"), "available")
+        assert available.payload == "offline" and available.retain
         after.close()
+    finally:
+        proc.kill()
+        proc.communicate()
+
+
+def test_a_sigterm_ends_fencekit_with_stopped_and_a_retained_stop(tmp_path, broker):
+    prefix = "plant/cell6"
+    proc = start_cell_process(tmp_path, broker, prefix, 2)
+    try:
+        watcher = Listener(broker.port, prefix)
+        watcher.wait_for(lambda m: m.topic.endswith("/mode"), "a mode from the running cell")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(WAIT_S) == 0, proc.communicate()[1]
+        watcher.wait_for(lambda m: m.payload == "stopped", "stopped")
+        watcher.close()
+        after = Listener(broker.port, prefix)
+        available = after.wait_for(lambda m: m.topic.endswith("/available"), "available")
+        assert available.payload == "stopped" and available.retain
+        mode = after.wait_for(lambda m: m.topic.endswith("/mode"), "the retained mode")
+        assert mode.json()["mode"] == "stop" and mode.json()["reason"] == "run ended"
+        after.close()
+        commands = [r["command"] for r in robot_log(tmp_path) if "command" in r]
+        assert commands[-1]["mode"] == "stop"
     finally:
         proc.kill()
         proc.communicate()
