@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from fencekit.config import parse_config
 from fencekit.errors import ConfigError
 from fencekit.integrations import observers_for
-from fencekit.integrations.opcua import OpcUaCell, OpcUaConfig
+from fencekit.integrations.opcua import VARIABLES, OpcUaCell, OpcUaConfig
 from fencekit.pipeline import Pipeline
 from fencekit.types import Decision, Mode
 
@@ -77,7 +77,8 @@ def test_a_client_in_another_process_sees_mode_change_and_request_stop_holds_the
         assert ready["children"] == [
             "Faults", "Heartbeat", "Mode", "Reason", "RequestStop", "SpeedOverride", "Zones"
         ]  # fmt: skip
-        assert ready["write"] in ("BadUserAccessDenied", "BadNotWritable"), ready
+        refused = ("BadUserAccessDenied", "BadNotWritable")
+        assert all(ready["writes"][name] in refused for name in VARIABLES), ready
         client.wait_for("subscribed", WAIT_S)
         first = len(client.seen)  # what came before is the value at subscription time
         gate.set()

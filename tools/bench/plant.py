@@ -62,12 +62,21 @@ async def _client(url: str, period_ms: float) -> None:
         cell = client.get_node(f"ns={idx};s=Cell")
         children = [(await child.read_browse_name()).Name for child in await cell.get_children()]
         mode = client.get_node(f"ns={idx};s=Cell.Mode")
-        try:
-            await mode.write_value(ua.DataValue(ua.Variant(0, ua.VariantType.Int32)))
-            write = "Good"
-        except ua.UaStatusCodeError as exc:
-            write = type(exc).__name__
-        say(event="ready", children=sorted(children), write=write)
+        attempts = {
+            "Mode": ua.Variant(0, ua.VariantType.Int32),
+            "Reason": ua.Variant("released", ua.VariantType.String),
+            "SpeedOverride": ua.Variant(1.0, ua.VariantType.Double),
+            "Heartbeat": ua.Variant(7, ua.VariantType.UInt32),
+            "Faults": ua.Variant([], ua.VariantType.String),
+        }
+        writes = {}
+        for name, value in attempts.items():  # a client that tries to release the cell
+            try:
+                await client.get_node(f"ns={idx};s=Cell.{name}").write_value(ua.DataValue(value))
+                writes[name] = "Good"
+            except ua.UaStatusCodeError as exc:
+                writes[name] = type(exc).__name__
+        say(event="ready", children=sorted(children), writes=writes)
         subscription = await client.create_subscription(period_ms, Changes())
         await subscription.subscribe_data_change(mode, sampling_interval=ua.Double(0.0))
         say(event="subscribed")
