@@ -34,7 +34,8 @@ from fencekit.errors import ConfigError
 from fencekit.integrations import observers_for
 from fencekit.integrations.mqtt import MqttConfig, MqttEvents
 from fencekit.observers import RunContext
-from fencekit.pipeline import FrameResult, Pipeline
+from fencekit.pipeline import Pipeline
+from fencekit.results import FrameResult
 from fencekit.types import Decision, Detection, Frame, Mode, RobotState, ZoneHit
 
 paho = pytest.importorskip("paho.mqtt.client", reason="the mqtt extra (paho-mqtt) is not installed")
@@ -325,7 +326,7 @@ def test_an_inbound_release_is_refused_and_logged_and_a_stop_holds_the_arm_in_st
             )
             for n in range(1, 5)
         ]
-        assert refusals and not pipeline.holds
+        assert refusals and not pipeline.gate.holds
         refused = [r for r in caplog.records if "refused command" in r.getMessage()]
         assert len(refused) == 4, [r.getMessage() for r in caplog.records]
         assert all(r.levelno == logging.WARNING for r in refused)
@@ -356,7 +357,7 @@ def test_an_inbound_release_is_refused_and_logged_and_a_stop_holds_the_arm_in_st
         pipeline.request_stop("test over")
         run.join(WAIT_S)
         listener.close()
-    assert pipeline.holds == (f"mqtt: stop command from {prefix}/set",)
+    assert pipeline.gate.holds == (f"mqtt: stop command from {prefix}/set",)
     records = robot_log(tmp_path)
     halt = next(i for i, r in enumerate(records) if "stop held" in r.get("halt", ""))
     assert all(r["command"]["mode"] == "stop" for r in records[halt:] if "command" in r)

@@ -87,11 +87,11 @@ def test_a_client_in_another_process_sees_mode_change_and_request_stop_holds_the
         assert entered["source"] is not None  # stamped when fencekit published it
         left = client.seen.index(entered)
         client.wait_for("mode", WAIT_S, since=left, value=int(Mode.NORMAL))  # person gone
-        assert not pipeline.holds
+        assert not pipeline.gate.holds
         sent = len(client.seen)
         client.send("stop")
         client.wait_for("called", WAIT_S, since=sent)
-        assert pipeline.holds == ("opcua: RequestStop called",)
+        assert pipeline.gate.holds == ("opcua: RequestStop called",)
         client.wait_for("mode", WAIT_S, since=sent, value=int(Mode.STOP))
         held_at = pipeline.stats.frames
         while pipeline.stats.frames < held_at + 15 and run.is_alive():
@@ -122,7 +122,7 @@ def test_speed_override_is_zero_exactly_in_stop_and_never_above_the_decision(
     registry, tmp_path_factory, mode, speed, faults
 ):
     from fencekit.observers import RunContext
-    from fencekit.pipeline import FrameResult
+    from fencekit.results import FrameResult
     from fencekit.types import Frame, RobotState
 
     config = parse_config(cell_config(Path("/nonexistent"), {}), registry)

@@ -20,6 +20,10 @@ def observers_for(config: Config) -> list[FrameObserver]:
     """The observers the config's `telemetry` section names, built (none opened yet)."""
     observers: list[FrameObserver] = []
     telemetry = config.telemetry
+    if telemetry.metrics is not None:
+        from fencekit.integrations.metrics import MetricsObserver
+
+        observers.append(MetricsObserver(config))
     if telemetry.mqtt is not None:
         from fencekit.integrations.mqtt import MqttEvents
 

@@ -46,7 +46,7 @@ if TYPE_CHECKING:
     import paho.mqtt.client as paho
 
     from fencekit.observers import RunContext
-    from fencekit.pipeline import FrameResult
+    from fencekit.results import FrameResult
 
 log = logging.getLogger("fencekit.mqtt")
 

@@ -50,7 +50,7 @@ from fencekit.types import Mode
 
 if TYPE_CHECKING:
     from fencekit.observers import RunContext
-    from fencekit.pipeline import FrameResult
+    from fencekit.results import FrameResult
 
 log = logging.getLogger("fencekit.opcua")
 
