@@ -369,10 +369,12 @@ class Pipeline:
     def _stop_halter(self, halter: threading.Thread) -> None:
         """The loop is over: the stop thread ends (a halt it is sending finishes first), so
         nothing reaches the robot or the audit log after the final STOP and the end. A stop
-        request the loop saw before the stop thread did is halted for here, before that STOP."""
+        request or a held stop the loop saw before the stop thread did is halted for here,
+        before that STOP."""
         self._stop_thread_off = True
         if halter.is_alive():
             halter.join(timeout=2 * SEND_WAIT_S)
+        self._halt_for_holds()
         self._halt_for_stop_request()
 
     def _halt_on_stop(self) -> None:
