@@ -30,6 +30,7 @@ from pydantic import (
 
 from fencekit.contracts import show, what
 from fencekit.errors import ConfigError
+from fencekit.integrations.mcap import McapConfig
 from fencekit.registry import STAGE_KINDS, PluginInfo, Registry
 from fencekit.yamlfile import key_text, read_yaml_file
 
@@ -196,6 +197,9 @@ class TelemetryConfig(Section):
         None,
         description="serve Prometheus /metrics on a port of its own, without the web page "
         "({} = 127.0.0.1:9108); null = off",
+    )
+    mcap: McapConfig | None = Field(
+        None, description="record the run to an MCAP file for Foxglove (fencekit[foxglove])"
     )
 
     @field_validator("video")

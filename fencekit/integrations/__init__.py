@@ -22,4 +22,8 @@ def observers_for(config: Config) -> list[FrameObserver]:
         from fencekit.integrations.metrics import MetricsObserver
 
         observers.append(MetricsObserver(config))
+    if config.telemetry.mcap is not None:
+        from fencekit.integrations.mcap import McapRecorder
+
+        observers.append(McapRecorder(config.telemetry.mcap))
     return observers

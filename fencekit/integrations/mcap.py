@@ -1,0 +1,540 @@
+"""An MCAP recording of a run, for Foxglove (`telemetry.mcap: run.mcap`, pip extra `foxglove`).
+
+Why: the people who run cells look at recordings in Foxglove; a `.mcap` of a fencekit run shows
+there what the live page shows (the camera image, the zones, the boxes with their track ids, the
+mode banner) beside every frame's event, d*, the commands, the faults and the stage timings, on
+one timeline.
+
+Written by `McapRecorder`, a `QueuedObserver`: the control thread only puts each frame's result
+on a bounded queue (a frame the recorder has no room for is dropped and counted, never waited
+for); JPEG encoding, annotation building and writing happen on the recorder's own thread, at a
+lower CPU priority. A recorder that fails (a full disk, an unwritable path) is logged once and
+switched off, and the run decides exactly as it would without it.
+
+The library, foxglove-sdk, is imported only when a run opens a recording.
+
+Time: every message of a frame has the same log time, the frame's capture time
+(`Frame.t_capture`, on the pipeline's clock) in nanoseconds plus one offset fixed for the
+whole run, so that intervals between frames are exactly the pipeline's:
+
+- a live source's stamps are `time.monotonic()`: the offset is wall time minus monotonic time
+  when the recording opened, so log times are the wall-clock times of capture;
+- a replay whose stamps are already on the Unix epoch (at least `EPOCH_STAMP_S`, e.g. a bag's
+  `header.stamp`): offset 0, log times are the stamps;
+- a replay whose timeline starts near 0 (a video file, a scenario): the offset is the wall time
+  the recording opened, so the run shows at the date it was replayed and no stamp is 0 (Foxglove
+  treats a zero header timestamp as unset).
+
+The offset and the rule chosen are in the file's metadata record `fencekit.time`; the counts of
+frames written and dropped in `fencekit.recording`. The images' and the annotations' header
+timestamps equal the log time (Foxglove's Image panel pairs them by it).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from fencekit.observers import QueuedObserver
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from fencekit.observers import RunContext
+    from fencekit.pipeline import FrameResult
+
+log = logging.getLogger("fencekit.mcap")
+
+EPOCH_STAMP_S = 1e9
+"""A replay stamp at least this large (2001-09-09) is taken to be on the Unix epoch already."""
+PREFIX = "/fencekit"
+ZONE_ALPHA = 0.28
+"""How opaque a zone's fill is (the live view's tint)."""
+
+
+class McapConfig(BaseModel):
+    """`telemetry.mcap`: a path (`run.mcap`), or a mapping with the options below."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    path: str = Field(description="the .mcap file to write (replaced if it exists)")
+    jpeg_quality: int = Field(80, ge=10, le=100, description="JPEG quality of the images")
+    queue: int = Field(
+        32,
+        ge=1,
+        le=1024,
+        description="frames waiting for the recorder before further ones are dropped (each "
+        "holds its image: 32 frames of 1280x720 are about 90 MB)",
+    )
+    compression: Literal["zstd", "lz4", "none"] = Field(
+        "zstd", description="compression of the file's chunks"
+    )
+    flush_s: float = Field(
+        1.0,
+        gt=0,
+        le=3600,
+        description="seconds of the run's time between flushes to the file (a crash loses at "
+        "most this much; a write error is seen within it)",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _path_alone(cls, data: Any) -> Any:
+        return {"path": data} if isinstance(data, str) else data
+
+    @field_validator("path")
+    @classmethod
+    def _mcap_suffix(cls, path: str) -> str:
+        if Path(path).suffix.lower() != ".mcap":
+            raise ValueError(f"must end in .mcap, got {path!r}")
+        return path
+
+
+# JSON schemas of the JSON channels: titled, so the file names them (fencekit.FrameEvent ...).
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "events": {
+        "title": "fencekit.FrameEvent",
+        "type": "object",
+        "description": "the frame's event, as fencekit's JSON-lines events file has it",
+    },
+    "d_star": {
+        "title": "fencekit.MoveDuration",
+        "type": "object",
+        "properties": {
+            "frame": {"type": "integer"},
+            "t": {"type": "number"},
+            "mode": {"type": "string"},
+            "d": {
+                "type": ["number", "null"],
+                "description": "d* of the last move; null after STOP",
+            },
+        },
+    },
+    "commands": {
+        "title": "fencekit.Command",
+        "type": "object",
+        "description": "a command sent to the robot (on the frames that sent one)",
+    },
+    "faults": {
+        "title": "fencekit.Faults",
+        "type": "object",
+        "properties": {
+            "frame": {"type": "integer"},
+            "t": {"type": "number"},
+            "faults": {"type": "array", "items": {"type": "string"}},
+        },
+    },
+    "timings": {
+        "title": "fencekit.StageTimings",
+        "type": "object",
+        "properties": {
+            "frame": {"type": "integer"},
+            "t": {"type": "number"},
+            "ms": {"type": "object", "additionalProperties": {"type": "number"}},
+        },
+    },
+}
+
+
+class _FailingFile:
+    """The file the writer writes to: remembers the first OSError (the SDK itself only logs
+    write errors, per message), so the recorder can raise it and be switched off."""
+
+    def __init__(self, path: str):
+        self.file: IO[bytes] = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self.failure: OSError | None = None
+
+    def write(self, data: bytes | bytearray) -> int:
+        return self._guarded(self.file.write, data)
+
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        return self._guarded(self.file.seek, offset, whence)  # a seek flushes: it can fail
+
+    def tell(self) -> int:
+        return self._guarded(self.file.tell)
+
+    def flush(self) -> None:
+        self._guarded(self.file.flush)
+
+    def close(self) -> None:
+        try:
+            self.file.close()
+        except OSError as exc:
+            self.failure = self.failure or exc
+
+    def _guarded(self, call: Any, *args: Any) -> Any:
+        try:
+            return call(*args)
+        except OSError as exc:
+            self.failure = self.failure or exc
+            raise
+
+
+class _QuietAfterFailure(logging.Filter):
+    """Drops the SDK's per-message 'error logging message' warnings once the file has failed:
+    the recorder says it once, itself."""
+
+    def __init__(self, sink: _FailingFile):
+        super().__init__()
+        self.sink = sink
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return self.sink.failure is None
+
+
+class McapRecorder(QueuedObserver):
+    """Writes every frame's result to an MCAP file, on its own thread (see the module doc)."""
+
+    name = "mcap"
+
+    def __init__(self, config: McapConfig):
+        super().__init__(capacity=config.queue)
+        self.config = config
+        self.offset_ns: int | None = None
+        self.time_rule = ""
+        self._wall_at_open_ns = 0
+        self._mono_at_open_ns = 0
+        self._sink: _FailingFile | None = None
+        self._writer: Any = None
+        self._context: Any = None
+        self._channels: dict[str, Any] = {}
+        self._zones: dict[tuple[int, int], list[Any]] = {}
+        self._d: float | None = None
+        self._next_flush: float | None = None
+        self._filter: _QuietAfterFailure | None = None
+        self._niced = False
+
+    # --- the control thread, once ----------------------------------------------------
+    def begin(self, run: RunContext) -> None:
+        # foxglove, and what the recorder's thread uses, imported here (before the first
+        # frame) so that the thread's first frame does not spend the queue's room on imports
+        import cv2  # noqa: F401
+        import foxglove
+        import foxglove.channels
+        import foxglove.messages
+        from foxglove.mcap import MCAPCompression, MCAPWriteOptions
+
+        import fencekit.pipeline
+        import fencekit.views.hub
+        import fencekit.views.overlay  # noqa: F401
+
+        self._wall_at_open_ns = time.time_ns()
+        self._mono_at_open_ns = time.monotonic_ns()
+        compression = {"zstd": MCAPCompression.Zstd, "lz4": MCAPCompression.Lz4, "none": None}
+        options = MCAPWriteOptions(
+            compression=compression[self.config.compression], profile="", compression_threads=0
+        )
+        self._context = foxglove.Context()
+        sink = _FailingFile(self.config.path)
+        try:
+            self._writer = foxglove.open_mcap(sink, context=self._context, writer_options=options)
+        except BaseException:
+            sink.close()
+            raise
+        self._sink = sink
+        self._filter = _QuietAfterFailure(sink)
+        logging.getLogger("foxglove.log_sink_set").addFilter(self._filter)
+        log.info("recording the run to %s", self.config.path)
+
+    # --- the recorder's thread -------------------------------------------------------
+    def handle(self, result: FrameResult) -> None:
+        if not self._niced:
+            from fencekit.views.hub import lower_priority
+
+            lower_priority()
+            self._niced = True
+        frame = result.frame
+        ns = self._log_time(frame.t_capture)
+        cameras = result.cameras or {"main": frame}
+        for k, (name, camera_frame) in enumerate(cameras.items()):
+            self._camera(result, name, camera_frame, k == 0, ns)
+        self._json(result, ns)
+        self._check()
+        t = frame.t_capture
+        if self._next_flush is None or t >= self._next_flush or not math.isfinite(t):
+            if self._next_flush is not None:
+                self._writer.flush()
+                self._check()
+            self._next_flush = t + self.config.flush_s if math.isfinite(t) else None
+
+    def finish(self) -> None:
+        try:
+            if self._writer is not None and self.failed is None:
+                self._writer.write_metadata("fencekit.time", self._time_metadata())
+                self._writer.write_metadata(
+                    "fencekit.recording",
+                    {"frames_written": str(self.handled), "frames_dropped": str(self.dropped)},
+                )
+                self._writer.close()
+                self._check()
+        finally:
+            if self.failed is not None and self._writer is not None:
+                try:
+                    self._writer.close()
+                except Exception as exc:  # the failure is already logged, once
+                    log.debug("closing the failed recording: %s", exc)
+            if self._sink is not None:
+                self._sink.close()
+            if self._filter is not None:
+                logging.getLogger("foxglove.log_sink_set").removeFilter(self._filter)
+        if self.failed is None:
+            log.info(
+                "recorded %d frames to %s%s",
+                self.handled,
+                self.config.path,
+                f" ({self.dropped} dropped: the recorder fell behind)" if self.dropped else "",
+            )
+
+    def _check(self) -> None:
+        """Raise the file's first write error (the SDK only logs it)."""
+        if self._sink is not None and self._sink.failure is not None:
+            raise self._sink.failure
+
+    def _log_time(self, t_capture: float) -> int:
+        if self.offset_ns is None:
+            assert self.run is not None
+            if self.run.source.live:
+                self.offset_ns = self._wall_at_open_ns - self._mono_at_open_ns
+                self.time_rule = "live: t_capture (monotonic) + (wall - monotonic at open)"
+            elif t_capture >= EPOCH_STAMP_S:
+                self.offset_ns = 0
+                self.time_rule = "replay on the Unix epoch: t_capture as it is"
+            else:
+                self.offset_ns = self._wall_at_open_ns
+                self.time_rule = "replay from near 0: t_capture + wall time at open"
+        return log_time_ns(t_capture, self.offset_ns)
+
+    def _time_metadata(self) -> dict[str, str]:
+        return {"offset_ns": str(self.offset_ns or 0), "rule": self.time_rule or "no frame"}
+
+    def _channel(self, key: str, make: Any) -> Any:
+        channel = self._channels.get(key)
+        if channel is None:
+            channel = self._channels[key] = make()
+        return channel
+
+    def _camera(self, result: FrameResult, name: str, frame: Any, first: bool, ns: int) -> None:
+        import cv2
+        from foxglove.channels import CompressedImageChannel, ImageAnnotationsChannel
+        from foxglove.messages import CompressedImage, ImageAnnotations, Timestamp
+
+        stamp = Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
+        pixels = frame.pixels
+        data = b""
+        if getattr(pixels, "ndim", 0) == 3 and pixels.shape[0] > 0 and pixels.shape[1] > 0:
+            ok, jpeg = cv2.imencode(
+                ".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality]
+            )
+            data = jpeg.tobytes() if ok else b""
+        image = self._channel(
+            f"image:{name}",
+            lambda: CompressedImageChannel(f"{PREFIX}/camera/{name}/image", context=self._context),
+        )
+        image.log(
+            CompressedImage(timestamp=stamp, frame_id=name, data=data, format="jpeg"),
+            log_time=ns,
+        )
+        points, texts = [], []
+        if first and data:
+            zones = self._zone_annotations(pixels, stamp)
+            points += [z for z, _ in zones]
+            texts += [t for _, t in zones]
+        boxes, labels = _people(result, name, stamp)
+        points += boxes
+        texts += labels
+        texts += _banner(result, self._d_now(result), stamp, pixels)
+        annotations = self._channel(
+            f"annotations:{name}",
+            lambda: ImageAnnotationsChannel(
+                f"{PREFIX}/camera/{name}/annotations", context=self._context
+            ),
+        )
+        annotations.log(ImageAnnotations(timestamp=stamp, points=points, texts=texts), log_time=ns)
+
+    def _zone_annotations(self, pixels: np.ndarray, stamp: Any) -> list[Any]:
+        """The zoner's layout for this frame size, as (outline, name) annotations; asked
+        once per size (a layout that breaks its contract is logged, and no zones drawn)."""
+        from fencekit.contracts import check_layout
+
+        h, w = pixels.shape[:2]
+        if (w, h) not in self._zones:
+            assert self.run is not None
+            try:
+                layout = check_layout(self.run.zoner.layout(w, h))
+            except Exception as exc:
+                log.warning("zones not recorded for %dx%d: the zoner's layout(): %s", w, h, exc)
+                layout = []
+            self._zones[w, h] = sorted(layout, key=lambda z: z.level)
+        return [_zone(z, stamp) for z in self._zones[w, h]]
+
+    def _d_now(self, result: FrameResult) -> float | None:
+        if result.command is not None:
+            self._d = result.command.duration
+        return self._d
+
+    def _json(self, result: FrameResult, ns: int) -> None:
+        from foxglove import Channel
+
+        from fencekit.pipeline import frame_event
+
+        frame = result.frame
+        t = round(result.now, 6)
+        timings = {k: v for k, v in result.timings_ms.items() if k != "events"}
+        messages: dict[str, dict[str, Any] | None] = {
+            # what the events file has: its timings are taken before the sink's own
+            "events": frame_event(result, timings),
+            "d_star": {
+                "frame": frame.index,
+                "t": t,
+                "mode": str(result.decision.mode),
+                "d": self._d_now(result),
+            },
+            "commands": result.command.as_dict() if result.command is not None else None,
+            "faults": {"frame": frame.index, "t": t, "faults": list(result.faults)},
+            "timings": {
+                "frame": frame.index,
+                "t": t,
+                "ms": {k: round(v, 4) for k, v in result.timings_ms.items()},
+            },
+        }
+        for kind, message in messages.items():
+            if message is None:
+                continue
+            channel = self._channel(
+                kind,
+                lambda kind=kind: Channel(
+                    f"{PREFIX}/{kind}", schema=SCHEMAS[kind], context=self._context
+                ),
+            )
+            channel.log(json.dumps(message, separators=(",", ":")).encode(), log_time=ns)
+
+
+def log_time_ns(t_capture: float, offset_ns: int) -> int:
+    """A frame's MCAP log time: its capture time in ns plus the run's offset, never below 0
+    (a stamp that is not finite, which the pipeline refuses as a fault, is put at the offset)."""
+    stamp = round(t_capture * 1e9) if math.isfinite(t_capture) else 0
+    return max(0, min(stamp + offset_ns, 2**64 - 1))
+
+
+def _rgba(mode: Any, alpha: float = 1.0) -> Any:
+    from foxglove.messages import Color
+
+    from fencekit.views.overlay import COLOURS
+
+    b, g, r = COLOURS[mode]
+    return Color(r=r / 255, g=g / 255, b=b / 255, a=alpha)
+
+
+def _zone(zone: Any, stamp: Any) -> tuple[Any, Any]:
+    from foxglove.messages import Point2, PointsAnnotation, PointsAnnotationType, TextAnnotation
+
+    points = [Point2(x=float(x), y=float(y)) for x, y in zone.polygon]
+    outline = PointsAnnotation(
+        timestamp=stamp,
+        type=PointsAnnotationType.LineLoop,
+        points=points,
+        outline_color=_rgba(zone.level),
+        fill_color=_rgba(zone.level, ZONE_ALPHA),
+        thickness=2.0,
+    )
+    x = float(min(p[0] for p in zone.polygon)) + 6
+    y = float(min(p[1] for p in zone.polygon)) + 20
+    name = TextAnnotation(
+        timestamp=stamp,
+        position=Point2(x=x, y=y),
+        text=f"{zone.name} ({zone.level})",
+        font_size=14.0,
+        text_color=_rgba(zone.level),
+        background_color=_rgba(zone.level, 0.0),
+    )
+    return outline, name
+
+
+def _people(result: FrameResult, camera: str, stamp: Any) -> tuple[list[Any], list[Any]]:
+    """Each of the camera's boxes in the colour of the strictest zone it is in, labelled with
+    its class, score and track id."""
+    from foxglove.messages import Point2, PointsAnnotation, PointsAnnotationType, TextAnnotation
+
+    from fencekit.types import Mode
+
+    levels: dict[int, Mode] = {}
+    for hit in result.hits:
+        key = id(hit.detection)
+        levels[key] = max(levels.get(key, Mode.NORMAL), hit.level)
+    boxes, labels = [], []
+    for k, d in enumerate(result.detections):
+        if result.camera_of and k < len(result.camera_of) and result.camera_of[k] != camera:
+            continue
+        level = levels.get(id(d), Mode.NORMAL)
+        corners = [(d.x1, d.y1), (d.x2, d.y1), (d.x2, d.y2), (d.x1, d.y2)]
+        boxes.append(
+            PointsAnnotation(
+                timestamp=stamp,
+                type=PointsAnnotationType.LineLoop,
+                points=[Point2(x=float(x), y=float(y)) for x, y in corners],
+                outline_color=_rgba(level),
+                thickness=3.0,
+            )
+        )
+        text = f"{d.label} {d.score:.2f}"
+        if d.track_id is not None:
+            text += f" #{d.track_id}"
+        if d.origin != "seen":
+            text += f" ({d.origin})"
+        labels.append(
+            TextAnnotation(
+                timestamp=stamp,
+                position=Point2(x=float(d.x1), y=max(float(d.y1) - 4, 14.0)),
+                text=text,
+                font_size=14.0,
+                text_color=_white(),
+                background_color=_rgba(level),
+            )
+        )
+    return boxes, labels
+
+
+def _banner(result: FrameResult, d: float | None, stamp: Any, pixels: Any) -> list[Any]:
+    """The mode banner and its reason, and a line with d* and the first faults."""
+    from foxglove.messages import Color, Point2, TextAnnotation
+
+    from fencekit.types import Mode
+
+    mode = result.decision.mode
+    height = int(pixels.shape[0]) if getattr(pixels, "ndim", 0) == 3 else 720
+    size = max(12.0, height / 24)
+    ink = Color(r=0, g=0, b=0, a=1) if mode == Mode.SLOW else _white()
+    facts = f"d* {d:.2f} s" if d is not None else "d* -"
+    facts += f"   frame {result.frame.index}   t {result.now:.2f} s"
+    lines = [
+        TextAnnotation(
+            timestamp=stamp,
+            position=Point2(x=8.0, y=8.0 + size),
+            text=f"{mode.name}  {result.decision.reason}",
+            font_size=size,
+            text_color=ink,
+            background_color=_rgba(mode),
+        ),
+        TextAnnotation(
+            timestamp=stamp,
+            position=Point2(x=8.0, y=16.0 + 2 * size),
+            text=facts + "".join(f"\nFAULT {f}" for f in result.faults[:3]),
+            font_size=size * 0.6,
+            text_color=_white(),
+            background_color=Color(r=0, g=0, b=0, a=0.6),
+        ),
+    ]
+    return lines
+
+
+def _white() -> Any:
+    from foxglove.messages import Color
+
+    return Color(r=1, g=1, b=1, a=1)
