@@ -23,16 +23,20 @@ mcap_protobuf = pytest.importorskip("mcap_protobuf.decoder", reason="needs mcap-
 
 FRAMES = 45
 WIDTH, HEIGHT, FPS = 320, 240, 30.0
-SCHEMA_NAMES = {
-    "/fencekit/camera/main/image": "foxglove.CompressedImage",
-    "/fencekit/camera/main/annotations": "foxglove.ImageAnnotations",
+JSON_SCHEMA_NAMES = {
     "/fencekit/events": "fencekit.FrameEvent",
     "/fencekit/d_star": "fencekit.MoveDuration",
     "/fencekit/commands": "fencekit.Command",
     "/fencekit/faults": "fencekit.Faults",
     "/fencekit/timings": "fencekit.StageTimings",
 }
-PER_FRAME = [t for t in SCHEMA_NAMES if t != "/fencekit/commands"]
+
+
+def schema_names(cameras: tuple[str, ...]) -> dict[str, str]:
+    """Every topic a recording of these cameras has, with its schema's name."""
+    images = {f"/fencekit/camera/{c}/image": "foxglove.CompressedImage" for c in cameras}
+    notes = {f"/fencekit/camera/{c}/annotations": "foxglove.ImageAnnotations" for c in cameras}
+    return images | notes | JSON_SCHEMA_NAMES
 
 
 def scenario(tmp: Path, mcap: Any, **telemetry: Any) -> Path:
@@ -60,7 +64,7 @@ def scenario(tmp: Path, mcap: Any, **telemetry: Any) -> Path:
         },
     }
     path = tmp / "run.yaml"
-    path.write_text(yaml.safe_dump(config))
+    path.write_text(yaml.safe_dump(config, sort_keys=False))
     return path
 
 
@@ -116,14 +120,15 @@ def check_recording(
     """Every channel, one image, annotation and event per frame, each at the frame's time,
     the events equal to the JSON-lines file's."""
     topics = recorded["topics"]
-    for topic, name in SCHEMA_NAMES.items():
-        assert topic in topics, f"{topic} missing: {sorted(topics)}"
+    names = schema_names(cameras)
+    assert set(topics) == set(names)
+    for topic, name in names.items():
         assert topics[topic]["schema"] == name
     offset = int(recorded["metadata"]["fencekit.time"]["offset_ns"])
     assert offset > 0, "a replay from 0 is placed at the wall time it was recorded"
     frames = [e["frame"] for e in jsonl]
     wanted = [round(e["t"] * 1e9) + offset for e in jsonl]
-    for topic in PER_FRAME:
+    for topic in [t for t in names if t != "/fencekit/commands"]:
         got = topics[topic]["messages"]
         assert len(got) == len(jsonl), f"{topic}: {len(got)} messages for {len(jsonl)} frames"
         # the events' t is rounded to the microsecond
@@ -173,6 +178,32 @@ def test_a_recorded_scenario_has_every_channel_for_every_frame_as_the_reader_see
     assert any(e["detections"] for e in jsonl) and any(e["mode"] == "stop" for e in jsonl)
 
 
+def test_each_of_several_cameras_has_its_images_and_its_own_boxes(tmp_path):
+    config = yaml.safe_load(
+        scenario(tmp_path, {"path": "run.mcap", "queue": 2 * FRAMES}).read_text()
+    )
+    source = config.pop("source")
+    late = {**source, "people": [{"size": [60, 150], "path": [[0.0, 160, 120], [1.5, 160, 120]]}]}
+    config["cameras"] = {"door": {"source": source}, "bench": {"source": late}}
+    path = tmp_path / "two.yaml"
+    path.write_text(yaml.safe_dump(config, sort_keys=False))
+    done = fencekit("run", str(path), cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    recorded = read_back(tmp_path / "run.mcap")
+    jsonl = events(tmp_path / "events.jsonl")
+    check_recording(recorded, jsonl, cameras=("door", "bench"))
+    for name in ("door", "bench"):
+        notes = [
+            m for _, m in recorded["topics"][f"/fencekit/camera/{name}/annotations"]["messages"]
+        ]
+        zones = 3 if name == "door" else 0  # an observer is told the first camera's zoner only
+        for event, note in zip(jsonl, notes, strict=True):
+            boxes = [d for d in event["detections"] if d["camera"] == name]
+            assert len(note.points) == zones + len(boxes)
+        images = recorded["topics"][f"/fencekit/camera/{name}/image"]["messages"]
+        assert {m.frame_id for _, m in images} == {name}
+
+
 def decisions(tmp: Path) -> list[tuple[Any, ...]]:
     """Each frame's decision and command (the times each stage took are not decisions)."""
     return [(e["frame"], e["t"], e["mode"], e["reason"], e["command"]) for e in events(tmp)]
@@ -213,7 +244,7 @@ def test_the_shared_video_is_recorded_frame_for_frame_with_the_real_model(tmp_pa
         },
     }
     path = tmp_path / "video.yaml"
-    path.write_text(yaml.safe_dump(config))
+    path.write_text(yaml.safe_dump(config, sort_keys=False))
     done = fencekit("run", str(path), "--max-frames", "20", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     jsonl = events(tmp_path / "events.jsonl")
