@@ -43,7 +43,7 @@ def footage(video: Path | None) -> list[np.ndarray]:
     import cv2
 
     capture = cv2.VideoCapture(str(video))
-    frames = []
+    frames: list[np.ndarray] = []
     try:
         while len(frames) < FOOTAGE_FRAMES:
             ok, pixels = capture.read()
