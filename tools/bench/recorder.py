@@ -100,7 +100,7 @@ def control_times(
     return loop[warm:], observe[warm:], counts
 
 
-def run(frames: int, rounds: int, video: Path | None) -> dict[str, Any]:
+def run(frames: int, rounds: int, video: Path | None, compression: str = "zstd") -> dict[str, Any]:
     """Without and with in alternating rounds; the loop's verdict is the median of the paired
     differences of round p50s, so the load other programs put on the machine cancels out."""
     without: list[float] = []
@@ -112,7 +112,7 @@ def run(frames: int, rounds: int, video: Path | None) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp)
         config = scene_config(frames, workdir)
-        recording = McapConfig(path=str(workdir / "run.mcap"))
+        recording = McapConfig(path=str(workdir / "run.mcap"), compression=compression)
         pictures = footage(video)
         for _ in range(rounds):
             round_off, _, _ = control_times(config, None, pictures)
@@ -138,6 +138,7 @@ def run(frames: int, rounds: int, video: Path | None) -> dict[str, Any]:
         "frames_dropped": dropped,
         "recorder_failures": failures,
         "file_bytes_per_round": size,
+        "compression": compression,
         "pixels": f"{video.name} at {WIDTH}x{HEIGHT}" if pictures and video else "the scene's",
         "within_budget": observe_p50 <= BUDGET_MS and delta <= BUDGET_MS,
     }
@@ -150,8 +151,9 @@ def main() -> None:
     parser.add_argument(
         "--video", type=Path, default=SHARED_VIDEO, help="footage whose frames are recorded"
     )
+    parser.add_argument("--compression", default="zstd", choices=["zstd", "lz4", "none"])
     args = parser.parse_args()
-    result = run(args.frames, args.rounds, args.video)
+    result = run(args.frames, args.rounds, args.video, args.compression)
     print(json.dumps(result, indent=2))
     off, on, obs = result["without"], result["with"], result["observe"]
     print(
