@@ -6,10 +6,14 @@ line, and the run decides exactly as it does without it."""
 
 from __future__ import annotations
 
+import base64
 import json
 import os
+import struct
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -260,6 +264,9 @@ def test_the_shared_video_is_recorded_frame_for_frame_with_the_real_model(tmp_pa
         ({"path": "a.mcap", "queue": 0}, "telemetry.mcap.queue: "),
         ({"path": "a.mcap", "jpg": 80}, "telemetry.mcap.jpg: unknown key"),
         ({"path": "a.mcap", "compression": "gzip"}, "telemetry.mcap.compression: "),
+        ({}, "telemetry.mcap: set path (a file), live (the WebSocket server) or both"),
+        ({"live": {"host": "0.0.0.0"}}, "telemetry.mcap.live.host: '0.0.0.0' is not a loopback"),
+        ({"live": {"port": 70000}}, "telemetry.mcap.live.port: "),
     ],
 )
 def test_a_bad_recorder_setting_is_one_line_naming_its_yaml_path(tmp_path, mcap, line):
@@ -280,3 +287,85 @@ def test_the_plain_path_form_records_and_the_core_never_imports_foxglove_for_it(
         "import fencekit.pipeline, fencekit.integrations"
     )
     assert "foxglove" not in top_level(loaded) and "mcap" not in top_level(loaded)
+
+
+def listening_addresses(port: int) -> set[str]:
+    """The local IPv4 addresses a TCP socket listens on at `port` (from /proc/net/tcp)."""
+    found = set()
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        local, state = line.split()[1], line.split()[3]
+        address, hex_port = local.split(":")
+        if state == "0A" and int(hex_port, 16) == port:  # LISTEN
+            found.add(".".join(str(b) for b in reversed(bytes.fromhex(address))))
+    return found
+
+
+def test_the_live_server_serves_the_same_channels_on_loopback_to_an_independent_client(tmp_path):
+    """foxglove-sdk's WebSocket server, read by the `websockets` package speaking the Foxglove
+    WebSocket protocol itself: the advertised schemas, then each frame's messages as they
+    happen, stamped as in the file."""
+    from mcap.records import Schema
+    from websockets.sync.client import connect
+
+    from fencekit.cli import load
+    from fencekit.integrations import observers_for
+    from fencekit.pipeline import Pipeline
+
+    _, config = load(str(scenario(tmp_path, {"live": {"port": 0}})))
+    observers = observers_for(config)
+    (recorder,) = observers
+    pipeline = Pipeline(config, realtime=True, observers=observers)
+    run = threading.Thread(target=pipeline.run)
+    run.start()
+    try:
+        end = time.monotonic() + 60
+        while recorder.server is None and run.is_alive() and time.monotonic() < end:
+            time.sleep(0.01)
+        port = recorder.server.port
+        assert listening_addresses(port) == {"127.0.0.1"}
+        url = f"ws://127.0.0.1:{port}"
+        received: dict[str, list[tuple[int, bytes]]] = {}
+        with connect(url, subprotocols=["foxglove.sdk.v1"], open_timeout=30) as ws:
+            channels: dict[int, dict[str, Any]] = {}
+            while len(channels) < len(schema_names(("main",))):
+                message = ws.recv(timeout=30)
+                if isinstance(message, str) and json.loads(message)["op"] == "advertise":
+                    channels |= {c["id"]: c for c in json.loads(message)["channels"]}
+            advertised = {c["topic"]: c["schemaName"] for c in channels.values()}
+            assert advertised == schema_names(("main",))
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "subscribe",
+                        "subscriptions": [{"id": k, "channelId": k} for k in channels],
+                    }
+                )
+            )
+            while len(received.get("/fencekit/events", [])) < 10:
+                message = ws.recv(timeout=30)
+                if isinstance(message, bytes):
+                    opcode, subscription, stamp = struct.unpack_from("<BIQ", message)
+                    assert opcode == 1  # message data
+                    topic = channels[subscription]["topic"]
+                    received.setdefault(topic, []).append((stamp, message[13:]))
+    finally:
+        run.join(60)
+    jsonl = {e["frame"]: e for e in events(tmp_path / "events.jsonl")}
+    live_events = [(t, json.loads(data)) for t, data in received["/fencekit/events"]]
+    offset = recorder.offset_ns
+    for stamp, event in live_events:
+        assert event == jsonl[event["frame"]]
+        assert abs(stamp - (round(event["t"] * 1e9) + offset)) <= 1000
+    image_channel = next(c for c in channels.values() if c["topic"].endswith("/image"))
+    schema = Schema(
+        id=1,
+        name=image_channel["schemaName"],
+        encoding=image_channel["schemaEncoding"],
+        data=base64.b64decode(image_channel["schema"]),
+    )
+    decode = mcap_protobuf.DecoderFactory().decoder_for("protobuf", schema)
+    assert decode is not None
+    for stamp, data in received["/fencekit/camera/main/image"]:
+        image = decode(data)
+        assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
+        assert stamp_ns(image) == stamp > 0

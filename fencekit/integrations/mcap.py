@@ -11,6 +11,11 @@ for); JPEG encoding, annotation building and writing happen on the recorder's ow
 lower CPU priority. A recorder that fails (a full disk, an unwritable path) is logged once and
 switched off, and the run decides exactly as it would without it.
 
+With `live`, the same channels are served as they happen through foxglove-sdk's WebSocket
+server (Foxglove: Open connection, Foxglove WebSocket, ws://127.0.0.1:8765), on loopback only:
+that server cannot ask a client for a token, so serving other machines is refused. The file
+may then be left out (`path: null`); without a file or a client, no image is encoded.
+
 The library, foxglove-sdk, is imported only when a run opens a recording.
 
 Time: every message of a frame has the same log time, the frame's capture time
@@ -59,12 +64,44 @@ ZONE_ALPHA = 0.28
 """How opaque a zone's fill is (the live view's tint)."""
 
 
+class LiveConfig(BaseModel):
+    """`telemetry.mcap.live`: the same channels, live, through foxglove-sdk's WebSocket server.
+
+    Loopback only: that server has no authentication (no token can be asked of a client), so
+    serving other machines is refused rather than left open; tunnel to it instead."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    host: str = Field("127.0.0.1", min_length=1, description="a loopback address to listen on")
+    port: int = Field(8765, ge=0, le=65535, description="TCP port; 0 = any free port")
+
+    @field_validator("host")
+    @classmethod
+    def _loopback_only(cls, host: str) -> str:
+        from fencekit.config import WebConfig
+
+        if not WebConfig.is_loopback(host):
+            raise ValueError(
+                f"{host!r} is not a loopback address; foxglove-sdk's WebSocket server has no "
+                "authentication, so it serves this machine only (from another, tunnel to it: "
+                "ssh -L 8765:127.0.0.1:8765 THIS-HOST)"
+            )
+        return host
+
+
 class McapConfig(BaseModel):
     """`telemetry.mcap`: a path (`run.mcap`), or a mapping with the options below."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    path: str = Field(description="the .mcap file to write (replaced if it exists)")
+    path: str | None = Field(
+        None, description="the .mcap file to write (replaced if it exists); null = no file"
+    )
+    live: LiveConfig | None = Field(
+        None,
+        description="also serve the channels live to Foxglove over WebSocket, on loopback "
+        "({} = the defaults: 127.0.0.1:8765); null = off",
+    )
     jpeg_quality: int = Field(80, ge=10, le=100, description="JPEG quality of the images")
     queue: int = Field(
         32,
@@ -91,10 +128,16 @@ class McapConfig(BaseModel):
 
     @field_validator("path")
     @classmethod
-    def _mcap_suffix(cls, path: str) -> str:
-        if Path(path).suffix.lower() != ".mcap":
+    def _mcap_suffix(cls, path: str | None) -> str | None:
+        if path is not None and Path(path).suffix.lower() != ".mcap":
             raise ValueError(f"must end in .mcap, got {path!r}")
         return path
+
+    @model_validator(mode="after")
+    def _somewhere(self) -> McapConfig:
+        if self.path is None and self.live is None:
+            raise ValueError("set path (a file), live (the WebSocket server) or both")
+        return self
 
 
 # JSON schemas of the JSON channels: titled, so the file names them (fencekit.FrameEvent ...).
@@ -210,6 +253,8 @@ class McapRecorder(QueuedObserver):
         self._next_flush: float | None = None
         self._filter: _QuietAfterFailure | None = None
         self._niced = False
+        self.server: Any = None
+        """foxglove-sdk's WebSocket server, when `live` asks for it (`server.port`)."""
 
     # --- the control thread, once ----------------------------------------------------
     def begin(self, run: RunContext) -> None:
@@ -232,16 +277,29 @@ class McapRecorder(QueuedObserver):
             compression=compression[self.config.compression], profile="", compression_threads=0
         )
         self._context = foxglove.Context()
-        sink = _FailingFile(self.config.path)
-        try:
-            self._writer = foxglove.open_mcap(sink, context=self._context, writer_options=options)
-        except BaseException:
-            sink.close()
-            raise
-        self._sink = sink
-        self._filter = _QuietAfterFailure(sink)
-        logging.getLogger("foxglove.log_sink_set").addFilter(self._filter)
-        log.info("recording the run to %s", self.config.path)
+        if self.config.path is not None:
+            sink = _FailingFile(self.config.path)
+            try:
+                self._writer = foxglove.open_mcap(
+                    sink, context=self._context, writer_options=options
+                )
+            except BaseException:
+                sink.close()
+                raise
+            self._sink = sink
+            self._filter = _QuietAfterFailure(sink)
+            logging.getLogger("foxglove.log_sink_set").addFilter(self._filter)
+            log.info("recording the run to %s", self.config.path)
+        if self.config.live is not None:
+            live = self.config.live
+            try:
+                self.server = foxglove.start_server(
+                    name="fencekit", host=live.host, port=live.port, context=self._context
+                )
+            except BaseException:
+                self._close_file()
+                raise
+            log.info("live for Foxglove on ws://%s:%d", live.host, self.server.port)
 
     # --- the recorder's thread -------------------------------------------------------
     def handle(self, result: FrameResult) -> None:
@@ -258,6 +316,8 @@ class McapRecorder(QueuedObserver):
         self._json(result, ns)
         self._check()
         t = frame.t_capture
+        if self._writer is None:
+            return
         if self._next_flush is None or t >= self._next_flush or not math.isfinite(t):
             if self._next_flush is not None:
                 self._writer.flush()
@@ -275,22 +335,29 @@ class McapRecorder(QueuedObserver):
                 self._writer.close()
                 self._check()
         finally:
-            if self.failed is not None and self._writer is not None:
-                try:
-                    self._writer.close()
-                except Exception as exc:  # the failure is already logged, once
-                    log.debug("closing the failed recording: %s", exc)
-            if self._sink is not None:
-                self._sink.close()
-            if self._filter is not None:
-                logging.getLogger("foxglove.log_sink_set").removeFilter(self._filter)
-        if self.failed is None:
+            self._close_file()
+            if self.server is not None:
+                self.server.stop()
+        if self.failed is None and self.config.path is not None:
             log.info(
                 "recorded %d frames to %s%s",
                 self.handled,
                 self.config.path,
                 f" ({self.dropped} dropped: the recorder fell behind)" if self.dropped else "",
             )
+
+    def _close_file(self) -> None:
+        """Close the writer after a failure (already logged, once) and the file; never raises."""
+        if self.failed is not None and self._writer is not None:
+            try:
+                self._writer.close()
+            except Exception as exc:
+                log.debug("closing the failed recording: %s", exc)
+        if self._sink is not None:
+            self._sink.close()
+        if self._filter is not None:
+            logging.getLogger("foxglove.log_sink_set").removeFilter(self._filter)
+            self._filter = None
 
     def _check(self) -> None:
         """Raise the file's first write error (the SDK only logs it)."""
@@ -328,21 +395,23 @@ class McapRecorder(QueuedObserver):
         stamp = Timestamp(ns // 1_000_000_000, ns % 1_000_000_000)
         pixels = frame.pixels
         data = b""
-        if getattr(pixels, "ndim", 0) == 3 and pixels.shape[0] > 0 and pixels.shape[1] > 0:
-            ok, jpeg = cv2.imencode(
-                ".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality]
-            )
-            data = jpeg.tobytes() if ok else b""
         image = self._channel(
             f"image:{name}",
             lambda: CompressedImageChannel(f"{PREFIX}/camera/{name}/image", context=self._context),
         )
+        listened = image.has_sinks()  # a live server without a client: nothing to encode for
+        usable = getattr(pixels, "ndim", 0) == 3 and pixels.shape[0] > 0 and pixels.shape[1] > 0
+        if listened and usable:
+            ok, jpeg = cv2.imencode(
+                ".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY, self.config.jpeg_quality]
+            )
+            data = jpeg.tobytes() if ok else b""
         image.log(
             CompressedImage(timestamp=stamp, frame_id=name, data=data, format="jpeg"),
             log_time=ns,
         )
         points, texts = [], []
-        if first and data:
+        if first and usable:
             zones = self._zone_annotations(pixels, stamp)
             points += [z for z, _ in zones]
             texts += [t for _, t in zones]
