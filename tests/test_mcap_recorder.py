@@ -369,3 +369,20 @@ def test_the_live_server_serves_the_same_channels_on_loopback_to_an_independent_
         image = decode(data)
         assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
         assert stamp_ns(image) == stamp > 0
+
+
+def test_a_live_port_already_taken_is_one_line_and_leaves_no_file(tmp_path):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        mcap = {"path": "run.mcap", "live": {"port": port}}
+        done = fencekit("run", str(scenario(tmp_path, mcap)), cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "observer mcap is off for this run" in lines[0], lines
+    assert "Address already in use" in lines[0]
+    assert not (tmp_path / "run.mcap").exists()
+    assert len(events(tmp_path / "events.jsonl")) == FRAMES

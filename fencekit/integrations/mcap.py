@@ -277,29 +277,32 @@ class McapRecorder(QueuedObserver):
             compression=compression[self.config.compression], profile="", compression_threads=0
         )
         self._context = foxglove.Context()
+        if self.config.live is not None:  # first: a port already taken leaves no file behind
+            live = self.config.live
+            self.server = foxglove.start_server(
+                name="fencekit", host=live.host, port=live.port, context=self._context
+            )
+            log.info("live for Foxglove on ws://%s:%d", live.host, self.server.port)
         if self.config.path is not None:
-            sink = _FailingFile(self.config.path)
+            try:
+                sink = _FailingFile(self.config.path)
+            except BaseException:
+                if self.server is not None:
+                    self.server.stop()
+                raise
             try:
                 self._writer = foxglove.open_mcap(
                     sink, context=self._context, writer_options=options
                 )
             except BaseException:
                 sink.close()
+                if self.server is not None:
+                    self.server.stop()
                 raise
             self._sink = sink
             self._filter = _QuietAfterFailure(sink)
             logging.getLogger("foxglove.log_sink_set").addFilter(self._filter)
             log.info("recording the run to %s", self.config.path)
-        if self.config.live is not None:
-            live = self.config.live
-            try:
-                self.server = foxglove.start_server(
-                    name="fencekit", host=live.host, port=live.port, context=self._context
-                )
-            except BaseException:
-                self._close_file()
-                raise
-            log.info("live for Foxglove on ws://%s:%d", live.host, self.server.port)
 
     # --- the recorder's thread -------------------------------------------------------
     def handle(self, result: FrameResult) -> None:
