@@ -7,7 +7,9 @@ line, and the run decides exactly as it does without it."""
 from __future__ import annotations
 
 import base64
+import gc
 import json
+import logging
 import os
 import struct
 import subprocess
@@ -17,9 +19,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import hypothesis
 import pytest
 import yaml
 from conftest import modules_loaded_by, shared_path, top_level
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 pytest.importorskip("foxglove", reason="needs the foxglove extra: pip install 'fencekit[foxglove]'")
 mcap_reader = pytest.importorskip("mcap.reader", reason="needs the mcap reader (foxglove extra)")
@@ -386,3 +391,87 @@ def test_a_live_port_already_taken_is_one_line_and_leaves_no_file(tmp_path):
     assert "Address already in use" in lines[0]
     assert not (tmp_path / "run.mcap").exists()
     assert len(events(tmp_path / "events.jsonl")) == FRAMES
+
+
+@pytest.fixture(scope="module")
+def small_disk(tmp_path_factory):
+    """A real tmpfs of 256 KiB, mounted for these tests (skipped where mounting is not allowed)."""
+    mount = tmp_path_factory.mktemp("tmpfs")
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)],
+        capture_output=True,
+        text=True,
+    )
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", str(mount)], check=True)
+
+
+class Complaints(logging.Handler):
+    """Every warning and error logged while installed (on the root logger)."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(f"{record.name}: {record.getMessage()}")
+
+    def __enter__(self) -> Complaints:
+        logging.getLogger().addHandler(self)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        logging.getLogger().removeHandler(self)
+
+
+def run_in_process(config_path: Path) -> Any:
+    from fencekit.cli import load
+    from fencekit.integrations import observers_for
+    from fencekit.pipeline import Pipeline
+
+    _, config = load(str(config_path))
+    observers = observers_for(config)
+    Pipeline(config, observers=observers).run()
+    return observers
+
+
+@settings(max_examples=10, deadline=None)
+@given(room=st.integers(0, 48 * 1024))
+@example(room=0)
+@example(room=256 * 1024)
+def test_whenever_the_disk_fills_the_recorder_is_off_with_one_line_and_decisions_do_not_change(
+    tmp_path_factory, small_disk, room
+):
+    """The disk fills at any point of the run (`room` bytes were left on it): the recorder
+    either finishes (a readable file with every frame) or is off with one line, and every
+    decision and command is the one the run makes without it."""
+    tmp = tmp_path_factory.mktemp("full")
+    plain = tmp / "plain"
+    plain.mkdir()
+    run_in_process(scenario(plain, None))
+    filler = small_disk / "filler"
+    free = os.statvfs(small_disk).f_bavail * os.statvfs(small_disk).f_frsize
+    filler.write_bytes(bytes(max(free - room, 0)))
+    target = small_disk / "run.mcap"
+    try:
+        with Complaints() as logged:
+            (recorder,) = run_in_process(scenario(tmp, {"path": str(target), "queue": 2 * FRAMES}))
+            recorder._writer = None
+            gc.collect()  # a writer the recorder left open would complain when collected
+        complaints = logged.lines
+        hypothesis.event("the disk filled" if complaints else "the recorder finished")
+        if not complaints:
+            assert recorder.failed is None
+            check_recording(read_back(target), events(tmp / "events.jsonl"))
+        else:  # while recording, or while finishing the file
+            assert len(complaints) == 1, complaints
+            assert "mcap failed" in complaints[0] and "No space left" in complaints[0]
+    finally:
+        filler.unlink()
+        target.unlink(missing_ok=True)
+    assert decisions(tmp / "events.jsonl") == decisions(plain / "events.jsonl")
+    assert (tmp / "robot.jsonl").read_text() == (plain / "robot.jsonl").read_text()

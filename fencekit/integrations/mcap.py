@@ -323,20 +323,13 @@ class McapRecorder(QueuedObserver):
             return
         if self._next_flush is None or t >= self._next_flush or not math.isfinite(t):
             if self._next_flush is not None:
-                self._writer.flush()
-                self._check()
+                self._written(self._writer.flush)
             self._next_flush = t + self.config.flush_s if math.isfinite(t) else None
 
     def finish(self) -> None:
         try:
             if self._writer is not None and self.failed is None:
-                self._writer.write_metadata("fencekit.time", self._time_metadata())
-                self._writer.write_metadata(
-                    "fencekit.recording",
-                    {"frames_written": str(self.handled), "frames_dropped": str(self.dropped)},
-                )
-                self._writer.close()
-                self._check()
+                self._written(self._end_file)
         finally:
             self._close_file()
             if self.server is not None:
@@ -348,6 +341,18 @@ class McapRecorder(QueuedObserver):
                 self.config.path,
                 f" ({self.dropped} dropped: the recorder fell behind)" if self.dropped else "",
             )
+
+    def _end_file(self) -> None:
+        """The metadata records, then the summary; closed even when a record fails (a writer
+        left open would complain again when collected)."""
+        try:
+            self._writer.write_metadata("fencekit.time", self._time_metadata())
+            self._writer.write_metadata(
+                "fencekit.recording",
+                {"frames_written": str(self.handled), "frames_dropped": str(self.dropped)},
+            )
+        finally:
+            self._writer.close()
 
     def _close_file(self) -> None:
         """Close the writer after a failure (already logged, once) and the file; never raises."""
@@ -361,6 +366,20 @@ class McapRecorder(QueuedObserver):
         if self._filter is not None:
             logging.getLogger("foxglove.log_sink_set").removeFilter(self._filter)
             self._filter = None
+
+    def _written(self, call: Any) -> None:
+        """call() on the writer; what it raises is the file's own error when there is one
+        (the SDK's says only "I/O error")."""
+        try:
+            call()
+        except Exception as exc:
+            self._check_from(exc)
+            raise
+        self._check()
+
+    def _check_from(self, exc: Exception) -> None:
+        if self._sink is not None and self._sink.failure is not None:
+            raise self._sink.failure from exc
 
     def _check(self) -> None:
         """Raise the file's first write error (the SDK only logs it)."""
