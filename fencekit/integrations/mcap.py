@@ -53,7 +53,7 @@ if TYPE_CHECKING:
     import numpy as np
 
     from fencekit.observers import RunContext
-    from fencekit.pipeline import FrameResult
+    from fencekit.results import FrameResult
 
 log = logging.getLogger("fencekit.mcap")
 
@@ -266,7 +266,7 @@ class McapRecorder(QueuedObserver):
         import foxglove.messages
         from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-        import fencekit.pipeline
+        import fencekit.results
         import fencekit.views.hub
         import fencekit.views.overlay  # noqa: F401
 
@@ -473,7 +473,7 @@ class McapRecorder(QueuedObserver):
     def _json(self, result: FrameResult, ns: int) -> None:
         from foxglove import Channel
 
-        from fencekit.pipeline import frame_event
+        from fencekit.results import frame_event
 
         frame = result.frame
         t = round(result.now, 6)
