@@ -48,9 +48,9 @@ def schema_names(cameras: tuple[str, ...]) -> dict[str, str]:
     return images | notes | JSON_SCHEMA_NAMES
 
 
-def scenario(tmp: Path, mcap: Any, **telemetry: Any) -> Path:
+def scenario(tmp: Path, mcap: Any, frames: int = FRAMES, **telemetry: Any) -> Path:
     """A person walking across the three vertical zones, with a tracker (track ids)."""
-    duration = FRAMES / FPS
+    duration = frames / FPS
     walk = [[0.0, -40, 120], [duration / 2, 340, 120], [duration, -40, 120]]
     config = {
         "source": {
@@ -316,7 +316,8 @@ def test_the_live_server_serves_the_same_channels_on_loopback_to_an_independent_
     from fencekit.integrations import observers_for
     from fencekit.pipeline import Pipeline
 
-    _, config = load(str(scenario(tmp_path, {"live": {"port": 0}})))
+    # 5 s at the camera's pace: time enough to connect and subscribe on a loaded machine
+    _, config = load(str(scenario(tmp_path, {"live": {"port": 0}}, frames=150)))
     observers = observers_for(config)
     (recorder,) = observers
     pipeline = Pipeline(config, realtime=True, observers=observers)
