@@ -30,6 +30,7 @@ from pydantic import (
 
 from fencekit.contracts import show, what
 from fencekit.errors import ConfigError
+from fencekit.integrations.mcap import McapConfig
 from fencekit.integrations.mqtt import MqttConfig
 from fencekit.integrations.opcua import OpcUaConfig
 from fencekit.registry import STAGE_KINDS, PluginInfo, Registry
@@ -207,6 +208,9 @@ class TelemetryConfig(Section):
     opcua: OpcUaConfig | None = Field(
         None,
         description="serve the cell to PLCs as an OPC UA server (docs/FLEET.md); null = off",
+    )
+    mcap: McapConfig | None = Field(
+        None, description="record the run to an MCAP file for Foxglove (fencekit[foxglove])"
     )
 
     @field_validator("video")

@@ -341,8 +341,9 @@ class Pipeline:
         return summary
 
     def _run_context(self) -> RunContext:
+        cameras = tuple((lane.camera.name, lane.camera.zoner) for lane in self.lanes)
         return RunContext(
-            self.config, self.stages.source, self.stages.zoner, self.hold_stop, self.counts
+            self.config, self.stages.source, self.stages.zoner, self.hold_stop, self.counts, cameras
         )
 
     def _retire_workers(self) -> list[str]:

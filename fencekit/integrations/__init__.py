@@ -32,6 +32,10 @@ def observers_for(config: Config) -> list[FrameObserver]:
         from fencekit.integrations.opcua import OpcUaCell
 
         observers.append(OpcUaCell(telemetry.opcua))
+    if config.telemetry.mcap is not None:
+        from fencekit.integrations.mcap import McapRecorder
+
+        observers.append(McapRecorder(config.telemetry.mcap))
     return observers
 
 
