@@ -2,7 +2,9 @@
 
 Live sources use the latest-frame policy: only the newest frame is kept and the
 ones the loop had no time for are dropped (and counted), never queued, so the
-latency is inference + overhead. Replays prefetch a few frames ahead without
+latency is inference + overhead. A read that fails (a camera lost) drops the frame
+still waiting, so the loop hears of the loss first and never decides on a frame from
+before it. Replays prefetch a few frames ahead without
 dropping any, so a replay stays deterministic. Each frame can be prepared here
 (`prepare`, e.g. the detector's letterboxing) while the loop is busy with the last.
 """
@@ -79,7 +81,9 @@ class CaptureThread:
             with self._cond:
                 if not self.latest_only:
                     self._cond.wait_for(lambda: len(self._items) < self.capacity or self._closed)
-                elif self._items and isinstance(item, Frame):
+                elif self._items and isinstance(item, Frame | BaseException):
+                    # the newest frame replaces the one waiting; a failure replaces it too:
+                    # a frame from before a loss is not decided after the loss is known
                     self.dropped += sum(isinstance(i, Frame) for i in self._items)
                     self._items.clear()
                 if self._closed:

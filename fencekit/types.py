@@ -73,9 +73,17 @@ class Detection:
 class Frame:
     """One image from a source.
 
-    `t_capture` is on the pipeline's clock (wall-monotonic for live sources, the
-    file's timeline for replays). `truth` carries ground-truth boxes when the
-    source knows them (a scenario), for simulated detectors and metrics.
+    `t_capture` is when the picture was taken, on the pipeline's clock: for a live source
+    the sensor's (or stream's) own time of the exposure mapped onto `time.monotonic()`,
+    less the camera's configured `latency_s` (the glass-to-sensor-time delay no clock
+    shows); for a replay, the file's timeline. Every frame age (the send-time bound, the
+    watchdog's freshness, the latency a tracker's horizon uses) counts from it, so a
+    frame a camera, decoder or network held is as old as it really is.
+    `t_received` is when fencekit got the frame (`time.monotonic()` after the read, for a
+    live source; for a simulation, the simulated now at which a delayed picture arrives);
+    None means "the same as t_capture" (a replay, or a source that does not say).
+    `truth` carries ground-truth boxes when the source knows them (a scenario), for
+    simulated detectors and metrics: the boxes at `t_capture`.
     `prepared` is what the detector's optional `prepare(pixels)` made of the pixels
     in the capture thread (e.g. its input tensor), or the exception it raised; None
     when it did not run. `item` names where the frame came from (an image's file name,
@@ -88,6 +96,12 @@ class Frame:
     truth: tuple[Detection, ...] | None = None
     prepared: object | None = None
     item: str | None = None
+    t_received: float | None = None
+
+    @property
+    def received(self) -> float:
+        """When fencekit got the frame: `t_received`, else `t_capture`."""
+        return self.t_capture if self.t_received is None else self.t_received
 
     @property
     def width(self) -> int:
@@ -246,12 +260,24 @@ class Source(Protocol):
     - `read()` returns the next `Frame`, or None at the end of a finite source (never None
       for a live one: a live source that cannot deliver raises, and is reopened).
     - `Frame.pixels` is an HxWx3 uint8 BGR array with H, W >= 1; anything else is a fault.
-    - `Frame.index` increases; `Frame.t_capture` is on the pipeline's clock:
-      `time.monotonic()` when the frame was captured for a `live` source, the recording's
-      timeline for a replay (seconds from the start for a video, the recorded `header.stamp`
-      for a bag). A frame older than `safety.max_frame_age_s` when its command would be sent
-      is a fault; in a replay, a stamp before the last one or further after it than the
+    - `Frame.index` increases; `Frame.t_capture` is on the pipeline's clock: for a `live`
+      source, when the picture was taken, on `time.monotonic()`: the sensor's or stream's
+      own time of the exposure where the camera has a clock (an RTSP stream's RTP time
+      through its RTCP sender reports, a V4L2 driver's buffer time), else the time of the
+      read, and in both cases less the configured `latency_s`; for a replay, the recording's
+      timeline (seconds from the start for a video, the recorded `header.stamp` for a
+      bag). `Frame.t_received` is when fencekit got it (`time.monotonic()` after the read).
+      A frame older than `safety.max_frame_age_s` when its command would be sent is a fault,
+      and so is one stamped in the future, before the last one, or (live) with the last
+      one's stamp; in a replay, a stamp before the last one or further after it than the
       watchdog bound is a fault too.
+    - A sensor time that makes an age negative or implausibly large (a camera whose clock is
+      not synchronised) is never passed on as a fresh frame: `read()` raises, naming the
+      camera and the offset.
+    - After a loss (a read that raised), nothing the source held from before the loss may
+      come back as if fresh: it is dropped, or it carries its true sensor time.
+    - optional `status() -> dict`: a live source's `online` flag and why it is offline, for
+      events, `/status` and `/metrics`.
     - `fps` is the nominal rate (> 0), used for the watchdog default and `--realtime`.
     """
 
