@@ -87,3 +87,35 @@ def test_read_times_out_while_the_source_stalls():
     with pytest.raises(TimeoutError):
         capture.read(timeout=0.05)
     capture.close()
+
+
+class FailsAfterAFrame:
+    """A live source that gives one frame, then fails (a camera lost while a frame waits)."""
+
+    live, fps = True, 30.0
+
+    def __init__(self) -> None:
+        self.reads = 0
+
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+
+    def read(self) -> Frame | None:
+        self.reads += 1
+        if self.reads == 1:
+            return Frame(PIXELS, 0, time.monotonic())
+        raise ConnectionError("camera lost")
+
+
+def test_a_loss_drops_the_frame_still_waiting():
+    """The frame read before the loss never reaches a loop that had not taken it yet: the
+    loss comes first, and the dropped frame is counted."""
+    capture = CaptureThread(FailsAfterAFrame())
+    capture.start()
+    deadline = time.monotonic() + 5
+    while capture._thread.is_alive() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    with pytest.raises(ConnectionError, match="camera lost"):
+        capture.read(timeout=1.0)
+    assert capture.dropped == 1
+    capture.close()

@@ -13,12 +13,21 @@ import numpy as np
 import pytest
 from conftest import modules_loaded_by, shared_path
 from fencekit_plugins.sources import _probe
+from fencekit_plugins.sources._clock import (
+    FUTURE_TOLERANCE_S,
+    Backoff,
+    ntp_ns_to_monotonic,
+    sensor_stamp,
+)
+from fencekit_plugins.sources.camera import v4l2_buffer_time
 from fencekit_plugins.sources.images import ImagesSettings, ImagesSource
 from fencekit_plugins.sources.stream import StreamSettings, StreamSource
 from fencekit_plugins.sources.video import VideoSettings, VideoSource
+from hypothesis import example, given
+from hypothesis import strategies as st
 
 from fencekit.config import ConfigError, parse_config
-from fencekit.types import FencekitError
+from fencekit.types import FencekitError, StageFault
 
 FRAMES = 15
 
@@ -240,9 +249,10 @@ def test_source_plugins_import_no_cv2_until_used():
     code = (
         "import fencekit_plugins.sources.video, fencekit_plugins.sources.images, "
         "fencekit_plugins.sources.camera, fencekit_plugins.sources.stream, "
-        "fencekit_plugins.sources.scenario"
+        "fencekit_plugins.sources.scenario, fencekit_plugins.sources.rtsp"
     )
-    assert "cv2" not in modules_loaded_by(code)
+    loaded = modules_loaded_by(code)
+    assert "cv2" not in loaded and "gi" not in loaded
 
 
 @pytest.mark.parametrize("value", [True, "2", 1.0, -1, 65, None])
@@ -281,3 +291,143 @@ def test_one_decoding_thread_gives_the_same_frames_as_ffmpegs_choice():
     for one, auto in zip(frames[1], frames[0], strict=True):
         assert one is not None and auto is not None and one.t_capture == auto.t_capture
         assert np.array_equal(one.pixels, auto.pixels)
+
+
+# -- sensor time: every live source stamps when the picture was taken ------------------------
+
+
+@given(
+    received=st.floats(0, 1e6, allow_nan=False),
+    age=st.floats(-10, 100, allow_nan=False),
+    latency=st.floats(0, 5, allow_nan=False),
+    max_age=st.floats(0.01, 60, allow_nan=False),
+)
+@example(received=100.0, age=-FUTURE_TOLERANCE_S * 2, latency=0.0, max_age=5.0)
+@example(received=100.0, age=5.0 + 1e-9, latency=0.0, max_age=5.0)
+@example(received=100.0, age=0.0, latency=0.0, max_age=5.0)
+def test_a_sensor_time_is_the_capture_time_or_a_fault_naming_the_camera(
+    received, age, latency, max_age
+):
+    """A plausible sensor time, less latency_s, is the capture time (never after the read);
+    one in the future or older than max_sensor_age_s raises, naming the camera."""
+    sensor = received - age
+    age = received - sensor  # as the source sees it, after rounding
+    if age < -FUTURE_TOLERANCE_S or age > max_age:
+        with pytest.raises(StageFault, match=r"^rtsp camera X: sensor time"):
+            sensor_stamp(sensor, received, latency, "rtsp camera X", max_age)
+        return
+    t = sensor_stamp(sensor, received, latency, "rtsp camera X", max_age)
+    assert t <= received - latency + 1e-9
+    assert t == pytest.approx(min(sensor, received) - latency)
+
+
+@given(received=st.floats(0, 1e6, allow_nan=False), latency=st.floats(0, 5, allow_nan=False))
+def test_a_camera_without_a_clock_is_as_old_as_its_latency_at_the_read(received, latency):
+    assert sensor_stamp(None, received, latency, "stream X", 5.0) == received - latency
+
+
+def test_ntp_time_lands_on_the_monotonic_clock():
+    now_wall, now_mono = time.time(), time.monotonic()
+    ntp_ns = round((now_wall - 0.25 + 2_208_988_800) * 1e9)
+    assert ntp_ns_to_monotonic(ntp_ns, now_wall, now_mono) == pytest.approx(now_mono - 0.25)
+
+
+@pytest.mark.parametrize(
+    ("backend", "msec", "expected"),
+    [
+        ("V4L2", 12_345.5, 12.3455),
+        ("V4L2", 0.0, None),
+        ("V4L2", float("nan"), None),
+        ("FFMPEG", 12_345.5, None),
+        ("GSTREAMER", 1.0, None),
+    ],
+)
+def test_only_the_v4l2_backend_gives_a_buffer_time(backend, msec, expected):
+    got = v4l2_buffer_time(backend, msec)
+    assert got == (pytest.approx(expected) if expected is not None else None)
+
+
+@given(st.lists(st.sampled_from(["fail", "ok"]), max_size=30))
+def test_the_reconnect_back_off_doubles_to_its_cap_and_resets(events):
+    now = [0.0]
+    backoff = Backoff(0.5, 4.0, clock=lambda: now[0])
+    run = 0
+    for event in events:
+        if event == "fail":
+            backoff.failed()
+            run += 1
+            assert backoff.delay_s == min(0.5 * 2 ** (run - 1), 4.0)
+            assert backoff.wait_left() == pytest.approx(backoff.delay_s)
+        else:
+            backoff.succeeded()
+            run = 0
+            assert backoff.wait_left() == 0.0
+        now[0] += 0.1
+    assert backoff.delay_s <= 4.0
+
+
+def test_the_rtsp_source_refuses_to_open_inside_its_back_off():
+    """After a failed open the next one is refused at once, without touching the camera."""
+    from fencekit_plugins.sources.rtsp import RtspSettings, RtspSource
+
+    source = RtspSource(RtspSettings(url="rtsp://127.0.0.1:9/cam", reconnect_backoff_s=30))
+    source.backoff.failed()
+    refused = r"offline .* next attempt in .* \(reconnect back-off\)"
+    with pytest.raises(FencekitError, match=refused):
+        source.open()
+    assert source.status()["online"] is False and source._pipeline is None
+
+
+@pytest.mark.parametrize(
+    ("settings", "path"),
+    [
+        ({"transport": "sctp"}, "source.transport"),
+        ({"url": "http://cam/x"}, "source.url"),
+        ({"read_timeout_s": 0}, "source.read_timeout_s"),
+        ({"latency_s": -0.1}, "source.latency_s"),
+        ({"reconnect_backoff_max_s": float("inf")}, "source.reconnect_backoff_max_s"),
+    ],
+)
+def test_rtsp_settings_errors_are_one_line_naming_the_path(registry, settings, path):
+    errors = source_errors(registry, {"plugin": "rtsp", "url": "rtsp://cam/x", **settings})
+    assert len(errors) == 1 and errors[0].startswith(f"{path}: "), errors
+
+
+def test_the_rtsp_url_password_stays_out_of_logs():
+    from fencekit_plugins.sources.rtsp import RtspSettings, RtspSource, redact
+
+    assert redact("rtsp://admin:s3cret@cam:554/a") == "rtsp://admin:***@cam:554/a"
+    source = RtspSource(RtspSettings(url="rtsp://admin:s3cret@cam:554/a"))
+    assert "s3cret" not in source.description
+
+
+def test_a_stream_without_a_clock_says_so_at_start(mjpeg_url, caplog):
+    source = StreamSource(StreamSettings(url=mjpeg_url, latency_s=0.05))
+    with caplog.at_level("WARNING", logger="fencekit"):
+        source.open()
+    try:
+        frame = source.read()
+    finally:
+        source.close()
+    assert "has no sensor clock here" in caplog.text and "latency_s (0.05 s)" in caplog.text
+    assert frame.t_received is not None
+    assert frame.t_capture == pytest.approx(frame.t_received - 0.05)
+
+
+@given(latency=st.floats(0.01, 2.0, allow_nan=False), index=st.integers(0, 80))
+def test_a_scenario_frame_shows_the_scene_latency_s_before_it_arrives(latency, index):
+    """The simulated camera delay is in the frame: its capture time is latency_s before its
+    arrival, and its ground truth is the scene at the capture time."""
+    from fencekit_plugins.sources.scenario import ScenarioSettings, ScenarioSource
+
+    people = [{"size": [80, 200], "path": [[0.0, 100, 300], [3.0, 1100, 300]]}]
+    settings = ScenarioSettings(people=people, fps=30.0, latency_s=latency)
+    source = ScenarioSource(settings)
+    source.open()
+    for _ in range(index):
+        source.read()
+    frame = source.read()
+    assert frame is not None and frame.t_received == pytest.approx(index / 30.0)
+    assert frame.t_capture == pytest.approx(frame.t_received - latency)
+    assert frame.truth == source.truth_at(frame.t_capture)
+    assert frame.received - frame.t_capture == pytest.approx(latency)

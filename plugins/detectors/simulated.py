@@ -2,6 +2,12 @@
 
 It lets the experiment ask "what if the detector missed 5 % of frames, or ran
 two frames late?" without a model, a camera or a GPU.
+
+Latency: `latency_frames` hands back an older frame's boxes on the current frame, whose
+capture time is now, so the pipeline cannot see the lag (its frame age and its measured
+latency miss it, and `horizon_s: auto` with them). A camera's delay is in its frame's age
+because the frame itself is old; the simulated counterpart is the `scenario` source's
+`latency_s`, which stamps each frame when the scene it shows was true (docs/CAMERAS.md).
 """
 
 from __future__ import annotations
@@ -28,7 +34,13 @@ class SimulatedSettings(PluginSettings):
         0.0, ge=0, allow_inf_nan=False, description="std of Gaussian noise on each box edge, px"
     )
     latency_frames: int = Field(
-        0, ge=0, le=300, description="report the detections of this many frames ago"
+        0,
+        ge=0,
+        le=300,
+        description="report the detections of this many frames ago: a lag the frame's age "
+        "does not show (the frame is stamped now); for a delay the age, the send-time bound "
+        "and `horizon_s: auto` see, as they see a camera's, set the scenario source's "
+        "`latency_s` instead",
     )
     score: float = Field(0.9, gt=0, le=1, description="score of a true detection")
     fp_score: float = Field(0.7, gt=0, le=1, description="score of a false detection")

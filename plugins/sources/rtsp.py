@@ -25,9 +25,11 @@ touching the camera. `online` and `status()` say whether the camera is deliverin
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import logging
 import re
-import threading
+import sys
 import time
 from typing import Any, Literal
 
@@ -111,6 +113,8 @@ def redact(url: str) -> str:
 
 
 def _gst() -> Any:
+    """GStreamer, initialised; the first call loads it into the process."""
+    _unwind_from_libgcc()
     try:
         import gi
 
@@ -125,6 +129,21 @@ def _gst() -> Any:
     if not Gst.is_initialized():
         Gst.init(None)
     return Gst
+
+
+def _unwind_from_libgcc() -> None:
+    """Make libgcc_s, not libunwind, the process's C++ unwinder before GStreamer loads.
+
+    Debian's libgstreamer links libunwind, whose `_Unwind_Resume` then comes first in the
+    global symbol order; a C++ exception thrown and caught inside a wheel built against
+    libgcc_s (OpenVINO's, measured: building the yolov8-onnx detector on OpenVINO after an
+    RTSP pipeline had run) is then unwound by the wrong library and the process aborts.
+    Loading libgcc_s globally first keeps the usual order. Harmless where either is absent.
+    """
+    if "gi.repository.Gst" in sys.modules:
+        return
+    with contextlib.suppress(OSError):
+        ctypes.CDLL("libgcc_s.so.1", mode=ctypes.RTLD_GLOBAL)
 
 
 class RtspSource:
@@ -151,7 +170,6 @@ class RtspSource:
         self._sink: Any = None
         self._bus: Any = None
         self._pending: Frame | None = None
-        self._lock = threading.Lock()
 
     # -- the Source protocol -------------------------------------------------------------
 
@@ -363,6 +381,7 @@ class RtspSource:
         self.changed_at = time.monotonic()
 
     def _went_offline(self, cause: str) -> None:
+        cause = cause.removeprefix("source: ").removeprefix(f"{self.description}: ")
         self.backoff.failed()
         if self.online:
             self.losses += 1

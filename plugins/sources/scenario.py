@@ -135,6 +135,17 @@ class ScenarioSettings(PluginSettings):
     height: int | None = Field(None, gt=0, le=16384, description="override; default 720")
     fps: float | None = Field(None, gt=0, le=1000, allow_inf_nan=False, description="default 30")
     duration: float | None = Field(None, gt=0, allow_inf_nan=False, description="seconds")
+    latency_s: float = Field(
+        0.0,
+        ge=0,
+        le=5,
+        allow_inf_nan=False,
+        description="a simulated camera-to-detection delay, s: each frame shows the scene "
+        "latency_s before the frame's time (`t_capture` then, `t_received` the frame's "
+        "time), so the delay is in the frame's age as a real camera's is, and "
+        "`horizon_s: auto` sees it; the simulated detector's `latency_frames` is a lag the "
+        "age does not carry",
+    )
 
     @model_validator(mode="after")
     def _one_scene(self) -> ScenarioSettings:
@@ -173,6 +184,7 @@ class ScenarioSource:
 
     def __init__(self, settings: ScenarioSettings):
         self.scenario = Scenario(settings.spec())
+        self.latency_s = settings.latency_s
         self.fps = self.scenario.fps
         self.index = 0
         self._open = False
@@ -188,7 +200,13 @@ class ScenarioSource:
             return None
         t = self.index / self.fps
         s = self.scenario
-        frame = Frame(_black(s.height, s.width), self.index, t, s.boxes_at(t))
+        if self.latency_s:
+            seen = t - self.latency_s
+            frame = Frame(
+                _black(s.height, s.width), self.index, seen, s.boxes_at(seen), t_received=t
+            )
+        else:
+            frame = Frame(_black(s.height, s.width), self.index, t, s.boxes_at(t))
         self.index += 1
         return frame
 
