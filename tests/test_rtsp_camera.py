@@ -96,6 +96,34 @@ def test_reported_age_is_the_true_age(camera: CameraProcess) -> None:
     assert statistics.median(reported) >= RELAY_DELAY_S - AGE_ACCURACY_S
 
 
+def test_over_udp_the_reported_age_is_the_true_age(camera: CameraProcess) -> None:
+    """RTP over UDP (on loopback) instead of the RTSP connection: the same accuracy."""
+    errors, _ = _age_errors(_source(camera.url, transport="udp"), 20)
+    assert abs(statistics.median(errors)) <= AGE_ACCURACY_S, errors
+
+
+def test_a_camera_whose_clock_was_never_set_is_a_fault_naming_it() -> None:
+    """A server whose sender reports carry its pipeline's running time (seconds after 1900,
+    a camera without NTP): the open fails with one line naming the camera and the offset,
+    the camera is reported offline with that cause, and the next open waits its back-off."""
+    _gstreamer_or_skip()
+    cam = CameraProcess(unsynchronised=True)
+    cam.start()
+    source = _source(cam.url, open_timeout_s=10)
+    try:
+        with pytest.raises(FencekitError) as info:
+            source.open()
+    finally:
+        source.close()
+        cam.kill()
+    message = str(info.value)
+    assert message.startswith(f"source: rtsp camera {cam.url}: sensor time says the frame is ")
+    assert "not synchronised (NTP/PTP)" in message and "\n" not in message
+    status = source.status()
+    assert status["online"] is False and "not synchronised" in str(status["cause"])
+    assert status["next_attempt_in_s"] > 0
+
+
 def test_the_shared_video_is_served_and_stamped() -> None:
     """The shared footage, not re-encoded, over RTSP: every frame decodes at the file's size
     and carries a sensor time that is in the past, not older than the source allows, and

@@ -105,7 +105,21 @@ def _serve(args: argparse.Namespace) -> None:
     factory.set_launch(launch)
     factory.set_shared(False)
 
-    def configure(_factory: object, media: object) -> None:
+    def unsynchronised(media: Any) -> None:
+        """The server's RTCP sender reports on its pipeline's running time, not wall time: a
+        camera whose clock was never set (its NTP time is seconds after 1900)."""
+        elements = media.get_element().get_parent().iterate_recurse()
+        while True:
+            result, element = elements.next()
+            if result != Gst.IteratorResult.OK:
+                return
+            factory = element.get_factory()
+            if factory is not None and factory.get_name() == "rtpbin":
+                Gst.util_set_object_arg(element, "ntp-time-source", "running-time")
+
+    def configure(_factory: object, media: Any) -> None:
+        if args.unsynchronised:
+            media.connect("prepared", unsynchronised)
         if args.mode != "clock":
             return
         element = media.get_element()  # type: ignore[attr-defined]
@@ -148,8 +162,11 @@ def free_port() -> int:
 class CameraProcess:
     """The RTSP server as a process that can die and come back on the same port."""
 
-    def __init__(self, mode: str = "clock", path: str = "", fps: int = 10) -> None:
+    def __init__(
+        self, mode: str = "clock", path: str = "", fps: int = 10, unsynchronised: bool = False
+    ) -> None:
         self.mode, self.path, self.fps = mode, path, fps
+        self.unsynchronised = unsynchronised
         self.port = free_port()
         self.process: subprocess.Popen[str] | None = None
 
@@ -162,6 +179,8 @@ class CameraProcess:
         args += ["--port", str(self.port), "--fps", str(self.fps), self.mode]
         if self.path:
             args += ["--path", self.path]
+        if self.unsynchronised:
+            args.insert(-1, "--unsynchronised")
         self.process = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
         assert self.process.stdout is not None
         ready, _, _ = select.select([self.process.stdout], [], [], timeout_s)
@@ -561,6 +580,7 @@ def main(argv: list[str] | None = None) -> None:
     serve.add_argument("--port", type=int, default=0)
     serve.add_argument("--fps", type=int, default=10)
     serve.add_argument("--path", default="")
+    serve.add_argument("--unsynchronised", action="store_true", help="a clock never set")
     serve.add_argument("mode", choices=["clock", "video"])
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--output", default="")
