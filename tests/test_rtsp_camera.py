@@ -124,6 +124,27 @@ def test_a_camera_whose_clock_was_never_set_is_a_fault_naming_it() -> None:
     assert status["next_attempt_in_s"] > 0
 
 
+def test_the_stream_source_drops_what_ffmpeg_buffered_at_open(camera: CameraProcess) -> None:
+    """OpenCV's FFmpeg probes for ~3 s and then hands out what it buffered meanwhile, each
+    frame reported fresh; the `stream` source drops that backlog at open, so the frames it
+    hands out are live (true age well under the open's ~3 s)."""
+    from fencekit_plugins.sources.stream import StreamSettings, StreamSource
+
+    source = StreamSource(StreamSettings(url=camera.url))
+    source.open()
+    ages = []
+    try:
+        for _ in range(25):
+            frame = source.read()
+            assert frame is not None
+            if (born := read_stamp(frame.pixels)) is not None:  # FFmpeg damages many
+                ages.append(time.monotonic() - born)
+    finally:
+        source.close()
+    assert source.drained > 1, "no backlog at open: FFmpeg no longer buffers while probing?"
+    assert ages and statistics.median(ages) < 0.5, ages
+
+
 def test_the_shared_video_is_served_and_stamped() -> None:
     """The shared footage, not re-encoded, over RTSP: every frame decodes at the file's size
     and carries a sensor time that is in the past, not older than the source allows, and

@@ -122,10 +122,10 @@ def _serve(args: argparse.Namespace) -> None:
             media.connect("prepared", unsynchronised)
         if args.mode != "clock":
             return
-        element = media.get_element()  # type: ignore[attr-defined]
+        element = media.get_element()
         appsrc = element.get_by_name_recurse_up("src")
         stop = threading.Event()
-        media.connect("unprepared", lambda *_: stop.set())  # type: ignore[attr-defined]
+        media.connect("unprepared", lambda *_: stop.set())
         threading.Thread(target=_push, args=(Gst, appsrc, args.fps, stop), daemon=True).start()
 
     factory.connect("media-configure", configure)
