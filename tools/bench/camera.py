@@ -133,7 +133,15 @@ def _serve(args: argparse.Namespace) -> None:
     if server.attach(None) == 0:
         sys.exit(f"cannot listen on 127.0.0.1:{args.port}")
     print(f"READY {server.get_bound_port()}", flush=True)
-    GLib.MainLoop().run()
+    loop = GLib.MainLoop()
+    if args.exit_with_stdin:  # started by CameraProcess: end with the process that did
+
+        def orphaned() -> None:
+            sys.stdin.read()
+            os._exit(0)
+
+        threading.Thread(target=orphaned, daemon=True).start()
+    loop.run()
 
 
 def _push(Gst: object, appsrc: object, fps: int, stop: threading.Event) -> None:
@@ -176,12 +184,16 @@ class CameraProcess:
 
     def start(self, timeout_s: float = 20.0) -> None:
         args = [sys.executable, "-m", "fencekit_tools.bench.camera", "serve"]
-        args += ["--port", str(self.port), "--fps", str(self.fps), self.mode]
+        args += ["--port", str(self.port), "--fps", str(self.fps), "--exit-with-stdin"]
+        args += [self.mode]
         if self.path:
             args += ["--path", self.path]
         if self.unsynchronised:
             args.insert(-1, "--unsynchronised")
-        self.process = subprocess.Popen(args, stdout=subprocess.PIPE, text=True)
+        # its stdin is ours: it ends when we do, even if we die before kill()
+        self.process = subprocess.Popen(
+            args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        )
         assert self.process.stdout is not None
         ready, _, _ = select.select([self.process.stdout], [], [], timeout_s)
         line = self.process.stdout.readline() if ready else ""
@@ -193,8 +205,9 @@ class CameraProcess:
         if self.process is not None:
             self.process.kill()
             self.process.wait(timeout=10)
-            if self.process.stdout is not None:
-                self.process.stdout.close()
+            for pipe in (self.process.stdin, self.process.stdout):
+                if pipe is not None:
+                    pipe.close()
             self.process = None
 
 
@@ -384,12 +397,14 @@ def _pcts(values: list[float]) -> dict[str, float]:
     }
 
 
-def _steady(url: str, log_path: Path, seconds: float, **safety: Any) -> LoopRun:
+def _steady(
+    url: str, log_path: Path, seconds: float, transport: str = "tcp", **safety: Any
+) -> LoopRun:
     def script(run: LoopRun, wait_for: Callable[[Callable[[], bool], float], None]) -> None:
         wait_for(lambda: len(run.detector.frames) > 0, 30)
         time.sleep(seconds)
 
-    return run_loop(url, log_path, script, safety)
+    return run_loop(url, log_path, script, safety, transport=transport)
 
 
 def latencies(run: LoopRun) -> dict[str, dict[str, float]]:
@@ -480,6 +495,7 @@ def opencv_stream(url: str, frames: int = 100, skip: int = 40) -> dict[str, Any]
     finally:
         source.close()
     return {
+        "drained_at_open": source.drained,
         "open_s": round(opened, 3),
         "first_frame_error_s": round(first, 3) if "first" in locals() else None,
         "error_after_skip": _pcts(errors) if errors else None,
@@ -496,6 +512,7 @@ def bench(seconds: float = 20.0) -> dict[str, Any]:
         with tempfile.TemporaryDirectory() as folder:
             log_path = Path(folder) / "commands.jsonl"
             out["direct"] = latencies(_steady(camera.url, log_path, seconds))
+            out["udp"] = latencies(_steady(camera.url, log_path, seconds, "udp"))
             relay = Relay(camera.port, 0.2)
             try:
                 late = _steady(relay.url(), log_path, seconds, max_frame_age_s=0.5)
@@ -521,9 +538,10 @@ def report(results: dict[str, Any], seconds: float) -> str:
         "",
         "GStreamer's RTSP server on loopback serves H.264 (x264, zerolatency, 320x240, 10 "
         "fps) of frames that carry the monotonic time they were taken at; the `rtsp` source "
-        "(TCP) reads it into the real loop (vertical-three zoner, paper policy, closed-form "
-        "optimizer) with a detector that sees nobody and the log robot. Each figure is per "
-        "command sent on a seen frame, from the robot backend's `execute`:",
+        "(TCP; the udp rows RTP over UDP) reads it into the real loop (vertical-three "
+        "zoner, paper policy, closed-form optimizer) with a detector that sees nobody and "
+        "the log robot. Each figure is per command sent on a seen frame, from the robot "
+        "backend's `execute`:",
         "",
         "- sensor-to-command: send time minus the frame's `t_capture` (its RTCP-mapped sensor "
         "time): what every age check now uses;",
@@ -538,7 +556,7 @@ def report(results: dict[str, Any], seconds: float) -> str:
         "| path | measure | n | p50 ms | p99 ms |",
         "|---|---|---|---|---|",
     ]
-    for path in ("direct", "relay_200ms"):
+    for path in ("direct", "udp", "relay_200ms"):
         for name, row in results[path].items():
             lines.append(
                 f"| {path} | {name.replace('_', ' ')} | {row['n']} | {row['p50_ms']} | "
@@ -564,10 +582,11 @@ def report(results: dict[str, Any], seconds: float) -> str:
     cv = results["opencv_stream"]
     lines += [
         "The `stream` source (OpenCV's FFmpeg backend, stamped at the read) on the same "
-        f"camera: open {cv['open_s']} s; the first frame's stamp is {cv['first_frame_error_s']} "
-        "s after its true capture time (it reports that frame as fresh); after 40 frames "
-        f"the stamp is late by {cv['error_after_skip']} (ms); frames whose drawn time "
-        f"decoded intact: {cv['intact']}.",
+        f"camera: open {cv['open_s']} s, {cv['drained_at_open']} frames read at open to "
+        "reach the live edge (all but the last dropped); the first frame's stamp is "
+        f"{cv['first_frame_error_s']} s after its true capture time (None: it did not decode "
+        f"intact); after 40 frames the stamp is late by {cv['error_after_skip']} (ms); "
+        f"frames whose drawn time decoded intact: {cv['intact']}.",
         "",
     ]
     return "\n".join(lines)
@@ -581,6 +600,7 @@ def main(argv: list[str] | None = None) -> None:
     serve.add_argument("--fps", type=int, default=10)
     serve.add_argument("--path", default="")
     serve.add_argument("--unsynchronised", action="store_true", help="a clock never set")
+    serve.add_argument("--exit-with-stdin", action="store_true", help="end at stdin's EOF")
     serve.add_argument("mode", choices=["clock", "video"])
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--output", default="")
