@@ -6,6 +6,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from fencekit.capture import CaptureThread
 from fencekit.types import Frame
@@ -89,33 +91,37 @@ def test_read_times_out_while_the_source_stalls():
     capture.close()
 
 
-class FailsAfterAFrame:
-    """A live source that gives one frame, then fails (a camera lost while a frame waits)."""
+class FailsAfterFrames:
+    """A live source that gives `n` frames at once, then fails (a camera lost while frames
+    wait to be taken)."""
 
     live, fps = True, 30.0
 
-    def __init__(self) -> None:
-        self.reads = 0
+    def __init__(self, n: int) -> None:
+        self.n, self.reads = n, 0
 
     def open(self) -> None: ...
     def close(self) -> None: ...
 
     def read(self) -> Frame | None:
         self.reads += 1
-        if self.reads == 1:
-            return Frame(PIXELS, 0, time.monotonic())
+        if self.reads <= self.n:
+            return Frame(PIXELS, self.reads - 1, time.monotonic())
         raise ConnectionError("camera lost")
 
 
-def test_a_loss_drops_the_frame_still_waiting():
-    """The frame read before the loss never reaches a loop that had not taken it yet: the
-    loss comes first, and the dropped frame is counted."""
-    capture = CaptureThread(FailsAfterAFrame())
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 20))
+@example(1)
+def test_a_loss_drops_the_frames_still_waiting(n):
+    """No frame read before a loss reaches a loop that had not taken it yet: the loss comes
+    first, and every frame it replaced is counted as dropped."""
+    capture = CaptureThread(FailsAfterFrames(n))
     capture.start()
     deadline = time.monotonic() + 5
     while capture._thread.is_alive() and time.monotonic() < deadline:
-        time.sleep(0.005)
+        time.sleep(0.001)
     with pytest.raises(ConnectionError, match="camera lost"):
         capture.read(timeout=1.0)
-    assert capture.dropped == 1
+    assert capture.dropped == n
     capture.close()
