@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import Field
 
-from fencekit.types import FencekitError, Frame, StageFault
+from fencekit.plugin import FencekitError, Frame, StageFault
 
 from ._clock import sensor_stamp
 

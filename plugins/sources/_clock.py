@@ -16,7 +16,7 @@ from typing import Any
 
 from pydantic import Field
 
-from fencekit.types import StageFault
+from fencekit.plugin import StageFault
 
 NTP_UNIX_OFFSET_S = 2_208_988_800
 """Seconds from the NTP epoch (1900) to the Unix epoch (1970)."""

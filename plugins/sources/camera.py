@@ -12,9 +12,7 @@ from __future__ import annotations
 
 from pydantic import Field
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import Register, Source
+from fencekit.plugin import PluginSettings, Register, Source, hookimpl
 
 from ._capture import CaptureSource
 from ._clock import latency_field, max_sensor_age_field

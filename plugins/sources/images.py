@@ -7,9 +7,15 @@ from pathlib import Path
 
 from pydantic import Field, field_validator
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import FencekitError, Frame, Register, Source, StageFault
+from fencekit.plugin import (
+    FencekitError,
+    Frame,
+    PluginSettings,
+    Register,
+    Source,
+    StageFault,
+    hookimpl,
+)
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 

@@ -36,9 +36,15 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import FencekitError, Frame, Register, Source, StageFault
+from fencekit.plugin import (
+    FencekitError,
+    Frame,
+    PluginSettings,
+    Register,
+    Source,
+    StageFault,
+    hookimpl,
+)
 
 from ._clock import (
     Backoff,

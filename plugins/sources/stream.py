@@ -18,9 +18,7 @@ import time
 
 from pydantic import Field
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import Register, Source
+from fencekit.plugin import PluginSettings, Register, Source, hookimpl
 
 from ._capture import CaptureSource, decode_threads_field
 from ._clock import latency_field

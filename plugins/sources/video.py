@@ -7,9 +7,7 @@ from pathlib import Path
 
 from pydantic import Field, ValidationInfo, field_validator
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import FencekitError, Frame, Register, Source
+from fencekit.plugin import FencekitError, Frame, PluginSettings, Register, Source, hookimpl
 
 from ._capture import CaptureSource, decode_threads_field
 from ._probe import MAX_FPS, check_video
