@@ -44,7 +44,7 @@ from fencekit.fault_records import FaultRecords
 from fencekit.gate import SEND_WAIT_S, RobotGate
 from fencekit.observers import FrameObserver, Observers, RunContext
 from fencekit.perception import Camera, CameraLane
-from fencekit.results import FrameResult, frame_event
+from fencekit.results import FrameResult, finite_time, frame_event
 from fencekit.telemetry import EventSink, RunStats
 from fencekit.tick import Tick, guarded
 from fencekit.timeline import Pacer, ReplayClock
@@ -545,7 +545,7 @@ class Pipeline:
             if len(frames) < len(self.lanes):
                 continue
             first = frames[0]
-            if self.realtime and not live and (stamp := _capture_time(first)) is not None:
+            if self.realtime and not live and (stamp := _received_time(first)) is not None:
                 pacer.wait_for(stamp)
             result = self.step(first, (time.perf_counter() - t0) * 1e3, frames[1:])
             self.observers.observe(result)
@@ -796,11 +796,13 @@ class Pipeline:
         return frames + [None] * (len(self.lanes) - len(frames))
 
     def _latency(self, frames: Sequence[object], t_step: float) -> float:
-        """Capture to command: from the oldest capture stamp for a live source; for a replay,
-        whose stamps are the file's timeline, the frame's processing time (read and step)."""
+        """Sensor to command: from the oldest capture stamp (the sensor's time) for a live
+        source; for a replay, whose stamps are the file's timeline, the frame's processing
+        time (read and step) plus how old the frame already was when it arrived (a
+        simulation's `t_received - t_capture`: the scenario's latency_s)."""
         if self.stages.source.live and (t := _oldest_capture(frames)) is not None:
             return max(self.clock() - t, 0.0)
-        return time.perf_counter() - t_step
+        return time.perf_counter() - t_step + _arrival_age(frames)
 
     def _watchdog_trip(self, cause: str) -> None:
         self.watchdog_trips += 1
@@ -814,7 +816,7 @@ class Pipeline:
         if self.replay_clock is None:
             bound = self.replay_step_bound()
             self.replay_clock = ReplayClock(_period(self.stages.source), bound)
-        stamps = [t for f in frames if (t := _capture_time(f)) is not None]
+        stamps = [t for f in frames if (t := _received_time(f)) is not None]
         problem = self.replay_clock.advance(max(stamps) if stamps else None)
         if problem is not None:
             index = getattr(frames[0], "index", None)
@@ -896,6 +898,8 @@ class Pipeline:
                 return f"source: frame {frame.index} stamped {t - now:.3f} s in the future"
             if t < lane.last_live_capture:
                 return f"source: frame {frame.index} out of order (captured before the last one)"
+            if t == lane.last_live_capture:
+                return f"source: frame {frame.index} repeats the last frame's capture time"
             lane.last_live_capture = t
         max_age = self._max_age()
         latest = now if self.replay_clock is None else self.replay_clock.age_reference
@@ -969,10 +973,24 @@ def _preparer(detector: Detector) -> Callable[[Frame], Frame] | None:
 
 def _capture_time(frame: object) -> float | None:
     """The frame's capture time if it is a finite number, else None."""
-    t = getattr(frame, "t_capture", None)
-    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
-        return None
-    return float(t)
+    return finite_time(getattr(frame, "t_capture", None))
+
+
+def _received_time(frame: object) -> float | None:
+    """When the frame arrived (`t_received`, else its capture time), if finite: a replay's
+    clock follows it, so a simulated frame that shows an earlier scene is that much old."""
+    received = getattr(frame, "t_received", None)
+    return _capture_time(frame) if received is None else finite_time(received)
+
+
+def _arrival_age(frames: Sequence[object]) -> float:
+    """How old the oldest frame already was when it arrived (0 when none says)."""
+    ages = [
+        r - t
+        for f in frames
+        if (t := _capture_time(f)) is not None and (r := _received_time(f)) is not None
+    ]
+    return max([0.0, *ages])
 
 
 def _check_pixels(frame: Frame) -> str | None:

@@ -7,7 +7,9 @@ docs/HOOKS.md); the data types are what crosses stage boundaries.
 """
 
 from fencekit import hookimpl
-from fencekit.errors import FencekitError, StageFault
+from fencekit.contracts import show
+from fencekit.controller import SPEED_STEP
+from fencekit.errors import ConfigError, FencekitError, StageFault
 from fencekit.registry import PluginSettings
 from fencekit.types import (
     ArmTrace,
@@ -30,11 +32,14 @@ from fencekit.types import (
     ZoneHit,
     Zoner,
 )
+from fencekit.yamlfile import read_yaml_file
 
 __all__ = [
+    "SPEED_STEP",
     "ArmTrace",
     "Command",
     "CommandEffect",
+    "ConfigError",
     "Decision",
     "Detection",
     "Detector",
@@ -55,4 +60,6 @@ __all__ = [
     "ZoneHit",
     "Zoner",
     "hookimpl",
+    "read_yaml_file",
+    "show",
 ]

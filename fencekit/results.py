@@ -8,6 +8,7 @@ results never imports the loop.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -42,6 +43,7 @@ def frame_event(r: FrameResult, timings_ms: dict[str, float] | None = None) -> d
         "frame": r.frame.index,
         "item": r.frame.item,
         "t": round(r.now, 6),
+        **_frame_times(r.frame, r.now),
         "mode": str(r.decision.mode),
         "reason": r.decision.reason,
         **({"speed": round(r.decision.speed, 4)} if r.decision.speed < 1.0 else {}),
@@ -54,7 +56,7 @@ def frame_event(r: FrameResult, timings_ms: dict[str, float] | None = None) -> d
     }
     if r.cameras:
         event["cameras"] = {
-            name: {"frame": f.index, "item": f.item, "t_capture": round(f.t_capture, 6)}
+            name: {"frame": f.index, "item": f.item, **_frame_times(f, r.now)}
             for name, f in r.cameras.items()
         }
     return event
@@ -68,4 +70,19 @@ def _hit_event(hit: ZoneHit, index: dict[int, int]) -> dict[str, Any]:
     }
     if hit.speed < 1.0:
         out["speed"] = round(hit.speed, 4)
+    return out
+
+
+def finite_time(t: object) -> float | None:
+    """`t` as a float if it is a finite real number (not a bool), else None."""
+    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+        return None
+    return float(t)
+
+
+def _frame_times(frame: Frame, now: float) -> dict[str, float]:
+    """A frame's sensor time, when fencekit got it, and its age at the step, for events."""
+    out = {"t_capture": round(frame.t_capture, 6), "age_s": round(now - frame.t_capture, 6)}
+    if (received := finite_time(getattr(frame, "t_received", None))) is not None:
+        out["t_received"] = round(received, 6)
     return out

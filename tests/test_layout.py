@@ -50,3 +50,17 @@ def test_every_package_folder_is_shipped():
         for init in folder.rglob("__init__.py"):
             dotted = ".".join((name, *init.parent.relative_to(folder).parts))
             assert dotted in packages, f"{init.parent} is not in [tool.setuptools] packages"
+
+
+def test_the_built_in_plugins_import_fencekit_only_through_its_plugin_api():
+    """Authors copy the built-ins: each imports from `fencekit.plugin` and nothing else of
+    fencekit's (the core's internals are free to change)."""
+    import re
+
+    offenders = []
+    for path in sorted((ROOT / "plugins").rglob("*.py")):
+        for line in path.read_text().splitlines():
+            m = re.match(r"\s*(?:from|import) (fencekit(?:\.\w+)*)", line)
+            if m and m.group(1) != "fencekit.plugin":
+                offenders.append(f"{path.relative_to(ROOT)}: {line.strip()}")
+    assert offenders == []

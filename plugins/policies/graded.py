@@ -25,8 +25,16 @@ from collections import deque
 
 from pydantic import Field, field_validator
 
-from fencekit.controller import SPEED_STEP
-from fencekit.plugin import Decision, Mode, PluginSettings, Policy, Register, ZoneHit, hookimpl
+from fencekit.plugin import (
+    SPEED_STEP,
+    Decision,
+    Mode,
+    PluginSettings,
+    Policy,
+    Register,
+    ZoneHit,
+    hookimpl,
+)
 
 
 class GradedPolicySettings(PluginSettings):

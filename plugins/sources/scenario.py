@@ -16,11 +16,18 @@ from typing import Any
 import numpy as np
 from pydantic import Field, ValidationError, field_validator, model_validator
 
-from fencekit import hookimpl
-from fencekit.errors import ConfigError
-from fencekit.registry import PluginSettings
-from fencekit.types import Detection, FencekitError, Frame, Register, Source, StageFault
-from fencekit.yamlfile import read_yaml_file
+from fencekit.plugin import (
+    ConfigError,
+    Detection,
+    FencekitError,
+    Frame,
+    PluginSettings,
+    Register,
+    Source,
+    StageFault,
+    hookimpl,
+    read_yaml_file,
+)
 
 Waypoint = tuple[float, float, float]
 """(t seconds, box-centre x px, box-centre y px)."""

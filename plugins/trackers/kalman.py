@@ -16,8 +16,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from pydantic import Field, field_validator
 
-from fencekit.contracts import show
-from fencekit.plugin import Detection, Frame, PluginSettings, Register, Tracker, hookimpl
+from fencekit.plugin import Detection, Frame, PluginSettings, Register, Tracker, hookimpl, show
 
 if TYPE_CHECKING:
     from filterpy.kalman import KalmanFilter

@@ -28,8 +28,16 @@ import math
 
 from pydantic import Field, model_validator
 
-from fencekit.controller import SPEED_STEP
-from fencekit.plugin import Detection, Mode, PluginSettings, Register, ZoneHit, Zoner, hookimpl
+from fencekit.plugin import (
+    SPEED_STEP,
+    Detection,
+    Mode,
+    PluginSettings,
+    Register,
+    ZoneHit,
+    Zoner,
+    hookimpl,
+)
 
 
 class ApproachSettings(PluginSettings):

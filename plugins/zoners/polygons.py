@@ -24,8 +24,16 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-from fencekit.errors import FencekitError
-from fencekit.plugin import Detection, Mode, PluginSettings, Register, ZoneHit, Zoner, hookimpl
+from fencekit.plugin import (
+    Detection,
+    FencekitError,
+    Mode,
+    PluginSettings,
+    Register,
+    ZoneHit,
+    Zoner,
+    hookimpl,
+)
 
 MAX_ZONES = 64
 MAX_POINTS = 256

@@ -24,8 +24,16 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import Field, ValidationInfo, field_validator, model_validator
 
-from fencekit.controller import SPEED_STEP
-from fencekit.plugin import Detection, Mode, PluginSettings, Register, ZoneHit, Zoner, hookimpl
+from fencekit.plugin import (
+    SPEED_STEP,
+    Detection,
+    Mode,
+    PluginSettings,
+    Register,
+    ZoneHit,
+    Zoner,
+    hookimpl,
+)
 
 Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 """A finite number; strict: `true` is not 1.0 (an int is fine, as is every YAML float)."""
