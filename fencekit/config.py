@@ -30,6 +30,7 @@ from pydantic import (
 
 from fencekit.contracts import show, what
 from fencekit.errors import ConfigError
+from fencekit.integrations.ros2 import Ros2Config
 from fencekit.registry import STAGE_KINDS, PluginInfo, Registry
 from fencekit.yamlfile import key_text, read_yaml_file
 
@@ -145,6 +146,11 @@ class TelemetryConfig(Section):
         None,
         description="serve the live view, /status and /metrics over HTTP ({} = the "
         "defaults); null = off",
+    )
+    ros2: Ros2Config | None = Field(
+        None,
+        description="publish the decision on a ROS 2 graph over DDS, loopback unless an "
+        "interface is named ({} = the defaults); null = off",
     )
 
     @field_validator("video")

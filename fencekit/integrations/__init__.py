@@ -18,4 +18,8 @@ if TYPE_CHECKING:
 def observers_for(config: Config) -> list[FrameObserver]:
     """The observers the config's `telemetry` section names, built (none opened yet)."""
     observers: list[FrameObserver] = []
+    if config.telemetry.ros2 is not None:
+        from fencekit.integrations.ros2 import Ros2Publisher
+
+        observers.append(Ros2Publisher(config.telemetry.ros2))
     return observers
