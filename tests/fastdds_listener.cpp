@@ -2,13 +2,14 @@
 // default middleware, Debian's libfastrtps), with the ROS 2 message layouts written here by
 // hand from their .msg definitions, so nothing is shared with fencekit's own type code.
 //
-// usage: fastdds_listener DOMAIN TOPIC=TYPE...   e.g. rt/fencekit/mode=std_msgs/msg/String
+// usage: fastdds_listener DOMAIN [ADDRESS [PEER]] TOPIC=TYPE...
+//   e.g. fastdds_listener 0 rt/fencekit/mode=std_msgs/msg/String
 // TYPE is one of std_msgs/msg/String, std_msgs/msg/Int16, std_msgs/msg/Float64,
 // std_msgs/msg/Header. Each sample is one JSON line on stdout:
 //   {"t": <CLOCK_MONOTONIC s at receipt>, "topic": "...", "type": "...", "value": ...}
 // and each match {"t": ..., "topic": "...", "matched": <current count>}.
-// The participant is confined to loopback: UDPv4 only, whitelist 127.0.0.1, initial peer
-// 127.0.0.1, no shared memory. It runs until stdin closes.
+// The participant uses UDPv4 only (no shared memory), on ADDRESS alone (default 127.0.0.1,
+// loopback), with PEER (default ADDRESS) as its initial peer. It runs until stdin closes.
 
 #include <fastcdr/Cdr.h>
 #include <fastcdr/FastBuffer.h>
@@ -170,14 +171,23 @@ int main(int argc, char** argv) {
     std::cerr << "usage: fastdds_listener DOMAIN TOPIC=TYPE..." << std::endl;
     return 2;
   }
+  int first_topic = 2;
+  std::string address = "127.0.0.1";
+  if (argc > first_topic && std::string(argv[first_topic]).find('=') == std::string::npos) {
+    address = argv[first_topic++];
+  }
+  std::string peer_address = address;
+  if (argc > first_topic && std::string(argv[first_topic]).find('=') == std::string::npos) {
+    peer_address = argv[first_topic++];
+  }
   DomainParticipantQos pqos;
   pqos.name("fencekit_test_listener");
   pqos.transport().use_builtin_transports = false;
   auto udp = std::make_shared<eprosima::fastdds::rtps::UDPv4TransportDescriptor>();
-  udp->interfaceWhiteList.push_back("127.0.0.1");
+  udp->interfaceWhiteList.push_back(address);
   pqos.transport().user_transports.push_back(udp);
   eprosima::fastrtps::rtps::Locator_t peer;
-  eprosima::fastrtps::rtps::IPLocator::setIPv4(peer, "127.0.0.1");
+  eprosima::fastrtps::rtps::IPLocator::setIPv4(peer, peer_address);
   pqos.wire_protocol().builtin.initialPeersList.push_back(peer);
 
   DomainParticipant* participant =
@@ -189,7 +199,7 @@ int main(int argc, char** argv) {
   Subscriber* subscriber = participant->create_subscriber(SUBSCRIBER_QOS_DEFAULT);
 
   std::vector<std::unique_ptr<Printer>> printers;
-  for (int i = 2; i < argc; ++i) {
+  for (int i = first_topic; i < argc; ++i) {
     std::string arg = argv[i];
     auto eq = arg.find('=');
     std::string topic = arg.substr(0, eq), ros = arg.substr(eq + 1), dds;

@@ -23,6 +23,7 @@ from __future__ import annotations
 import logging
 import math
 import re
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -298,6 +299,15 @@ class Ros2Publisher(QueuedObserver):
             raise ConfigError(
                 ["telemetry.ros2: needs the cyclonedds package (pip install 'fencekit[ros2]')"]
             ) from None
+        if config.interface is not None and not re.fullmatch(r"[0-9.]+", config.interface):
+            names = [name for _, name in socket.if_nameindex()]
+            if config.interface not in names:
+                raise ConfigError(
+                    [
+                        f"telemetry.ros2.interface: no interface {config.interface!r} on this "
+                        f"machine (it has {', '.join(names)})"
+                    ]
+                )
         self.config = config
         self.wire: _Wire | None = None
         self.motion: MotionConfig | None = None
