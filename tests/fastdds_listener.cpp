@@ -6,7 +6,8 @@
 //   e.g. fastdds_listener 0 rt/fencekit/mode=std_msgs/msg/String
 // TYPE is one of std_msgs/msg/String, std_msgs/msg/Int16, std_msgs/msg/Float64,
 // std_msgs/msg/Header. Each sample is one JSON line on stdout:
-//   {"t": <CLOCK_MONOTONIC s at receipt>, "topic": "...", "type": "...", "value": ...}
+//   {"t": <CLOCK_MONOTONIC s at receipt>, "topic": "...", "type": "...", "value": ...,
+//    "encapsulation": <the payload's RTPS encapsulation id: 1 is plain CDR, little-endian>}
 // and each match {"t": ..., "topic": "...", "matched": <current count>}.
 // The participant uses UDPv4 only (no shared memory), on ADDRESS alone (default 127.0.0.1,
 // loopback), with PEER (default ADDRESS) as its initial peer. It runs until stdin closes.
@@ -63,26 +64,29 @@ static std::string json_text(const std::string& s) {
   return out + "\"";
 }
 
-// What a sample decodes to: its value as JSON text.
-using Decoded = std::string;
-using Decoder = Decoded (*)(eprosima::fastcdr::Cdr&);
+// What a sample decodes to: its value as JSON text, and the payload's encapsulation id.
+struct Decoded {
+  std::string value;
+  int encapsulation = -1;
+};
+using Decoder = std::string (*)(eprosima::fastcdr::Cdr&);
 
 // std_msgs/msg/String: string data
-static Decoded read_string(eprosima::fastcdr::Cdr& cdr) {
+static std::string read_string(eprosima::fastcdr::Cdr& cdr) {
   std::string data;
   cdr >> data;
   return json_text(data);
 }
 
 // std_msgs/msg/Int16: int16 data
-static Decoded read_int16(eprosima::fastcdr::Cdr& cdr) {
+static std::string read_int16(eprosima::fastcdr::Cdr& cdr) {
   int16_t data;
   cdr >> data;
   return std::to_string(data);
 }
 
 // std_msgs/msg/Float64: float64 data
-static Decoded read_float64(eprosima::fastcdr::Cdr& cdr) {
+static std::string read_float64(eprosima::fastcdr::Cdr& cdr) {
   double data;
   cdr >> data;
   std::ostringstream s;
@@ -92,7 +96,7 @@ static Decoded read_float64(eprosima::fastcdr::Cdr& cdr) {
 }
 
 // std_msgs/msg/Header: builtin_interfaces/Time stamp (int32 sec, uint32 nanosec), string frame_id
-static Decoded read_header(eprosima::fastcdr::Cdr& cdr) {
+static std::string read_header(eprosima::fastcdr::Cdr& cdr) {
   int32_t sec;
   uint32_t nanosec;
   std::string frame_id;
@@ -115,8 +119,10 @@ class RosType : public TopicDataType {
     eprosima::fastcdr::Cdr cdr(buffer, eprosima::fastcdr::Cdr::DEFAULT_ENDIAN,
                                eprosima::fastcdr::Cdr::DDS_CDR);
     try {
+      auto* decoded = static_cast<Decoded*>(data);
+      decoded->encapsulation = payload->length >= 2 ? (payload->data[0] << 8) | payload->data[1] : -1;
       cdr.read_encapsulation();
-      *static_cast<Decoded*>(data) = decode_(cdr);
+      decoded->value = decode_(cdr);
     } catch (...) {
       return false;
     }
@@ -143,7 +149,8 @@ class Printer : public DataReaderListener {
       if (!info.valid_data) continue;
       std::lock_guard<std::mutex> lock(out_mutex);
       std::cout << "{\"t\": " << std::fixed << now_s() << ", \"topic\": " << json_text(topic_)
-                << ", \"type\": " << json_text(type_) << ", \"value\": " << value << "}"
+                << ", \"type\": " << json_text(type_) << ", \"value\": " << value.value
+                << ", \"encapsulation\": " << value.encapsulation << "}"
                 << std::endl;
     }
   }

@@ -51,6 +51,8 @@ LISTENER_SOURCE = HERE / "fastdds_listener.cpp"
 DOMAIN_BASE = 100 + os.getpid() % 60
 """ROS domains for this run's tests (others running on the machine use other domains)."""
 LIBRARIES = ("-lfastrtps", "-lfastcdr")
+CDR_LE = 0x0001
+"""RTPS encapsulation id of plain (XCDR1) little-endian CDR, what rmw writes."""
 MARGIN_S = 0.5
 """Slack for a 2-core machine under load, on top of the heartbeat period."""
 NAMESPACE = "/fencekit"
@@ -201,6 +203,7 @@ def test_an_independent_dds_listener_hears_mode_reason_and_override_as_ros2_type
         samples = listener.samples(name)
         assert samples, f"nothing heard on {topic(name)}"
         assert {s["type"] for s in samples} == {ros_type}
+        assert {s["encapsulation"] for s in samples} == {CDR_LE}
     assert dds_type("std_msgs/msg/String") == "std_msgs::msg::dds_::String_"
 
     modes = listener.values("mode")

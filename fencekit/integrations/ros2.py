@@ -248,6 +248,8 @@ class _Wire:
             Policy.Durability.Volatile,
             Policy.Deadline(duration(seconds=2.0 * period)),
             Policy.Lifespan(duration(seconds=max(config.stale_after_s, 2.0 * period))),
+            # XCDR1 (plain CDR), what rmw writes and every ROS 2 distribution reads
+            Policy.DataRepresentation(use_cdrv0_representation=True),
         )
         types: dict[str, Any] = {
             "std_msgs/msg/String": msgs.String,
