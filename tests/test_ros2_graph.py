@@ -499,3 +499,65 @@ def test_an_interface_this_machine_lacks_is_one_line_before_the_run(tmp_path):
     lines = [line for line in run.stderr.splitlines() if "telemetry.ros2" in line]
     assert lines and "telemetry.ros2.interface: no interface 'fk-no-such-if'" in lines[0]
     assert not (tmp_path / "events.jsonl").exists()
+
+
+# -- the publisher on its own: a stalled loop, a failure -------------------------------------
+
+
+def publisher_run(registry, domain: int, held: list[str]):
+    from fencekit.integrations.ros2 import Ros2Publisher
+    from fencekit.observers import RunContext
+
+    ros2 = {"domain_id": domain, "stale_after_s": 0.3}
+    config = parse_config({"source": SCENE, "telemetry": {"ros2": ros2}}, registry)
+    assert config.telemetry.ros2 is not None
+    publisher = Ros2Publisher(config.telemetry.ros2)
+    return publisher, RunContext(config, None, None, held.append)  # type: ignore[arg-type]
+
+
+def beat_says(mode: str, reason: str):
+    """A heartbeat with `mode` has been heard, and a reason containing `reason`."""
+
+    def check(lines: list[dict[str, Any]]) -> bool:
+        heard = [x for x in lines if "value" in x]
+        beats = [x["value"] for x in heard if x["topic"] == topic("heartbeat")]
+        reasons = [x["value"] for x in heard if x["topic"] == topic("reason")]
+        return any(b["frame_id"] == mode for b in beats) and any(reason in r for r in reasons)
+
+    return check
+
+
+def test_a_stalled_loop_turns_the_heartbeat_to_stop_and_the_end_is_stop(registry, listener_binary):
+    domain = DOMAIN_BASE + 2
+    listener = Listener(listener_binary, domain)
+    held: list[str] = []
+    publisher, run = publisher_run(registry, domain, held)
+    try:
+        publisher.start(run)
+        listener.wait_for(lambda lines: any("matched" in line for line in lines), "match")
+        publisher.observe(result_of(Mode.NORMAL, 1.0, None, []))  # one decision, then none
+
+        listener.wait_for(beat_says("normal", "the decision's reason"), "normal")
+        listener.wait_for(beat_says("stop", "fencekit: no decision for"), "stale stop")
+    finally:
+        publisher.close()
+        listener.wait_for(beat_says("stop", "fencekit: run ended"), "last word", timeout=10)
+        listener.close()
+    modes = changes(listener.values("mode"))
+    assert modes[-2:] == ["normal", "stop"], modes
+    assert listener.values("speed_ovr")[-1] == 0
+    assert held == [] and publisher.failed is None
+
+
+def test_a_publisher_that_cannot_join_its_domain_holds_the_cell_in_stop(registry):
+    from cyclonedds.domain import Domain
+
+    domain = DOMAIN_BASE + 3
+    taken = Domain(domain, "")  # a domain this process already made cannot be made again
+    held: list[str] = []
+    publisher, run = publisher_run(registry, domain, held)
+    with pytest.raises(Exception, match="DDS"):
+        publisher.start(run)
+    assert len(held) == 1 and held[0].startswith(f"ros2: could not join DDS domain {domain}")
+    assert publisher.failed is not None
+    del taken

@@ -224,14 +224,12 @@ class _Wire:
     """The DDS side: one participant, one writer per topic (built only when a run starts)."""
 
     def __init__(self, config: Ros2Config):
-        try:
-            from cyclonedds.core import Policy, Qos
-            from cyclonedds.domain import Domain, DomainParticipant
-            from cyclonedds.pub import DataWriter
-            from cyclonedds.topic import Topic
-            from cyclonedds.util import duration
-        except ImportError as exc:  # pragma: no cover - checked at build time already
-            raise ConfigError([f"telemetry.ros2: {exc}"]) from exc
+        from cyclonedds.core import Policy, Qos
+        from cyclonedds.domain import Domain, DomainParticipant
+        from cyclonedds.pub import DataWriter
+        from cyclonedds.topic import Topic
+        from cyclonedds.util import duration
+
         from fencekit.integrations import _ros2_messages as msgs
 
         self.messages = msgs
