@@ -534,10 +534,19 @@ def test_a_stalled_loop_turns_the_heartbeat_to_stop_and_the_end_is_stop(registry
     publisher, run = publisher_run(registry, domain, held)
     try:
         publisher.start(run)
-        listener.wait_for(lambda lines: any("matched" in line for line in lines), "match")
-        publisher.observe(result_of(Mode.NORMAL, 1.0, None, []))  # one decision, then none
-
-        listener.wait_for(beat_says("normal", "the decision's reason"), "normal")
+        listener.wait_for(
+            lambda lines: (
+                {x["topic"] for x in lines if x.get("matched")} == set(map(topic, TOPICS))
+            ),
+            "every topic matched",
+        )
+        normal = beat_says("normal", "the decision's reason")
+        end = time.monotonic() + 30
+        while not normal(list(listener.lines)):  # a loop deciding at 20 fps ...
+            assert time.monotonic() < end, "no normal heartbeat while decisions came"
+            publisher.observe(result_of(Mode.NORMAL, 1.0, None, []))
+            time.sleep(0.05)
+        # ... that then stalls
         listener.wait_for(beat_says("stop", "fencekit: no decision for"), "stale stop")
     finally:
         publisher.close()
