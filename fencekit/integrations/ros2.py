@@ -313,10 +313,9 @@ class Ros2Publisher(QueuedObserver):
         self.motion: MotionConfig | None = None
         self.published = 0
         """States published (heartbeats included)."""
-        self._latest: FrameResult | None = None
-        self._latest_at = 0.0
+        self._newest: tuple[FrameResult, float] | None = None
+        """The newest result and when the control loop handed it over (time.monotonic)."""
         self._last_sent: WireState | None = None
-        self._state_lock = threading.Lock()
         self._stop = threading.Event()
         self._beat: threading.Thread | None = None
 
@@ -341,12 +340,19 @@ class Ros2Publisher(QueuedObserver):
             self.config.heartbeat_hz,
         )
 
+    def observe(self, result: FrameResult) -> None:
+        """On the control thread: note the newest result (one assignment), then queue it.
+
+        What is published always comes from the newest result, never from one still waiting
+        in the queue, so a backlog cannot make the graph hear an older (less strict) state
+        after a newer one, and staleness counts from when the loop decided, not from when
+        this observer's thread got to it.
+        """
+        self._newest = (result, time.monotonic())
+        super().observe(result)
+
     def handle(self, result: FrameResult) -> None:
-        now = time.monotonic()
-        with self._state_lock:
-            self._latest, self._latest_at = result, now
-        assert self.motion is not None  # set by begin
-        state = wire_state(result, 0.0, self.config, self.motion)
+        state = self._current()  # the newest, which may be later than `result`
         if state != self._last_sent:
             self._publish(state, heartbeat=False)
 
@@ -362,11 +368,11 @@ class Ros2Publisher(QueuedObserver):
                 self.wire = None
 
     def _current(self) -> WireState:
-        with self._state_lock:
-            result, at = self._latest, self._latest_at
-        if result is None or self.motion is None:
+        newest, motion = self._newest, self.motion
+        if newest is None or motion is None:
             return WireState(Mode.STOP, NO_DECISION, 0)
-        return wire_state(result, time.monotonic() - at, self.config, self.motion)
+        result, at = newest
+        return wire_state(result, time.monotonic() - at, self.config, motion)
 
     def _heartbeat(self) -> None:
         period = self.config.heartbeat_period_s
