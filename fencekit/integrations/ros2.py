@@ -264,6 +264,8 @@ class _Wire:
     def publish(self, state: WireState, heartbeat: bool) -> None:
         m = self.messages
         with self.lock:
+            if not self.writers:  # closed
+                return
             self.writers["mode"].write(m.String(data=state.mode_text))
             self.writers["reason"].write(m.String(data=state.reason))
             self.writers["speed_ovr"].write(m.Int16(data=state.speed_override))
@@ -283,10 +285,10 @@ class _Wire:
 class Ros2Publisher(QueuedObserver):
     """Publishes each frame's decision on the ROS 2 graph, and a heartbeat at a fixed rate.
 
-    A new result is published at once when it changes what the graph is told; every
-    heartbeat tick republishes the current state with the heartbeat, so a listener that
-    joins late, or missed a sample, is current within one period. When the run ends the
-    last word is `stop` ("fencekit: run ended"), then the heartbeat stops.
+    A new result is published at once (with a heartbeat) when it changes what the graph is
+    told; every heartbeat tick republishes the current state with the heartbeat, so a
+    listener that joins late, or missed a sample, is current within one period. When the
+    run ends the last word is `stop` ("fencekit: run ended"), then the heartbeat stops.
     """
 
     name = "ros2"
@@ -354,7 +356,7 @@ class Ros2Publisher(QueuedObserver):
     def handle(self, result: FrameResult) -> None:
         state = self._current()  # the newest, which may be later than `result`
         if state != self._last_sent:
-            self._publish(state, heartbeat=False)
+            self._publish(state, heartbeat=True)  # the heartbeat's mode is never behind
 
     def finish(self) -> None:
         self._stop.set()
