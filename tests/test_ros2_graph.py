@@ -14,6 +14,7 @@ import math
 import os
 import shutil
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -40,7 +41,7 @@ from fencekit.integrations.ros2 import (
     wire_state,
 )
 from fencekit.pipeline import FrameResult
-from fencekit.types import Command, Decision, Frame, Mode, RobotState
+from fencekit.types import Command, Decision, Frame, Mode, RobotState, StageFault
 
 pytest.importorskip(
     "cyclonedds", reason="the ros2 extra is not installed: pip install -e '.[ros2]'"
@@ -570,3 +571,151 @@ def test_a_publisher_that_cannot_join_its_domain_holds_the_cell_in_stop(registry
     assert len(held) == 1 and held[0].startswith(f"ros2: could not join DDS domain {domain}")
     assert publisher.failed is not None
     del taken
+
+
+# -- a ROS 2 camera topic as a source --------------------------------------------------------
+
+CAMERA_SOURCE = HERE / "fastdds_camera.cpp"
+
+
+@pytest.fixture(scope="module")
+def camera_binary(listener_binary) -> Path:
+    """The Fast DDS camera (built beside the listener, so it skips for the same reasons)."""
+    binary = listener_binary.parent / "fastdds_camera"
+    subprocess.run(
+        ["g++", "-std=c++17", "-O0", "-o", str(binary), str(CAMERA_SOURCE), *LIBRARIES],
+        check=True,
+        timeout=240,
+    )
+    return binary
+
+
+def test_a_ros2_image_topic_from_another_dds_is_a_live_source_stamped_by_header_stamp(
+    camera_binary,
+):
+    from fencekit_plugins.sources.ros2_image import Ros2ImageSettings, Ros2ImageSource
+
+    domain = DOMAIN_BASE + 4
+    camera = subprocess.Popen(
+        [str(camera_binary), str(domain), "rt/cell/camera/image_raw", "64", "48", "20", "60"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    settings = Ros2ImageSettings(topic="/cell/camera/image_raw", domain_id=domain, timeout_s=20)
+    source = Ros2ImageSource(settings)
+    try:
+        source.open()
+        frames = [source.read() for _ in range(8)]
+    finally:
+        source.close()
+        out, _ = camera.communicate(timeout=30)
+    sent = {line["n"]: line for line in map(json.loads, out.splitlines())}
+    assert source.live and [f.index for f in frames] == list(range(8))
+    for frame in frames:
+        n = int(frame.pixels[0, 0, 0])  # the camera's frame number, painted in every pixel
+        assert frame.pixels.shape == (48, 64, 3) and frame.pixels.dtype == np.uint8
+        assert (frame.pixels == [n, 255 - n, 7]).all()  # bgr8 rows padded by the driver: cut
+        # header.stamp (the camera's wall clock) mapped onto this process's monotonic clock
+        # lands on the camera's monotonic reading at stamping, up to the two clock reads
+        assert abs(frame.t_capture - sent[n]["t"]) < 0.005, (frame.t_capture, sent[n])
+    assert [f.t_capture for f in frames] == sorted(f.t_capture for f in frames)
+
+
+def test_a_ros2_image_topic_nobody_publishes_is_a_fault_after_its_timeout():
+    from fencekit_plugins.sources.ros2_image import Ros2ImageSettings, Ros2ImageSource
+
+    settings = Ros2ImageSettings(topic="/nobody/image", domain_id=DOMAIN_BASE + 5, timeout_s=0.2)
+    source = Ros2ImageSource(settings)
+    source.open()
+    try:
+        with pytest.raises(StageFault, match=r"/nobody/image .*no image for 0.2 s"):
+            source.read()
+    finally:
+        source.close()
+
+
+@given(
+    encoding=st.sampled_from(["bgr8", "rgb8", "bgra8", "rgba8", "mono8"]),
+    height=st.integers(1, 5),
+    width=st.integers(1, 5),
+    pad=st.integers(0, 3),
+    big=st.booleans(),
+    seed=st.integers(0, 2**31),
+)
+def test_an_image_sample_parses_and_converts_as_its_encoding_says(
+    encoding, height, width, pad, big, seed
+):
+    """The raw-CDR reader against CDR written here with struct, in either byte order."""
+    from fencekit_plugins.sources.ros2_image import ENCODINGS, parse_image, to_bgr
+
+    channels = ENCODINGS[encoding]
+    step = width * channels + pad
+    pixels = np.random.default_rng(seed).integers(0, 256, (height, width, channels), np.uint8)
+    data = np.zeros((height, step), np.uint8)
+    data[:, : width * channels] = pixels.reshape(height, -1)
+    order = ">" if big else "<"
+
+    def cdr_string(text: str, at: int) -> bytes:
+        raw = text.encode() + b"\0"
+        return b"\0" * (-at % 4) + struct.pack(order + "I", len(raw)) + raw
+
+    body = struct.pack(order + "iI", 1_766_491_200, 125)
+    body += cdr_string("camera", len(body))
+    body += b"\0" * (-len(body) % 4) + struct.pack(order + "II", height, width)
+    body += cdr_string(encoding, len(body))
+    body += b"\x01" if big else b"\x00"
+    body += b"\0" * (-len(body) % 4) + struct.pack(order + "II", step, data.size) + data.tobytes()
+    header = b"\x00\x00" if big else b"\x00\x01"
+    stamp, h, w, enc, st_, raw = parse_image(header + b"\0\0" + body)
+    assert (stamp, h, w, enc, st_) == (1_766_491_200 * 10**9 + 125, height, width, encoding, step)
+    bgr = to_bgr(h, w, enc, st_, raw, "here")
+    expected = {
+        "bgr8": pixels,
+        "rgb8": pixels[..., ::-1],
+        "bgra8": pixels[..., :3],
+        "rgba8": pixels[..., 2::-1],
+        "mono8": np.repeat(pixels, 3, axis=2),
+    }[encoding]
+    assert bgr.shape == (height, width, 3) and (bgr == expected).all()
+
+
+def test_an_unknown_encoding_is_named():
+    from fencekit_plugins.sources.ros2_image import to_bgr
+
+    with pytest.raises(ValueError, match=r"here: image encoding '32FC1'; known: bgr8"):
+        to_bgr(1, 1, "32FC1", 4, memoryview(b"\0" * 4), "here")
+
+
+def test_fencekit_runs_on_a_ros2_camera_topic(tmp_path, camera_binary, models):
+    domain = DOMAIN_BASE + 6
+    camera = subprocess.Popen(
+        [str(camera_binary), str(domain), "rt/camera/image_raw", "64", "48", "20", "400"],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    config = {
+        "source": {"plugin": "ros2-image", "topic": "/camera/image_raw", "domain_id": domain},
+        "detector": {"plugin": "yolov8-onnx", "model": str(models(()))},  # sees nobody
+        "zoner": {"plugin": "vertical-three"},
+        "robot": {"plugin": "sim"},
+        "safety": {"watchdog_s": 2.0},
+        "telemetry": {"summary": False, "events": str(tmp_path / "events.jsonl")},
+    }
+    path = tmp_path / "camera.yaml"
+    path.write_text(yaml.safe_dump(config))
+    try:
+        run = subprocess.run(
+            [sys.executable, "-c", RUN, "run", str(path), "--max-frames", "10"],
+            capture_output=True,
+            text=True,
+            timeout=90,
+        )
+    finally:
+        camera.kill()
+        camera.communicate()
+    assert run.returncode == 0, run.stderr
+    events = [json.loads(line) for line in (tmp_path / "events.jsonl").read_text().splitlines()]
+    frames = [e for e in events if "frame" in e and "mode" in e]
+    indices = [e["frame"] for e in frames]
+    assert len(frames) >= 10 and indices == sorted(set(indices)), indices
+    assert frames[-1]["mode"] == "normal", frames[-1]  # frames arrived, on time, and decided
