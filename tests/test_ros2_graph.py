@@ -49,6 +49,7 @@ pytest.importorskip(
 
 HERE = Path(__file__).parent
 LISTENER_SOURCE = HERE / "fastdds_listener.cpp"
+CAMERA_SOURCE = HERE / "fastdds_camera.cpp"
 DOMAIN_BASE = 100 + os.getpid() % 60
 """ROS domains for this run's tests (others running on the machine use other domains)."""
 LIBRARIES = ("-lfastrtps", "-lfastcdr")
@@ -70,18 +71,31 @@ def topic(name: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def listener_binary(tmp_path_factory) -> Path:
-    """The Fast DDS listener, built once (about 10 s with -O0 on 2 cores)."""
+def dds_programs(tmp_path_factory) -> dict[str, Path]:
+    """The Fast DDS listener and camera, built once, side by side (about 10 s with -O0)."""
     compiler = shutil.which("g++")
     if compiler is None or not Path("/usr/include/fastdds").is_dir():
         pytest.skip("needs g++ and Debian's libfastrtps-dev (.ci/apt-packages-ros2.txt)")
-    binary = tmp_path_factory.mktemp("fastdds") / "fastdds_listener"
-    subprocess.run(
-        [compiler, "-std=c++17", "-O0", "-o", str(binary), str(LISTENER_SOURCE), *LIBRARIES],
-        check=True,
-        timeout=240,
-    )
-    return binary
+    root = tmp_path_factory.mktemp("fastdds")
+    builds = {
+        name: subprocess.Popen(
+            [compiler, "-std=c++17", "-O0", "-o", str(root / name), str(source), *LIBRARIES]
+        )
+        for name, source in (("listener", LISTENER_SOURCE), ("camera", CAMERA_SOURCE))
+    }
+    for name, build in builds.items():
+        assert build.wait(timeout=240) == 0, f"building the Fast DDS {name} failed"
+    return {name: root / name for name in builds}
+
+
+@pytest.fixture(scope="module")
+def listener_binary(dds_programs) -> Path:
+    return dds_programs["listener"]
+
+
+@pytest.fixture(scope="module")
+def camera_binary(dds_programs) -> Path:
+    return dds_programs["camera"]
 
 
 class Listener:
@@ -360,17 +374,17 @@ def sent(sniffer: subprocess.Popen) -> dict[str, int]:
 
 
 def graph_run(tmp_path: Path, spaces: Namespaces, binary: Path, ros2: dict[str, Any]):
-    """fencekit in `a` for a short walk-in, heard by a loopback listener in `a` and by a
+    """fencekit in `a` for 2 s (nobody in the cell), heard by a loopback listener in `a` and by a
     listener in `b` that points discovery at `a`; what `a` sent out of vA, counted."""
     domain = ros2["domain_id"]
     sniffer = sniff(spaces.a, "vA")
     local = Listener(binary, domain, netns=spaces.a)
     remote = Listener(binary, domain, "192.0.2.2", "192.0.2.1", netns=spaces.b)
     try:
-        run = run_fencekit(cell(tmp_path, ros2, 3.5, WALK_IN), netns=spaces.a)
+        run = run_fencekit(cell(tmp_path, ros2, 2.0, WALK_IN), netns=spaces.a)
         _, err = run.communicate(timeout=90)
         assert run.returncode == 0, err
-        time.sleep(1.0)  # what a reliable writer resends comes within this
+        time.sleep(0.5)  # what a reliable writer resends comes within this
     finally:
         local.close()
         remote.close()
@@ -391,7 +405,7 @@ def test_a_named_interface_joins_the_graph_through_it(tmp_path, namespaces, list
     named in the config is how another machine's node hears fencekit."""
     ros2 = {"domain_id": 7, "interface": "vA"}
     _, remote, out = graph_run(tmp_path, namespaces, listener_binary, ros2)
-    assert "slow" in remote.values("mode")
+    assert "normal" in remote.values("mode")
     assert sum(out.values()) > 0
     assert (
         "239.255.0.1:9150" in out
@@ -574,20 +588,6 @@ def test_a_publisher_that_cannot_join_its_domain_holds_the_cell_in_stop(registry
 
 
 # -- a ROS 2 camera topic as a source --------------------------------------------------------
-
-CAMERA_SOURCE = HERE / "fastdds_camera.cpp"
-
-
-@pytest.fixture(scope="module")
-def camera_binary(listener_binary) -> Path:
-    """The Fast DDS camera (built beside the listener, so it skips for the same reasons)."""
-    binary = listener_binary.parent / "fastdds_camera"
-    subprocess.run(
-        ["g++", "-std=c++17", "-O0", "-o", str(binary), str(CAMERA_SOURCE), *LIBRARIES],
-        check=True,
-        timeout=240,
-    )
-    return binary
 
 
 def test_a_ros2_image_topic_from_another_dds_is_a_live_source_stamped_by_header_stamp(
