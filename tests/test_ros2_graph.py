@@ -606,6 +606,11 @@ def test_a_ros2_image_topic_from_another_dds_is_a_live_source_stamped_by_header_
     try:
         source.open()
         frames = [source.read() for _ in range(8)]
+        # then the camera sends its last frame and leaves: a fault once the timeout passes
+        source.settings = settings.model_copy(update={"timeout_s": 1.0})
+        with pytest.raises(StageFault, match=r"/cell/camera/image_raw .*no image for 1 s"):
+            while True:
+                source.read()
     finally:
         source.close()
         out, _ = camera.communicate(timeout=30)

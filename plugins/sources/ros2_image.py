@@ -182,12 +182,14 @@ class Ros2ImageSource:
         if self._dds is None:
             raise StageFault(f"source {self.description} is not open")
         from cyclonedds.util import duration
+        from fencekit_plugins.sources._ros2_image_type import RawImage
 
         _, _, reader, waitset = self._dds
         end = time.monotonic() + self.settings.timeout_s
         while True:
-            samples = reader.take(N=16)
-            if samples:
+            # only images: a writer that went away shows as a sample without data
+            images = [s for s in reader.take(N=16) if isinstance(s, RawImage)]
+            if images:
                 break
             left = end - time.monotonic()
             if left <= 0:
@@ -196,9 +198,7 @@ class Ros2ImageSource:
                 )
             waitset.wait(duration(seconds=left))
         received_mono, received_wall = time.monotonic(), time.time_ns()
-        message = samples[-1]  # the newest; older ones are already late
-        if not isinstance(message.payload, bytes):
-            raise StageFault(f"source {self.description}: a sample without data")
+        message = images[-1]  # the newest; older ones are already late
         where = f"source {self.description}"
         try:
             stamp, height, width, encoding, step, data = parse_image(message.payload)
