@@ -57,6 +57,25 @@ _NAME_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _INTERFACE = re.compile(r"[A-Za-z0-9_.:-]{1,64}")
 
 
+def ros_name(name: str) -> str:
+    """`name` if it is an absolute ROS 2 name (`/a/b_c`), else a ValueError saying so."""
+    tokens = name.split("/")
+    if len(tokens) < 2 or tokens[0] != "" or not all(_NAME_TOKEN.fullmatch(t) for t in tokens[1:]):
+        raise ValueError(
+            "must be an absolute ROS 2 name such as /fencekit or /cell4/fence "
+            f"(tokens of letters, digits and _, not starting with a digit), got {name!r}"
+        )
+    return name
+
+
+def interface_name(interface: str) -> str:
+    """`interface` if it can be an interface name or IPv4 address (and is safe to put in
+    Cyclone's XML), else a ValueError."""
+    if not _INTERFACE.fullmatch(interface):
+        raise ValueError(f"must be an interface name or IPv4 address, got {interface!r}")
+    return interface
+
+
 class Ros2Config(BaseModel):
     """`telemetry.ros2`: publish the decision on a ROS 2 graph (DDS, the default ROS 2 wire)."""
 
@@ -100,22 +119,12 @@ class Ros2Config(BaseModel):
     @field_validator("namespace")
     @classmethod
     def _ros_namespace(cls, namespace: str) -> str:
-        if namespace == "/":
-            return namespace
-        tokens = namespace.split("/")
-        if tokens[0] != "" or not all(_NAME_TOKEN.fullmatch(t) for t in tokens[1:]):
-            raise ValueError(
-                "must be an absolute ROS 2 name such as /fencekit or /cell4/fence "
-                f"(tokens of letters, digits and _, not starting with a digit), got {namespace!r}"
-            )
-        return namespace
+        return namespace if namespace == "/" else ros_name(namespace)
 
     @field_validator("interface")
     @classmethod
     def _interface_name(cls, interface: str | None) -> str | None:
-        if interface is not None and not _INTERFACE.fullmatch(interface):
-            raise ValueError(f"must be an interface name or IPv4 address, got {interface!r}")
-        return interface
+        return None if interface is None else interface_name(interface)
 
     def topic(self, name: str) -> str:
         """The ROS 2 name of one of TOPICS, e.g. `/fencekit/mode`."""
