@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
     from fencekit.config import Config
-    from fencekit.pipeline import FrameResult
+    from fencekit.results import FrameResult
     from fencekit.types import Source, Zoner
 
 log = logging.getLogger("fencekit.observers")
@@ -43,6 +43,9 @@ class RunContext:
     hold_stop: Callable[[str], None]
     """Halt the arm now and refuse every move for the rest of the run; `reason` names who
     asked (e.g. `mqtt: stop command from plant/cell4/set`). Never blocks, never raises."""
+    counts: Callable[[], tuple[int, int]] | None = None
+    """The loop's running totals: (frames the live captures dropped, watchdog trips). Safe
+    to call from any thread (it reads two integers), also while the loop is stalled."""
 
 
 @runtime_checkable

@@ -40,7 +40,7 @@ from fencekit.integrations.ros2 import (
     speed_override,
     wire_state,
 )
-from fencekit.pipeline import FrameResult
+from fencekit.results import FrameResult
 from fencekit.types import Command, Decision, Frame, Mode, RobotState, StageFault
 
 pytest.importorskip(

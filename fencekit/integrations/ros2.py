@@ -37,7 +37,7 @@ from fencekit.types import Mode
 
 if TYPE_CHECKING:
     from fencekit.config import MotionConfig
-    from fencekit.pipeline import FrameResult
+    from fencekit.results import FrameResult
 
 log = logging.getLogger("fencekit.integrations.ros2")
 

@@ -18,7 +18,7 @@ import os
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -30,7 +30,8 @@ from fencekit.views.overlay import Person, Scene
 
 if TYPE_CHECKING:
     from fencekit.config import TelemetryConfig
-    from fencekit.pipeline import FrameResult
+    from fencekit.observers import RunContext
+    from fencekit.results import FrameResult
     from fencekit.types import Source, Zoner
     from fencekit.views.metrics import PipelineMetrics
     from fencekit.views.video import VideoRecorder
@@ -78,8 +79,10 @@ class Views:
         zoner: Zoner,
         source: Source,
         counts: Callable[[], tuple[int, int]] | None = None,
+        cameras: Sequence[str] = ("main",),
     ):
-        """`counts()` gives (frames dropped by the live capture, watchdog trips)."""
+        """`counts()` gives (frames dropped by the live capture, watchdog trips); `cameras`
+        the cameras' names (the metrics' `camera` label)."""
         self.zoner = zoner
         self.source = source
         self.counts = counts
@@ -111,14 +114,22 @@ class Views:
             from fencekit.views.metrics import PipelineMetrics
             from fencekit.views.web import WebServer
 
-            self.metrics = PipelineMetrics()
+            self.metrics = PipelineMetrics(telemetry.cell, cameras)
             self.web = WebServer(telemetry.web, self)
         web_fps = telemetry.web.fps if telemetry.web is not None else math.inf
         self._max_fps = math.inf if self.video is not None else web_fps
         self._thread = threading.Thread(target=self._run, name="fencekit-view", daemon=True)
         self._thread.start()
 
-    # --- the control thread ----------------------------------------------------------
+    # --- the control thread: a FrameObserver (fencekit.observers) ---------------------
+    name = "views"
+
+    def start(self, run: RunContext) -> None:
+        """Built and serving already (the live view's address is printed before the run)."""
+
+    def observe(self, result: FrameResult) -> None:
+        self.publish(result)
+
     def publish(self, result: FrameResult) -> None:
         """Hand over one frame's result: stores it, never blocks, never raises."""
         if self._dead:
@@ -216,6 +227,7 @@ class Views:
     def _drain(self) -> None:
         """Account every digest published since the last call (metrics, events, fps)."""
         backlog = self._backlog
+        drained = bool(backlog)
         while backlog:
             d = backlog.popleft()
             d = dataclasses.replace(d, age_s=self._age(d))
@@ -232,7 +244,8 @@ class Views:
                     self._guard("web", self.web.send_event, "change", event)
         if self._last is None:
             return  # no frame yet: the pipeline may still be being built
-        self._status = self._make_status(self._last)
+        if drained:  # the same status object while nothing new came (readers compare it)
+            self._status = self._make_status(self._last)
         if self.metrics is not None:
             dropped, trips = self.counts() if self.counts is not None else (0, 0)
             clients = self.web.clients() if self.web is not None else 0
