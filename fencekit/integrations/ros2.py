@@ -397,8 +397,7 @@ class Ros2Publisher(QueuedObserver):
                 break
             try:
                 self._publish(self._current(), heartbeat=True)
-            except Exception as exc:
-                self._fail(f"heartbeat failed: {type(exc).__name__}: {exc}")
+            except Exception:  # `_publish` has logged it and held the cell: the beat ends
                 return
 
     def _publish(self, state: WireState, heartbeat: bool) -> None:
