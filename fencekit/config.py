@@ -33,6 +33,7 @@ from fencekit.errors import ConfigError
 from fencekit.integrations.mcap import McapConfig
 from fencekit.integrations.mqtt import MqttConfig
 from fencekit.integrations.opcua import OpcUaConfig
+from fencekit.integrations.ros2 import Ros2Config
 from fencekit.registry import STAGE_KINDS, PluginInfo, Registry
 from fencekit.yamlfile import key_text, read_yaml_file
 
@@ -211,6 +212,11 @@ class TelemetryConfig(Section):
     )
     mcap: McapConfig | None = Field(
         None, description="record the run to an MCAP file for Foxglove (fencekit[foxglove])"
+    )
+    ros2: Ros2Config | None = Field(
+        None,
+        description="publish the decision on a ROS 2 graph over DDS, loopback unless an "
+        "interface is named ({} = the defaults); null = off",
     )
 
     @field_validator("video")

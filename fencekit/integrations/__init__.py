@@ -36,6 +36,10 @@ def observers_for(config: Config) -> list[FrameObserver]:
         from fencekit.integrations.mcap import McapRecorder
 
         observers.append(McapRecorder(config.telemetry.mcap))
+    if telemetry.ros2 is not None:
+        from fencekit.integrations.ros2 import Ros2Publisher
+
+        observers.append(Ros2Publisher(telemetry.ros2))
     return observers
 
 
