@@ -169,7 +169,12 @@ class Manifest:
 def load_manifest(path: str | Path, registry: Registry) -> Manifest:
     """Read and check a manifest and everything it names; ConfigError lists every problem."""
     path = Path(path)
-    data = read_yaml(path)
+    return manifest_from_tree(read_yaml(path), path, registry)
+
+
+def manifest_from_tree(data: Any, path: Path, registry: Registry) -> Manifest:
+    """Check a manifest's YAML tree; `path` is where it was read (relative paths start at
+    its folder)."""
     if not isinstance(data, dict):
         kind = "empty" if data is None else f"a {type(data).__name__}"
         raise ConfigError(
@@ -237,7 +242,8 @@ def _recording(
     choice = config.stages["source"]
     problem = _not_a_recording(choice)
     if problem is not None:
-        errors.append(f"{where}.source: {problem}")
+        sep = "" if problem.startswith(".") else ": "
+        errors.append(f"{where}.source{sep}{problem}")
         return None
     effective = choice.as_dict()
     try:
@@ -260,7 +266,7 @@ def _not_a_recording(choice: Any) -> str | None:
         if getattr(source, "live", False):
             return f"plugin {choice.plugin.name!r} is a live source; a replay needs a recording"
         if getattr(source, "loop", False):
-            return "loop: a replayed recording must end (set loop: false)"
+            return ".loop: a replayed recording must end (set loop: false)"
         return None
     finally:
         close = getattr(source, "close", None)
