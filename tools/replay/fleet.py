@@ -15,6 +15,7 @@ version) before anything is sent.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import sys
 import time
@@ -58,12 +59,26 @@ def serial(cells: list[Cell]) -> Iterator[Done]:
 
 
 @contextlib.contextmanager
+def _dask_logs_quiet() -> Iterator[None]:
+    """Dask logs its start and stop at INFO (with a "dashboard at" line for an HTTP listener
+    that serves nothing here); a replay prints a line per cell instead. -v shows them."""
+    logger = logging.getLogger("distributed")
+    previous = logger.level
+    if logging.getLogger().getEffectiveLevel() > logging.DEBUG:
+        logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        logger.setLevel(previous)
+
+
+@contextlib.contextmanager
 def local_cluster(workers: int) -> Iterator[Any]:
     """A Dask LocalCluster of `workers` processes (one thread each) on loopback."""
     import dask
     from distributed import Client, LocalCluster
 
-    with dask.config.set(QUIET_DASK):
+    with dask.config.set(QUIET_DASK), _dask_logs_quiet():
         cluster = LocalCluster(
             n_workers=workers,
             threads_per_worker=1,
@@ -90,8 +105,13 @@ def external_cluster(address: str) -> Iterator[Any]:
     """A client of the scheduler at `address`, once its workers match this environment."""
     from distributed import Client
 
+    with _dask_logs_quiet():
+        yield from _external(address, Client)
+
+
+def _external(address: str, client_class: Any) -> Iterator[Any]:
     try:
-        client = Client(address, timeout=f"{CONNECT_TIMEOUT_S}s")
+        client = client_class(address, timeout=f"{CONNECT_TIMEOUT_S}s")
     except Exception as exc:
         raise FencekitError(f"--scheduler {address}: cannot connect: {_one_line(exc)}") from None
     try:
