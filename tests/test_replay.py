@@ -400,6 +400,44 @@ TREES = st.recursive(
 )
 MANIFESTS = st.dictionaries(st.sampled_from(KEYS), TREES, max_size=5)
 GOOD_SOURCE = {"plugin": "scenario", "duration": 1, "people": []}
+SECTIONS = ["detector", "zoner", "policy", "motion", "faults", "robot", "telemetry", "safety"]
+HOSTILE_SOURCES = st.one_of(
+    TREES,
+    st.fixed_dictionaries(
+        {"plugin": st.sampled_from(["scenario", "video", "images", "camera", "stream", "x"])},
+        optional={
+            "path": st.one_of(st.text(max_size=8), st.sampled_from(["/", "/dev/zero", "."])),
+            "people": TREES,
+            "duration": LEAVES,
+            "loop": st.booleans(),
+            "fps": LEAVES,
+        },
+    ),
+)
+CONFIG_PATHS = st.sampled_from(["/", "/dev/zero", ".", "fleet.yaml", "\0", "missing.yaml"])
+HOSTILE_CONFIGS = st.lists(
+    st.dictionaries(
+        st.sampled_from(["path", "cameras", "source", *SECTIONS]),
+        st.one_of(TREES, CONFIG_PATHS, st.sampled_from(["simulated", "whole-frame", "sim"])),
+        max_size=4,
+    ),
+    min_size=1,
+    max_size=3,
+)
+HALF_GOOD = st.builds(
+    lambda sources, configs: {
+        "recordings": [
+            {"id": "good", "source": GOOD_SOURCE},
+            *({"id": f"r{i}", "source": s} for i, s in enumerate(sources)),
+        ],
+        "configs": [
+            {"id": "good", "detector": "simulated"},
+            *({"id": f"c{i}", **c} for i, c in enumerate(configs)),
+        ],
+    },
+    st.lists(HOSTILE_SOURCES, max_size=2),
+    HOSTILE_CONFIGS,
+)
 PATHS = ("(top level)", *KEYS)
 
 
@@ -420,8 +458,8 @@ def hostile_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("hostile")
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(tree=st.one_of(MANIFESTS, TREES))
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tree=st.one_of(MANIFESTS, TREES, HALF_GOOD))
 @example(tree=None)
 @example(tree=[])
 @example(tree={"recordings": [], "configs": []})
@@ -449,6 +487,23 @@ def hostile_dir(tmp_path_factory):
     tree={
         "recordings": [{"id": "cam", "source": {"plugin": "camera", "device": 0}}],
         "configs": [{"id": "c", "detector": {"plugin": "simulated", "miss_rate": 7}}],
+    }
+)
+@example(
+    tree={
+        "recordings": [{"id": "r", "source": GOOD_SOURCE}],
+        "configs": [{"id": "c", "robot": 3, "telemetry": [1], "safety": "x"}],
+        "out": "\0",
+    }
+)
+@example(
+    tree={
+        "recordings": [{"id": "r", "source": GOOD_SOURCE}],
+        "configs": [
+            {"id": "c", "path": "\0"},
+            {"id": "d", "path": "/dev/zero"},
+            {"id": "e", "path": "."},
+        ],
     }
 )
 def test_a_hostile_manifest_is_one_line_per_problem_never_a_traceback(registry, hostile_dir, tree):

@@ -29,6 +29,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from fencekit.config import Config, format_errors, parse_config, read_yaml
+from fencekit.contracts import show, what
 from fencekit.errors import ConfigError
 from fencekit.registry import Registry
 from fencekit.yamlfile import key_text
@@ -70,9 +71,13 @@ class ConfigSpec(BaseModel):
     @field_validator("path")
     @classmethod
     def _not_empty(cls, path: str | None) -> str | None:
-        if path is not None and not path.strip():
-            raise ValueError("must name a file")
-        return path
+        return _a_path(path)
+
+
+def _a_path(path: str | None) -> str | None:
+    if path is not None and (not path.strip() or "\0" in path):
+        raise ValueError("must name a file (not empty, no NUL character)")
+    return path
 
 
 class ManifestSpec(_Model):
@@ -94,6 +99,11 @@ class ManifestSpec(_Model):
     )
     recordings: list[RecordingSpec] = Field(min_length=1, max_length=100_000)
     configs: list[ConfigSpec] = Field(min_length=1, max_length=1000)
+
+    @field_validator("out")
+    @classmethod
+    def _a_folder(cls, out: str | None) -> str | None:
+        return _a_path(out)
 
 
 @dataclass(frozen=True)
@@ -211,13 +221,13 @@ def _check_ids(spec: ManifestSpec, errors: list[str]) -> None:
         "recordings": [r.id for r in spec.recordings],
         "configs": [c.id for c in spec.configs],
     }
-    for what, ids in lists.items():
+    for kind, ids in lists.items():
         seen: dict[str, int] = {}
         for i, ident in enumerate(ids):
             folded = ident.lower()  # result files must not clash on a case-blind disk
             if folded in seen:
                 errors.append(
-                    f"{what}.{i}.id: {ident!r} is used by {what}.{seen[folded]} too; "
+                    f"{kind}.{i}.id: {ident!r} is used by {kind}.{seen[folded]} too; "
                     "give each a distinct id (ids differing only in case clash)"
                 )
             seen.setdefault(folded, i)
@@ -261,7 +271,7 @@ def _not_a_recording(choice: Any) -> str | None:
     try:
         source = choice.build()
     except Exception as exc:
-        return f"plugin {choice.plugin.name!r} failed to start: {type(exc).__name__}: {exc}"
+        return f"plugin {choice.plugin.name!r} failed to start: {what(exc)}"
     try:
         if getattr(source, "live", False):
             return f"plugin {choice.plugin.name!r} is a live source; a replay needs a recording"
@@ -334,9 +344,9 @@ def _candidate(
 def _replaced(tree: dict[str, Any]) -> list[str]:
     notes = []
     robot = tree.get("robot")
-    name = robot if isinstance(robot, str) else (robot or {}).get("plugin", "sim")
-    if name != "sim":
-        notes.append(f"robot {name!r} replaced by the simulated arm (a replay drives no arm)")
+    name = robot.get("plugin", "sim") if isinstance(robot, dict) else robot
+    if name not in ("sim", None):
+        notes.append(f"robot {show(name)} replaced by the simulated arm (a replay drives no arm)")
     telemetry = tree.get("telemetry") or {}
     if isinstance(telemetry, dict) and any(
         telemetry.get(k) for k in ("events", "audit", "video", "web")
