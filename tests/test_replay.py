@@ -187,9 +187,10 @@ def _group_gone(pgid: int) -> bool:
 
 
 def test_a_replay_killed_mid_run_resumes_keeping_finished_cells(serial_run, tmp_path):
+    """SIGKILL to the command and its cluster (its process group) after two cells."""
     manifest, serial_out, _ = serial_run
     out = tmp_path / "out"
-    command = [str(BIN / "fencekit"), "replay", str(manifest), "--serial", "--out", str(out)]
+    command = [str(BIN / "fencekit"), "replay", str(manifest), "--workers", "2", "--out", str(out)]
     proc = subprocess.Popen(
         command,
         stderr=subprocess.PIPE,
@@ -209,16 +210,24 @@ def test_a_replay_killed_mid_run_resumes_keeping_finished_cells(serial_run, tmp_
             os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=BOUND_S)
     assert proc.returncode == -signal.SIGKILL
+    deadline = time.monotonic() + BOUND_S
+    while not _group_gone(proc.pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _group_gone(proc.pid), "a worker outlived the killed replay"
     files = sorted((out / "cells").glob("*/*.jsonl"))
     assert 2 <= len(files) < 12, "the kill came too late to test a resume"
     assert all(store.read_result(p) is not None for p in files)  # no half result by its name
     kept = {p: p.read_bytes() for p in files}
     # What a crash of another kind can leave: a torn result and a stray temporary file.
-    victim = out / "cells" / "empty-cell" / "paper.jsonl"
-    reference = (serial_out / "cells" / "empty-cell" / "paper.jsonl").read_bytes()
+    unfinished = sorted(
+        set((serial_out / "cells").glob("*/*.jsonl"))
+        - set(serial_out / p.relative_to(out) for p in files)
+    )
+    reference = unfinished[0].read_bytes()
+    victim = out / unfinished[0].relative_to(serial_out)
     victim.parent.mkdir(parents=True, exist_ok=True)
     victim.write_bytes(reference[: len(reference) // 2])
-    stray = victim.with_name(f".whole-frame.jsonl{store.TMP_MARK}99999")
+    stray = victim.with_name(f".{victim.name}{store.TMP_MARK}99999")
     stray.write_text(reference.decode())
 
     result = _replay(manifest, "--serial", "--out", out, "--no-figure")
@@ -226,7 +235,7 @@ def test_a_replay_killed_mid_run_resumes_keeping_finished_cells(serial_run, tmp_
     assert f"{len(kept)} finished before, {12 - len(kept)} to run" in result.output
     for p, data in kept.items():
         assert p.read_bytes() == data, f"{p} was run again"
-    assert "empty-cell x paper:" in result.output  # the torn file was run again
+    assert f"{victim.parent.name} x {victim.stem}:" in result.output  # the torn file: run again
     assert not stray.exists()
     assert _decisions(out) == _decisions(serial_out)
     again = _replay(manifest, "--serial", "--out", out, "--no-figure")
