@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[2]
 SHARED = Path(os.environ.get("FENCEKIT_SHARED") or ROOT.parent / "shared")
 FENCEKIT = str(Path(sys.executable).parent / "fencekit")
 DEFAULT_OUT = ROOT / "docs" / "measurements" / f"replay-{dt.date.today().isoformat()}.md"
-SIM_SECONDS = 240.0
+SIM_SECONDS = 300.0
 """Each simulated recording's length (15 fps): long enough that a cell, not the start of
 the cluster, is what is timed."""
 REAL_FRAMES = 40
@@ -127,6 +127,18 @@ def _decisions(out: Path) -> dict[str, str]:
     }
 
 
+def cluster_start_s() -> float:
+    """The fixed cost: a 2-worker LocalCluster started, its workers' fencekit imported, and
+    closed, with no cell."""
+    code = (
+        "from fencekit_tools.replay import fleet, cell\n"
+        "with fleet.local_cluster(2) as c: c.run(cell.environment)\n"
+    )
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code], check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
 def simulated(folder: Path) -> dict[str, Any]:
     manifest = simulated_manifest(folder)
     serial = _replay(manifest, folder / "serial", "--serial")
@@ -140,6 +152,7 @@ def simulated(folder: Path) -> dict[str, Any]:
         "same": same,
         "frames": frames,
         "cells": len(_decisions(folder / "serial")),
+        "cluster_start_s": cluster_start_s(),
     }
 
 
@@ -190,11 +203,13 @@ def real(folder: Path) -> dict[str, Any]:
 
 def markdown(sim: dict[str, Any] | None, rl: dict[str, Any] | None, command: str) -> str:
     now = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    load = " / ".join(f"{x:.1f}" for x in os.getloadavg())
     lines = [
         f"## {now}",
         "",
-        f"CPU: {cpu_name()}, {os.cpu_count()} cores (shared with other work while measured). "
-        f"Command: `{command}`. Wall time of whole commands, process and cluster start included.",
+        f"CPU: {cpu_name()}, {os.cpu_count()} cores, shared with other work while measured "
+        f"(load average {load} at the end). Command: `{command}`. Wall time of whole commands, "
+        "process and cluster start included.",
         "",
     ]
     if sim:
@@ -205,6 +220,9 @@ def markdown(sim: dict[str, Any] | None, rl: dict[str, Any] | None, command: str
             "| --- | --- | --- |",
             f"| `fencekit replay --serial` | {sim['serial_s']:.1f} | 1.00 |",
             f"| `fencekit replay --workers 2` | {sim['cluster_s']:.1f} | {sim['ratio']:.2f} |",
+            "",
+            f"Of the cluster's time, {sim['cluster_start_s']:.1f} s is fixed: starting a 2-worker "
+            "LocalCluster, importing fencekit in its workers and closing it, with no cell.",
             "",
             f"Target <= 0.6 (floor 0.5 on two cores); decisions identical to the serial run: "
             f"{'yes' if sim['same'] else 'NO'}.",
