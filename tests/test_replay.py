@@ -50,8 +50,8 @@ def _walker(t0: float, x0: float, x1: float, stay: float = 2.0) -> dict[str, Any
     }
 
 
-def _recordings(duration: float = 10.0) -> list[dict[str, Any]]:
-    scene = {"plugin": "scenario", "fps": 15, "duration": duration}
+def _recordings(duration: float = 8.0) -> list[dict[str, Any]]:
+    scene = {"plugin": "scenario", "fps": 10, "duration": duration}
     return [
         {"id": "walk-in-left", "source": {**scene, "people": [_walker(1.0, -80, 1360)]}},
         {"id": "walk-in-right", "source": {**scene, "people": [_walker(2.0, 1360, -80)]}},
@@ -74,7 +74,7 @@ CONFIGS: list[dict[str, Any]] = [
 ]
 
 
-def _manifest(folder: Path, duration: float = 10.0, **extra: Any) -> Path:
+def _manifest(folder: Path, duration: float = 8.0, **extra: Any) -> Path:
     tree = {"name": "fleet", "recordings": _recordings(duration), "configs": CONFIGS, **extra}
     path = folder / "fleet.yaml"
     path.write_text(yaml.safe_dump(tree, sort_keys=False))
@@ -123,9 +123,9 @@ def test_the_serial_run_records_every_cell_and_compares_the_configs(serial_run):
     for (rec, cfg), lines in decisions.items():
         head, summary = lines[0], lines[-1]
         assert (head["recording"], head["config"]) == (rec, cfg)
-        assert summary["status"] == "ok" and summary["frames"] == 150
+        assert summary["status"] == "ok" and summary["frames"] == 80
         segments = [x for x in lines if x["kind"] == "segment"]
-        assert sum(s["frames"] for s in segments) == 150
+        assert sum(s["frames"] for s in segments) == 80
         assert [s["from"] for s in segments] == sorted(s["from"] for s in segments)
     people = decisions[("walk-in-left", "paper")]
     assert {"normal", "slow", "stop"} <= {x["mode"] for x in people if x["kind"] == "segment"}

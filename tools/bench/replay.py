@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[2]
 SHARED = Path(os.environ.get("FENCEKIT_SHARED") or ROOT.parent / "shared")
 FENCEKIT = str(Path(sys.executable).parent / "fencekit")
 DEFAULT_OUT = ROOT / "docs" / "measurements" / f"replay-{dt.date.today().isoformat()}.md"
-SIM_SECONDS = 300.0
+SIM_SECONDS = 480.0
 """Each simulated recording's length (15 fps): long enough that a cell, not the start of
 the cluster, is what is timed."""
 REAL_FRAMES = 40

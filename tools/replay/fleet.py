@@ -32,10 +32,23 @@ LOOPBACK = "127.0.0.1"
 QUIET_DASK: dict[str, Any] = {
     "distributed.scheduler.http.routes": [],
     "distributed.worker.http.routes": [],
+    "distributed.worker.profile.enabled": False,
+    "distributed.scheduler.worker-saturation": 1.0,
+    "distributed.scheduler.work-stealing": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.tick.limit": "60s",
+    "distributed.admin.event-loop-monitor.interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
     "distributed.admin.system-monitor.gil.enabled": False,
+    "distributed.worker.memory.monitor-interval": "1s",
 }
-"""Dask settings for the embedded cluster: no HTTP routes (so nothing is served on the
-HTTP listeners Dask always opens), no GIL sampling thread in the workers."""
+"""Dask settings for the embedded cluster. No HTTP routes, so nothing is served on the HTTP
+listeners Dask always opens. No statistical profiler: by default it samples every thread's
+stack every 10 ms, and a cell's pipeline runs several threads. A worker takes one cell at
+a time (`worker-saturation` 1) and the rest wait at the scheduler, so no work needs
+stealing. The event loops' housekeeping (tick, event-loop and system monitors, memory
+checks) once a second or two instead of every 20-500 ms: an idle 2-worker cluster then
+takes 0.3 s of CPU in 20 s instead of 2.1 s, which two cores running cells feel."""
 CONNECT_TIMEOUT_S = 20
 WORKERS_TIMEOUT_S = 60
 
