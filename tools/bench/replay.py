@@ -23,6 +23,7 @@ import argparse
 import datetime as dt
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -105,15 +106,28 @@ def real_manifest(folder: Path, frames: int = REAL_FRAMES) -> Path:
     return path
 
 
-def _timed(args: list[str], **kw: Any) -> float:
-    t0 = time.perf_counter()
-    subprocess.run(args, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, **kw)
-    return time.perf_counter() - t0
+CPU_S: dict[str, float] = {}
+"""CPU seconds (user + system) of each timed command and every process it waited for."""
 
 
-def _replay(manifest: Path, out: Path, *options: str) -> float:
+def _children_cpu() -> float:
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _timed(args: list[str], label: str | None = None) -> float:
+    cpu0, t0 = _children_cpu(), time.perf_counter()
+    subprocess.run(args, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    wall = time.perf_counter() - t0
+    if label:
+        CPU_S[label] = _children_cpu() - cpu0
+    return wall
+
+
+def _replay(manifest: Path, out: Path, label: str, *options: str) -> float:
     return _timed(
-        [FENCEKIT, "-q", "replay", str(manifest), "--out", str(out), "--no-figure", *options]
+        [FENCEKIT, "-q", "replay", str(manifest), "--out", str(out), "--no-figure", *options],
+        label,
     )
 
 
@@ -141,8 +155,8 @@ def cluster_start_s() -> float:
 
 def simulated(folder: Path) -> dict[str, Any]:
     manifest = simulated_manifest(folder)
-    serial = _replay(manifest, folder / "serial", "--serial")
-    cluster = _replay(manifest, folder / "cluster", "--workers", "2")
+    serial = _replay(manifest, folder / "serial", "sim-serial", "--serial")
+    cluster = _replay(manifest, folder / "cluster", "sim-cluster", "--workers", "2")
     same = _decisions(folder / "serial") == _decisions(folder / "cluster")
     frames = _frames(folder / "serial")
     return {
@@ -153,6 +167,8 @@ def simulated(folder: Path) -> dict[str, Any]:
         "frames": frames,
         "cells": len(_decisions(folder / "serial")),
         "cluster_start_s": cluster_start_s(),
+        "serial_cpu_s": CPU_S["sim-serial"],
+        "cluster_cpu_s": CPU_S["sim-cluster"],
     }
 
 
@@ -178,19 +194,10 @@ def real(folder: Path) -> dict[str, Any]:
         config = folder / f"run-{cell.recording.id}-{cell.config.id}.yaml"
         config.write_text(yaml.safe_dump(cell.task()["tree"], sort_keys=False))
         runs.append([FENCEKIT, "-q", "run", str(config), "--max-frames", str(REAL_FRAMES)])
-    lanes = [runs[0::2], runs[1::2]]
-    script = [" && ".join(" ".join(a) for a in lane) for lane in lanes]
-    t0 = time.perf_counter()
-    procs = [
-        subprocess.Popen(["bash", "-c", s], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        for s in script
-    ]
-    codes = [p.wait() for p in procs]
-    side_by_side = time.perf_counter() - t0
-    if any(codes):
-        raise SystemExit(f"bench replay: a plain fencekit run failed ({codes})")
-    cluster = _replay(manifest, folder / "cluster", "--workers", "2")
-    one_lane = _timed(["bash", "-c", script[0]])
+    lanes = [" && ".join(" ".join(a) for a in runs[k::2]) for k in (0, 1)]
+    side_by_side = _timed(["bash", "-c", f"({lanes[0]}) & ({lanes[1]}); wait"], "side-by-side")
+    cluster = _replay(manifest, folder / "cluster", "real-cluster", "--workers", "2")
+    one_lane = _timed(["bash", "-c", lanes[0]], "one-lane")
     return {
         "side_by_side_s": side_by_side,
         "one_lane_s": one_lane,
@@ -198,6 +205,9 @@ def real(folder: Path) -> dict[str, Any]:
         "ratio": cluster / side_by_side,
         "frames": _frames(folder / "cluster"),
         "cells": len(runs),
+        "side_by_side_cpu_s": CPU_S["side-by-side"],
+        "one_lane_cpu_s": CPU_S["one-lane"],
+        "cluster_cpu_s": CPU_S["real-cluster"],
     }
 
 
@@ -216,10 +226,12 @@ def markdown(sim: dict[str, Any] | None, rl: dict[str, Any] | None, command: str
         lines += [
             f"Simulated detector (no inference), {sim['cells']} cells, {sim['frames']} frames:",
             "",
-            "| run | wall s | ratio to serial |",
-            "| --- | --- | --- |",
-            f"| `fencekit replay --serial` | {sim['serial_s']:.1f} | 1.00 |",
-            f"| `fencekit replay --workers 2` | {sim['cluster_s']:.1f} | {sim['ratio']:.2f} |",
+            "| run | wall s | ratio to serial | CPU s (all processes) |",
+            "| --- | --- | --- | --- |",
+            f"| `fencekit replay --serial` | {sim['serial_s']:.1f} | 1.00 | "
+            f"{sim['serial_cpu_s']:.1f} |",
+            f"| `fencekit replay --workers 2` | {sim['cluster_s']:.1f} | {sim['ratio']:.2f} | "
+            f"{sim['cluster_cpu_s']:.1f} |",
             "",
             f"Of the cluster's time, {sim['cluster_start_s']:.1f} s is fixed: starting a 2-worker "
             "LocalCluster, importing fencekit in its workers and closing it, with no cell.",
@@ -232,13 +244,15 @@ def markdown(sim: dict[str, Any] | None, rl: dict[str, Any] | None, command: str
         lines += [
             f"YOLOv8n int8 (onnxruntime), {rl['cells']} cells, {rl['frames']} frames:",
             "",
-            "| run | wall s | ratio to two runs side by side |",
-            "| --- | --- | --- |",
-            f"| the 12 runs as plain `fencekit run`s, one lane of 6 | {rl['one_lane_s']:.1f} | "
-            f"{rl['one_lane_s'] / rl['side_by_side_s']:.2f} (half the work) |",
-            f"| the 12 runs as plain `fencekit run`s, two lanes side by side | "
-            f"{rl['side_by_side_s']:.1f} | 1.00 |",
-            f"| `fencekit replay --workers 2` | {rl['cluster_s']:.1f} | {rl['ratio']:.2f} |",
+            "| run | wall s | ratio to two runs side by side | CPU s (all processes) |",
+            "| --- | --- | --- | --- |",
+            f"| 6 of the 12 as plain `fencekit run`s, one after another | {rl['one_lane_s']:.1f} | "
+            f"{rl['one_lane_s'] / rl['side_by_side_s']:.2f} (half the work) | "
+            f"{rl['one_lane_cpu_s']:.1f} |",
+            f"| the 12 as plain `fencekit run`s, two lanes of 6 side by side | "
+            f"{rl['side_by_side_s']:.1f} | 1.00 | {rl['side_by_side_cpu_s']:.1f} |",
+            f"| `fencekit replay --workers 2` | {rl['cluster_s']:.1f} | {rl['ratio']:.2f} | "
+            f"{rl['cluster_cpu_s']:.1f} |",
             "",
             "Target <= 1.1 (inference fills both cores: two runs side by side are the floor).",
             "",
