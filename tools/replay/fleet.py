@@ -47,8 +47,8 @@ listeners Dask always opens. No statistical profiler: by default it samples ever
 stack every 10 ms, and a cell's pipeline runs several threads. A worker takes one cell at
 a time (`worker-saturation` 1) and the rest wait at the scheduler, so no work needs
 stealing. The event loops' housekeeping (tick, event-loop and system monitors, memory
-checks) once a second or two instead of every 20-500 ms: an idle 2-worker cluster then
-takes 0.3 s of CPU in 20 s instead of 2.1 s, which two cores running cells feel."""
+checks) once a second or two instead of every 20-500 ms: on two cores that CPU is the
+cells' (docs/FLEET.md, measured here)."""
 CONNECT_TIMEOUT_S = 20
 WORKERS_TIMEOUT_S = 60
 
