@@ -555,3 +555,16 @@ def test_a_bad_config_stops_the_replay_before_any_cell_naming_its_path(tmp_path,
     assert exc.value.errors[1].startswith("configs.1.policy.t_buffer_s: must be >= 0")
     result = CliRunner().invoke(replay_command, [str(manifest), "--out", str(tmp_path / "out")])
     assert result.exit_code == 2 and not (tmp_path / "out" / "cells").exists()
+
+
+def test_one_replay_at_a_time_writes_a_result_folder(tmp_path):
+    manifest = _manifest(tmp_path, duration=1.0)
+    out = tmp_path / "out"
+    with store.locked(out):
+        result = CliRunner().invoke(replay_command, [str(manifest), "--serial", "--out", str(out)])
+    assert result.exit_code == 2
+    assert result.output.strip().splitlines() == [
+        f"error: {out}: another fencekit replay is writing results here; wait for it or give "
+        "--out another folder"
+    ]
+    assert not (out / "cells").exists()

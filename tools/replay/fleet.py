@@ -173,7 +173,14 @@ def on_cluster(client: Any) -> Runner:
 
         by_key = {cell.key: cell for cell in cells}
         futures = [
-            client.submit(run_cell, cell.task(), key=cell.key, pure=False, retries=0)
+            client.submit(
+                run_cell,
+                cell.task(),
+                key=cell.key,
+                pure=False,
+                retries=0,
+                priority=cell.recording.size_bytes,  # the longest first
+            )
             for cell in cells
         ]
         try:

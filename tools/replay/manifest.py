@@ -113,6 +113,9 @@ class Recording:
     """The source section with every default filled in (what the cells get)."""
     sha256: str
     max_frames: int | None
+    size_bytes: int = 0
+    """The bytes of the files it names: the longest recordings are started first, so the
+    last cell to finish is a short one."""
 
 
 @dataclass(frozen=True)
@@ -257,12 +260,12 @@ def _recording(
         return None
     effective = choice.as_dict()
     try:
-        digest = recording_sha256(effective)
+        digest, size = _read_recording(effective)
     except OSError as exc:
         errors.append(f"{where}.source: cannot read the recording: {exc}")
         return None
     max_frames = rec.max_frames if rec.max_frames is not None else spec.max_frames
-    return Recording(rec.id, effective, digest, max_frames)
+    return Recording(rec.id, effective, digest, max_frames, size)
 
 
 def _not_a_recording(choice: Any) -> str | None:
@@ -370,7 +373,13 @@ def config_sha256(config: Config) -> str:
 def recording_sha256(source: dict[str, Any]) -> str:
     """The source section and the bytes of every file it names (a file, a folder's files, a
     glob's matches): a recording changed on disk is a new recording."""
+    return _read_recording(source)[0]
+
+
+def _read_recording(source: dict[str, Any]) -> tuple[str, int]:
+    """The recording's sha256 and how many bytes of files it names."""
     h = hashlib.sha256(_canonical(source).encode())
+    total = 0
     for key in sorted(source):
         value = source[key]
         if isinstance(value, str):
@@ -379,7 +388,8 @@ def recording_sha256(source: dict[str, Any]) -> str:
                 with file.open("rb") as f:
                     while chunk := f.read(HASH_CHUNK):
                         h.update(chunk)
-    return h.hexdigest()
+                        total += len(chunk)
+    return h.hexdigest(), total
 
 
 def _named_files(value: str) -> list[tuple[str, Path]]:
