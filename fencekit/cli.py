@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
+import os
 import signal
 import sys
 from collections.abc import Iterator
@@ -64,7 +66,7 @@ def load(config_path: str) -> tuple[Registry, Config]:
 
 
 @cli.command()
-@click.argument("config_path", metavar="CONFIG", type=click.Path(dir_okay=False))
+@click.argument("config_path", metavar="CONFIG", type=click.Path())
 @click.option("--realtime", is_flag=True, help="Pace a replay at the file's frame rate.")
 @click.option("--max-frames", type=click.IntRange(min=1), help="Stop after this many frames.")
 @click.option(
@@ -89,27 +91,48 @@ def run(
     any camera or robot is opened. Prints a JSON summary at the end. A replay on a
     terminal shows a progress line (frames, fps, mode, ETA); -q turns it off.
     """
+    try:
+        _run(config_path, realtime, max_frames, events, every, web)
+    except StoppedBeforeRun as exc:
+        logging.getLogger("fencekit").info("%s before the run started; nothing was opened", exc)
+
+
+def _run(
+    config_path: str,
+    realtime: bool,
+    max_frames: int | None,
+    events: str | None,
+    every: str | None,
+    web: bool,
+) -> None:
+    from fencekit.integrations import observers_for
     from fencekit.pipeline import Pipeline
-    from fencekit.views.progress import for_run
+    from fencekit.views.progress import ProgressObserver
 
-    _, config = load(config_path)
-    config = config.with_telemetry(events=events, every=every)
-    if web and config.telemetry.web is None:
-        from fencekit.config import WebConfig
+    with stop_on_signals() as stop:
+        _, config = load(config_path)
+        config = config.with_telemetry(events=events, every=every)
+        if web and config.telemetry.web is None:
+            from fencekit.config import WebConfig
 
-        config = replace(config, telemetry=config.telemetry.model_copy(update={"web": WebConfig()}))
-    pipeline = Pipeline(config, realtime=realtime, max_frames=max_frames)
-    if pipeline.views is not None and pipeline.views.url:
-        click.echo(f"live view: {pipeline.views.url}", err=True)
-    quiet = bool(click.get_current_context().find_root().params.get("quiet"))
-    with stop_on_signals(pipeline), for_run(pipeline, quiet, max_frames):
+            web_on = {"web": WebConfig()}
+            config = replace(config, telemetry=config.telemetry.model_copy(update=web_on))
+        quiet = bool(click.get_current_context().find_root().params.get("quiet"))
+        observers = [ProgressObserver(quiet, max_frames), *observers_for(config)]
+        pipeline = Pipeline(config, realtime=realtime, max_frames=max_frames, observers=observers)
+        stop.target = pipeline
+        if pipeline.views is not None and pipeline.views.url:
+            click.echo(f"live view: {pipeline.views.url}", err=True)
         summary = pipeline.run()
-    if config.telemetry.summary:
-        click.echo(json.dumps({"summary": summary}, indent=2), err=config.telemetry.events == "-")
+        if config.telemetry.summary:
+            out = json.dumps({"summary": summary}, indent=2)
+            click.echo(out, err=config.telemetry.events == "-")
+        if pipeline.abandoned:
+            _exit_now(0)
 
 
 @cli.command()
-@click.argument("config_path", metavar="CONFIG", type=click.Path(dir_okay=False))
+@click.argument("config_path", metavar="CONFIG", type=click.Path())
 @click.option("--max-frames", type=click.IntRange(min=1), help="Stop after this many frames.")
 @click.pass_context
 def view(ctx: click.Context, config_path: str, max_frames: int | None) -> None:
@@ -123,7 +146,7 @@ def view(ctx: click.Context, config_path: str, max_frames: int | None) -> None:
 
 
 @cli.command()
-@click.argument("config_path", metavar="CONFIG", type=click.Path(dir_okay=False))
+@click.argument("config_path", metavar="CONFIG", type=click.Path())
 @click.option(
     "--print", "show", is_flag=True, help="Print the effective config, every default filled in."
 )
@@ -176,38 +199,89 @@ def schema() -> None:
     click.echo(json.dumps(json_schema(registry_with_warnings()), indent=2))
 
 
+class StopRequest:
+    """What a signal asked for, handed to the pipeline once there is one."""
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+        self._target: Any = None
+
+    @property
+    def target(self) -> Any:
+        return self._target
+
+    @target.setter
+    def target(self, pipeline: Any) -> None:
+        """The pipeline to stop; a signal that came while it was being built stops it now."""
+        self._target = pipeline
+        if self.reason is not None:
+            pipeline.request_stop(self.reason)
+
+    def __call__(self, signum: int, _frame: object) -> None:
+        reason = f"signal {signal.Signals(signum).name}"
+        if self.reason is None:
+            self.reason = reason
+        if self._target is None:
+            raise StoppedBeforeRun(reason)  # nothing is open yet: no robot to stop
+        self._target.request_stop(reason)
+
+
+class StoppedBeforeRun(BaseException):
+    """A signal came while the config was read or the plugins built (no device open)."""
+
+
 @contextmanager
-def stop_on_signals(pipeline: Any) -> Iterator[None]:
+def stop_on_signals(pipeline: Any = None) -> Iterator[StopRequest]:
     """SIGINT / SIGTERM end the run: the robot is halted at once, the logs flushed, exit 0.
 
-    The handler only sets a flag (it takes no lock, so it cannot deadlock on one the
-    interrupted thread holds); the pipeline's stop thread halts the robot, and the loop
-    stops waiting for any stage that hangs, so the process ends even if it never returns.
+    Installed before the config is read and the model loaded, and kept until the summary is
+    out, so a signal at any moment of `fencekit run` ends it the same way. The handler only
+    sets a flag (it takes no lock, so it cannot deadlock on one the interrupted thread
+    holds); the pipeline's stop thread halts the robot, and the loop stops waiting for any
+    stage that hangs, so the process ends even if a plugin never returns. A signal before
+    the pipeline exists stops it as soon as it is built: it opens, sends its STOP and ends.
     """
-
-    def handler(signum: int, _frame: object) -> None:
-        pipeline.request_stop(f"signal {signal.Signals(signum).name}")
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    stop = StopRequest()
+    if pipeline is not None:
+        stop.target = pipeline
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield stop
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
 
 
+def _exit_now(code: int) -> None:
+    """Exit without running the interpreter's teardown: a stage thread is still inside a
+    plugin (the run has ended, the robot is stopped and every log is closed), and tearing
+    down a native runtime under it aborts the process."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
+
+
 @cli.command()
-@click.argument("log_path", metavar="LOG", type=click.Path(dir_okay=False))
+@click.argument("log_path", metavar="LOG", type=click.Path())
 @click.option("--json", "as_json", is_flag=True, help="Machine-readable output.")
 @user_errors
 def audit(log_path: str, as_json: bool) -> None:
-    """Summarise an audit log for an operator: time per mode, faults, stops, damage.
+    """Summarise an audit log for an operator, run by run: time per mode, faults, stops, damage.
 
-    Damaged lines (torn by a power cut, not UTF-8, not JSON, not a record) are listed
-    with their line and byte offset; the records around them are still summarised.
+    Every record names the run that wrote it, so the runs a log holds are summarised apart
+    (a log from before run ids is split at each start). Damaged lines (torn by a power cut,
+    not UTF-8, not JSON, not a record) are listed with their line and byte offset; the
+    records around them are still summarised. What the log says is printed escaped, one
+    line per item (a record cannot forge a line).
     """
-    from fencekit.audit import read_audit, summarise
+    from datetime import UTC, datetime
 
+    from fencekit.audit import read_audit, summarise
+    from fencekit.errors import one_line, shown_path
+
+    shown_runs = 20  # the newest; --json lists all
     read = read_audit(log_path)
     records, damage, torn = read.records, read.damage, read.torn_last_line
     summary: dict[str, Any] = summarise(records) | {
@@ -218,21 +292,47 @@ def audit(log_path: str, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(summary, indent=2))
         return
-    click.echo(
-        f"{log_path}: {summary['records']} records, {summary['runs']} run(s), "
+
+    def say(text: str) -> None:
+        click.echo(one_line(text, 300))
+
+    def modes_and_faults(part: dict[str, Any], indent: str) -> None:
+        for mode, seconds in part["time_per_mode_s"].items():
+            say(f"{indent}{mode:<7} {seconds:10.2f} s")
+        say(f"{indent}commands {part['commands']}, stops {part['stops']}")
+        faults = ", ".join(f"{cause} x{n}" for cause, n in part["faults"].items()) or "none"
+        say(f"{indent}faults: {faults}")
+
+    runs = summary["per_run"]
+    say(
+        f"{shown_path(log_path)}: {summary['records']} records, {summary['runs']} run(s), "
         f"config {str(summary['config_sha256'])[:12]}"
     )
-    for mode, seconds in summary["time_per_mode_s"].items():
-        click.echo(f"  {mode:<7} {seconds:10.2f} s")
-    click.echo(f"  commands {summary['commands']}, stops {summary['stops']}")
-    faults = ", ".join(f"{cause} x{n}" for cause, n in summary["faults"].items()) or "none"
-    click.echo(f"  faults: {faults}")
-    click.echo(f"  ended: {summary['ended']}" + ("  (torn last line dropped)" if torn else ""))
-    click.echo(f"  damage: {len(damage)} line(s)" if damage else "  damage: none")
+    if len(runs) > shown_runs:
+        say(f"  ... {len(runs) - shown_runs} earlier run(s) (--json lists all)")
+    for run in runs[-shown_runs:]:
+        wall = run["started_wall"]
+        started = (
+            datetime.fromtimestamp(wall, UTC).strftime("%Y-%m-%d %H:%M:%SZ")
+            if isinstance(wall, int | float) and abs(wall) < 1e11
+            else "?"
+        )
+        say(
+            f"  run {run['run']} (started {started}, config {str(run['config_sha256'])[:12]}, "
+            f"{run['records']} records)"
+        )
+        modes_and_faults(run, "    ")
+        say(f"    ended: {run['ended']}")
+    if len(runs) > 1:
+        say("  all runs:")
+        modes_and_faults(summary, "    ")
+    if torn:
+        say("  torn last line dropped (its write did not finish)")
+    say(f"  damage: {len(damage)} line(s)" if damage else "  damage: none")
     for d in damage[:20]:
-        click.echo(f"    line {d.line} (byte {d.offset}, {d.bytes} bytes): {d.problem}")
+        say(f"    line {d.line} (byte {d.offset}, {d.bytes} bytes): {d.problem}")
     if len(damage) > 20:
-        click.echo(f"    ... and {len(damage) - 20} more (--json lists all)")
+        say(f"    ... and {len(damage) - 20} more (--json lists all)")
 
 
 def _add_commands() -> None:

@@ -20,7 +20,10 @@ from typing import TypeVar
 from fencekit.capture import CaptureThread
 from fencekit.contracts import (
     ContractViolation,
+    LayoutZone,
     check_detections,
+    check_hits_cover_layout,
+    check_layout,
     check_tracks,
     check_zone_hits,
     what,
@@ -30,6 +33,8 @@ from fencekit.types import Decision, Detection, Detector, Frame, Source, Tracker
 from fencekit.worker import StageHung, StageWorker
 
 T = TypeVar("T")
+MAX_LAYOUTS = 8
+"""Frame sizes whose zone layout a camera keeps (a folder of images may have many sizes)."""
 TIMING_KEYS = {"detector": "detect", "tracker": "track", "zoner": "zone", "policy": "policy"}
 """Stage -> its key in a frame's `timings_ms` (prefixed `NAME.` for each of several cameras)."""
 
@@ -46,7 +51,7 @@ class Camera:
 
 
 @dataclass
-class Seen:
+class Sighting:
     """What one camera's chain made of a frame; `fault` is set when any stage failed."""
 
     detections: list[Detection] = field(default_factory=list)
@@ -59,7 +64,7 @@ class Seen:
     """Why the policy gave no decision (it raised or broke its contract)."""
 
 
-class Lane:
+class CameraLane:
     """A camera in the loop: its worker, its capture thread, the last live capture time."""
 
     def __init__(
@@ -82,6 +87,7 @@ class Lane:
         self.faults = 0
         self.people = 0
         """Frames of this camera with at least one seen person."""
+        self._layouts: dict[tuple[int, int], list[LayoutZone] | ContractViolation] = {}
 
     def named(self, text: str) -> str:
         return f"camera {self.camera.name}: {text}" if self.several else text
@@ -94,7 +100,7 @@ class Lane:
         frame: Frame,
         latency_s: float,
         decide: Callable[[list[ZoneHit]], Decision] | None = None,
-    ) -> int | Seen:
+    ) -> int | Sighting:
         """Hand the frame to the worker; a ticket, or the fault if the worker is stuck.
 
         `decide` (the policy on the hits) runs at the end of the job when no stage failed,
@@ -104,16 +110,16 @@ class Lane:
         try:
             return self.worker.start(lambda: self._chain(frame, latency_s, decide))
         except StageHung as exc:
-            return Seen(fault=f"{self.labels[self.stage]} {exc}")
+            return Sighting(fault=f"{self.labels[self.stage]} {exc}")
 
     def finish(
-        self, ticket: int | Seen, deadline: float | None, keep_waiting: Callable[[], None]
-    ) -> Seen:
+        self, ticket: int | Sighting, deadline: float | None, keep_waiting: Callable[[], None]
+    ) -> Sighting:
         """The chain's answer; a hang past `deadline` is a fault naming the stage it was in.
 
         What `keep_waiting` raises (a stop request) goes through.
         """
-        if isinstance(ticket, Seen):
+        if isinstance(ticket, Sighting):
             return self._count(ticket)
         t0 = time.perf_counter()
         try:
@@ -121,10 +127,10 @@ class Lane:
         except StageHung as exc:
             stage = self.stage
             waited = {self.key(TIMING_KEYS[stage]): (time.perf_counter() - t0) * 1e3}
-            return self._count(Seen(timings=waited, fault=f"{self.labels[stage]} {exc}"))
+            return self._count(Sighting(timings=waited, fault=f"{self.labels[stage]} {exc}"))
         except StageFault as exc:  # a BaseException the plugin raised, handed over
-            return self._count(Seen(fault=f"{self.labels[self.stage]} raised {what(exc)}"))
-        assert isinstance(seen, Seen)
+            return self._count(Sighting(fault=f"{self.labels[self.stage]} raised {what(exc)}"))
+        assert isinstance(seen, Sighting)
         return self._count(seen)
 
     def policy_job(self, decide: Callable[[], Decision]) -> Callable[[], Decision]:
@@ -137,7 +143,7 @@ class Lane:
 
         return job
 
-    def _count(self, seen: Seen) -> Seen:
+    def _count(self, seen: Sighting) -> Sighting:
         self.frames += 1
         self.faults += seen.fault is not None
         self.people += any(d.origin == "seen" for d in seen.detections)
@@ -148,10 +154,10 @@ class Lane:
         frame: Frame,
         latency_s: float,
         decide: Callable[[list[ZoneHit]], Decision] | None,
-    ) -> Seen:
+    ) -> Sighting:
         """detect -> track -> zone (-> policy), on the worker; every answer checked, every
         stage timed."""
-        cam, seen = self.camera, Seen()
+        cam, seen = self.camera, Sighting()
         w, h = frame.width, frame.height
         try:
             found = self._timed(
@@ -167,9 +173,7 @@ class Lane:
                 )
                 seen.detections = found
             boxes = found
-            hits = self._timed(
-                "zoner", seen, lambda: check_zone_hits(cam.zoner.zones(boxes, w, h), boxes)
-            )
+            hits = self._timed("zoner", seen, lambda: self._zone(boxes, w, h))
             seen.hits = (
                 [replace(h, zone=self._named_zone(h.zone)) for h in hits] if self.several else hits
             )
@@ -181,7 +185,7 @@ class Lane:
             self._decide(decide, seen)
         return seen
 
-    def _decide(self, decide: Callable[[list[ZoneHit]], Decision], seen: Seen) -> None:
+    def _decide(self, decide: Callable[[list[ZoneHit]], Decision], seen: Sighting) -> None:
         """The policy's decision on the hits, or why there is none (never a perception
         fault: the camera saw the frame)."""
         try:
@@ -191,10 +195,35 @@ class Lane:
         except Exception as exc:
             seen.policy_fault = f"{self.labels['policy']} raised {what(exc)}"
 
+    def _zone(self, boxes: list[Detection], w: int, h: int) -> list[ZoneHit]:
+        """The zoner's hits, checked against its contract and against its own layout (the
+        core's floor: a person inside a zone is in that zone's hits)."""
+        hits = check_zone_hits(self.camera.zoner.zones(boxes, w, h), boxes)
+        check_hits_cover_layout(hits, boxes, self._layout(w, h), w, h)
+        return hits
+
+    def _layout(self, w: int, h: int) -> list[LayoutZone]:
+        """The zoner's layout for this frame size, asked once per size (it is the same on
+        every call); a zoner without one is not checked against it."""
+        if (w, h) not in self._layouts:
+            if len(self._layouts) >= MAX_LAYOUTS:
+                self._layouts.clear()
+            layout = getattr(self.camera.zoner, "layout", None)
+            try:
+                self._layouts[w, h] = check_layout(layout(w, h)) if callable(layout) else []
+            except ContractViolation as exc:
+                self._layouts[w, h] = ContractViolation(f"layout() {exc}")
+            except Exception as exc:
+                self._layouts[w, h] = ContractViolation(f"layout() raised {what(exc)}")
+        known = self._layouts[w, h]
+        if isinstance(known, ContractViolation):
+            raise known
+        return known
+
     def _named_zone(self, zone: str) -> str:
         return f"{self.camera.name}:{zone}"
 
-    def _timed(self, stage: str, seen: Seen, fn: Callable[[], T]) -> T:
+    def _timed(self, stage: str, seen: Sighting, fn: Callable[[], T]) -> T:
         self.stage = stage
         t0 = time.perf_counter()
         try:
@@ -205,6 +234,6 @@ class Lane:
 
 def _detect(detector: Detector, frame: Frame) -> list[Detection]:
     """The detector's answer; a failure of its prepare step is raised as its own."""
-    if isinstance(frame.prepared, Exception):
+    if isinstance(frame.prepared, BaseException):
         raise frame.prepared
     return detector.detect(frame)

@@ -247,9 +247,11 @@ class Source(Protocol):
       for a live one: a live source that cannot deliver raises, and is reopened).
     - `Frame.pixels` is an HxWx3 uint8 BGR array with H, W >= 1; anything else is a fault.
     - `Frame.index` increases; `Frame.t_capture` is on the pipeline's clock:
-      `time.monotonic()` when the frame was captured for a `live` source, the file's timeline
-      (seconds from the start) for a replay. A frame older than `safety.max_frame_age_s` when
-      its command would be sent is a fault.
+      `time.monotonic()` when the frame was captured for a `live` source, the recording's
+      timeline for a replay (seconds from the start for a video, the recorded `header.stamp`
+      for a bag). A frame older than `safety.max_frame_age_s` when its command would be sent
+      is a fault; in a replay, a stamp before the last one or further after it than the
+      watchdog bound is a fault too.
     - `fps` is the nominal rate (> 0), used for the watchdog default and `--realtime`.
     """
 
@@ -317,6 +319,10 @@ class Zoner(Protocol):
       several zones; the policy applies the most restrictive.
     - a detection in no zone demands NORMAL; a zoner that wants "anywhere in view is
       critical" says so with a zone (see `whole-frame`).
+    - the hits agree with `layout()`: a detection whose box centre and foot point both lie
+      inside a zone's polygon (by more than FLOOR_MARGIN_PX, inside the frame) has a hit
+      there at that zone's level or stricter (checked every frame: a zoner that leaves such
+      a person out would lower the floor, and that is a fault).
     - `layout()` gives the zone geometry in frame pixels, in one format, so views draw any
       zoner's zones: `{zone name: {"level": "normal" | "slow" | "stop", "polygon": [[x, y],
       ...]}}`, one entry for every zone `zones()` can name, each polygon at least 3 points
@@ -343,6 +349,8 @@ class Policy(Protocol):
       answer must then be STOP; anything else is itself treated as a fault.
     - escalation is immediate: a hit demanding SLOW or STOP gives at least that mode on the
       same call. Only de-escalation may wait (the paper's `t_buffer_s`, `stop_release_s`).
+      The core enforces this floor on every decision: a mode below the strictest hit's
+      level, or a speed above the slowest hit's, is a fault (STOP) naming the policy.
     - `now` never goes backwards within a run (seconds on the pipeline clock, always finite).
     - `decide` runs on a worker thread of its own, abandoned if it does not answer in time.
     """

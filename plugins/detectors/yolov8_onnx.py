@@ -17,8 +17,9 @@ import ast
 import logging
 import math
 import os
+import time
 import weakref
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -27,11 +28,25 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import Field, field_validator
 
-from fencekit import hookimpl
-from fencekit.registry import PluginSettings
-from fencekit.types import Detection, Detector, FencekitError, Frame, Register, StageFault
+from fencekit.plugin import (
+    Detection,
+    Detector,
+    FencekitError,
+    Frame,
+    PluginSettings,
+    Register,
+    StageFault,
+    hookimpl,
+)
 
-from ._runtimes import EXPORT_HINT, OnnxRuntime, Runtime, choose_runtime, open_runtime
+from ._runtimes import (
+    EXPORT_HINT,
+    OnnxRuntime,
+    Runtime,
+    RuntimeOptions,
+    choose_runtime,
+    open_runtime,
+)
 
 log = logging.getLogger("fencekit.detector")
 
@@ -120,6 +135,19 @@ class YoloV8Settings(PluginSettings):
         description="onnxruntime worker threads busy-wait after a run (faster run, but they "
         "compete with the rest of the frame on few cores)",
     )
+
+    def runtime_options(self) -> RuntimeOptions:
+        """The settings a runtime reads (the runtimes know nothing of this section)."""
+        return RuntimeOptions(
+            self.precision,
+            self.input_size,
+            tuple(self.providers),
+            self.intra_op_threads,
+            self.inter_op_threads,
+            self.graph_optimization,
+            self.execution_mode,
+            self.allow_spinning,
+        )
 
     @field_validator("input_size")
     @classmethod
@@ -453,7 +481,7 @@ class YoloV8Detector:
         self._graph = self._read_graph(self.model_path)
         ops = None if isinstance(self._graph, str) else {n.op_type for n in self._graph.values()}
         runtime, self.runtime_reason = choose_runtime(settings.runtime, settings.precision, ops)
-        self.runtime: Runtime = open_runtime(runtime, self.model_path, settings)
+        self.runtime: Runtime = open_runtime(runtime, self.model_path, settings.runtime_options())
         where = f"detector.model: {self.model_path}"
         inp = self.runtime.inputs
         if len(inp) != 1 or not inp[0].float32:
@@ -505,6 +533,9 @@ class YoloV8Detector:
         self._nms_iou = np.float32(settings.nms_iou)
         self._unmaps: dict[tuple[int, int], tuple[F32, F32, F32]] = {}
         self._unmap_scalar_cache: dict[tuple[int, int], tuple[tuple[np.float32, ...], ...]] = {}
+        self.on_inference: Callable[[float, float], None] | None = None
+        """Told (start, end) in perf_counter seconds of every inference, when set: how the
+        benchmarks time the runtime inside a running pipeline."""
         self.reference: YoloV8Detector | None = self._open_reference(runtime)
         """The f32 detector at the model's own input size that `check_margin` asks."""
         self.checked_frames = 0
@@ -718,7 +749,14 @@ class YoloV8Detector:
 
     def run(self, tensor: F32) -> npt.NDArray[Any]:
         """The raw output; on OpenVINO it is valid until the next run."""
-        return self.runtime.run(tensor)
+        timer = self.on_inference
+        if timer is None:
+            return self.runtime.run(tensor)
+        t0 = time.perf_counter()
+        try:
+            return self.runtime.run(tensor)
+        finally:
+            timer(t0, time.perf_counter())
 
     def infer(self, tensor: F32, pixels: npt.NDArray[np.uint8]) -> list[Detection]:
         """Run and postprocess `tensor` (made from `pixels`), with the check when it is on.
