@@ -568,3 +568,43 @@ def test_one_replay_at_a_time_writes_a_result_folder(tmp_path):
         "--out another folder"
     ]
     assert not (out / "cells").exists()
+
+
+def test_a_bag_is_a_recording_like_any_other_source(tmp_path, models):
+    """The manifest names a source section, so the rosbag source replays a bag unchanged.
+    The bag is stamped in ROS time (since 1970), so the cells drive the log robot, which
+    keeps time from wherever the clock starts (the simulated arm traces from t = 0)."""
+    pytest.importorskip("rosbags", reason="needs the `ros` extra (the rosbag source)")
+    import numpy as np
+    from bag_writers import Shot, write_mcap
+
+    t0, period = 1_700_000_000_000_000_000, 100_000_000
+    rng = np.random.default_rng(0)
+    shots = [
+        Shot(t0 + i * period, t0 + i * period, rng.integers(0, 255, (120, 160, 3), np.uint8))
+        for i in range(6)
+    ]
+    write_mcap(tmp_path / "cell.mcap", {"/cam/image": shots})
+    model = str(models())
+    tree = {
+        "name": "bags",
+        "robot": "log",
+        "recordings": [{"id": "bag", "source": {"plugin": "rosbag", "path": "cell.mcap"}}],
+        "configs": [
+            {"id": "bands", "detector": {"plugin": "yolov8-onnx", "model": model}},
+            {
+                "id": "whole-frame",
+                "detector": {"plugin": "yolov8-onnx", "model": model},
+                "zoner": "whole-frame",
+            },
+        ],
+    }
+    manifest = tmp_path / "bags.yaml"
+    manifest.write_text(yaml.safe_dump(tree))
+    result = _replay(manifest, "--serial", "--out", tmp_path / "out", "--no-figure")
+    assert result.exit_code == 0, result.output
+    decisions = _decisions(tmp_path / "out")
+    assert set(decisions) == {("bag", "bands"), ("bag", "whole-frame")}
+    for lines in decisions.values():
+        assert lines[-1]["frames"] == 6 and lines[-1]["status"] == "ok"
+        assert lines[-1]["zone_frames"]  # the model's person is in a zone on every frame

@@ -24,7 +24,7 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
@@ -36,8 +36,13 @@ from fencekit.yamlfile import key_text
 
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 """Ids name result files: letters, digits, `_`, `.`, `-`; at most 64; no leading dot."""
-REPLAY_ROBOT: dict[str, Any] = {"plugin": "sim"}
-"""What every cell drives: the simulated arm. A replay never drives a real arm."""
+REPLAY_ROBOTS: dict[str, dict[str, Any]] = {
+    "sim": {"plugin": "sim"},
+    "log": {"plugin": "log", "output": os.devnull},
+}
+"""What every cell drives, by the manifest's `robot`: the simulated arm, or the log robot
+writing nowhere. A replay never drives a real arm."""
+REPLAY_ROBOT = REPLAY_ROBOTS["sim"]
 REPLAY_TELEMETRY: dict[str, Any] = {"summary": False}
 """No events, audit log, video or web view per cell: the result file is the record, and
 cells running side by side must not write to the same files or open a port."""
@@ -96,6 +101,12 @@ class ManifestSpec(_Model):
     )
     reference: str | None = Field(
         None, description="the config id the others are compared with; default the first"
+    )
+    robot: Literal["sim", "log"] = Field(
+        "sim",
+        description="what every cell drives: the simulated arm, or the log robot (keeps time "
+        "like an arm, writes nowhere); log for recordings stamped far from 0 (a bag in ROS "
+        "time: the simulated arm traces its motion from t = 0)",
     )
     recordings: list[RecordingSpec] = Field(min_length=1, max_length=100_000)
     configs: list[ConfigSpec] = Field(min_length=1, max_length=1000)
@@ -209,7 +220,7 @@ def manifest_from_tree(data: Any, path: Path, registry: Registry) -> Manifest:
     configs = [
         c
         for i, cfg in enumerate(spec.configs)
-        if (c := _candidate(i, cfg, base, first_source, registry, errors))
+        if (c := _candidate(i, cfg, base, first_source, spec.robot, registry, errors))
     ]
     if spec.reference is not None and spec.reference not in {c.id for c in spec.configs}:
         ids = ", ".join(c.id for c in spec.configs)
@@ -294,6 +305,7 @@ def _candidate(
     spec: ConfigSpec,
     base: Path,
     source: dict[str, Any] | None,
+    robot: str,
     registry: Registry,
     errors: list[str],
 ) -> Candidate | None:
@@ -331,8 +343,9 @@ def _candidate(
     if source is None:
         return None  # no recording passed its checks: the config cannot be tried yet
     tree = merge(file_tree, overrides)
-    notes = _replaced(tree)
-    tree = {**tree, "robot": REPLAY_ROBOT, "telemetry": REPLAY_TELEMETRY, "source": source}
+    notes = _replaced(tree, robot)
+    replay = {"robot": REPLAY_ROBOTS[robot], "telemetry": REPLAY_TELEMETRY, "source": source}
+    tree = {**tree, **replay}
     try:
         config = parse_config(tree, registry)
     except ConfigError as exc:
@@ -344,17 +357,21 @@ def _candidate(
     return Candidate(spec.id, effective, config_sha256(config), tuple(notes))
 
 
-def _replaced(tree: dict[str, Any]) -> list[str]:
+def _replaced(tree: dict[str, Any], replay_robot: str) -> list[str]:
     notes = []
     robot = tree.get("robot")
     name = robot.get("plugin", "sim") if isinstance(robot, dict) else robot
-    if name not in ("sim", None):
-        notes.append(f"robot {show(name)} replaced by the simulated arm (a replay drives no arm)")
+    if name not in (replay_robot, None):
+        notes.append(
+            f"robot {show(name)} replaced by the {replay_robot} robot (a replay drives no arm)"
+        )
     telemetry = tree.get("telemetry") or {}
-    if isinstance(telemetry, dict) and any(
-        telemetry.get(k) for k in ("events", "audit", "video", "web")
-    ):
-        notes.append("telemetry off (events, audit, video, web): the result file is the record")
+    outputs = ("events", "audit", "video", "web", "metrics")
+    if isinstance(telemetry, dict) and any(telemetry.get(k) is not None for k in outputs):
+        notes.append(
+            "telemetry off (events, audit log, video, web view, metrics port): the result "
+            "file is the record"
+        )
     safety = tree.get("safety") or {}
     if isinstance(safety, dict) and any(safety.get(k) for k in ("watchdog_s", "max_frame_age_s")):
         notes.append(
