@@ -608,3 +608,35 @@ def test_a_bag_is_a_recording_like_any_other_source(tmp_path, models):
     for lines in decisions.values():
         assert lines[-1]["frames"] == 6 and lines[-1]["status"] == "ok"
         assert lines[-1]["zone_frames"]  # the model's person is in a zone on every frame
+
+
+def test_a_cell_over_its_time_limit_is_stopped_and_recorded_as_such(tmp_path):
+    manifest = _manifest(tmp_path, duration=100_000.0, time_limit_s=0.5)
+    tree = yaml.safe_load(manifest.read_text())
+    tree["recordings"], tree["configs"] = tree["recordings"][:1], tree["configs"][:1]
+    manifest.write_text(yaml.safe_dump(tree))
+    result = _replay(manifest, "--serial", "--out", tmp_path / "out", "--no-figure")
+    assert result.exit_code == 0, result.output
+    summary = _decisions(tmp_path / "out")[("walk-in-left", "paper")][-1]
+    assert summary["end"] == "cell time limit 0.5 s"
+    assert 0 < summary["frames"] < 1_000_000
+
+
+def test_progress_on_a_terminal_gives_counts_and_an_eta():
+    import io
+
+    from fencekit_tools.replay.fleet import Progress
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    plain, terminal = io.StringIO(), Terminal()
+    for stream in (plain, terminal):
+        progress = Progress(total=4, skipped=1, stream=stream)
+        progress.line("a x b: 10 frames")
+        progress.line("a x c: error", failed=True)
+    assert plain.getvalue().splitlines() == ["[2/4] a x b: 10 frames", "[3/4] a x c: error"]
+    first, second = terminal.getvalue().splitlines()
+    assert first.startswith("[2/4] a x b: 10 frames  (1 run, 1 kept, 2 to go, ETA ")
+    assert second.startswith("[3/4] a x c: error  (2 run, 1 kept, 1 to go, 1 failed, ETA ")
