@@ -515,6 +515,16 @@ def hostile_dir(tmp_path_factory):
         ],
     }
 )
+@example(
+    tree={
+        "recordings": [
+            {"id": "r", "source": GOOD_SOURCE},
+            {"id": "v", "source": {"plugin": "video", "path": "x\nerror: forged"}},
+        ],
+        "configs": [{"id": "c", "path": "y\nerror: forged"}],
+        "out": "z\n",
+    }
+)
 def test_a_hostile_manifest_is_one_line_per_problem_never_a_traceback(registry, hostile_dir, tree):
     where = hostile_dir / "fleet.yaml"
     try:

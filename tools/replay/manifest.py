@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from fencekit.config import Config, format_errors, parse_config, read_yaml
 from fencekit.contracts import show, what
-from fencekit.errors import ConfigError
+from fencekit.errors import ConfigError, shown_path
 from fencekit.registry import Registry
 from fencekit.yamlfile import key_text
 
@@ -202,7 +202,10 @@ def manifest_from_tree(data: Any, path: Path, registry: Registry) -> Manifest:
     if not isinstance(data, dict):
         kind = "empty" if data is None else f"a {type(data).__name__}"
         raise ConfigError(
-            [f"{path}: a manifest must be a mapping with `recordings` and `configs`, got {kind}"]
+            [
+                f"{shown_path(path)}: a manifest must be a mapping with `recordings` and "
+                f"`configs`, got {kind}"
+            ]
         )
     try:
         spec = ManifestSpec.model_validate(data)
@@ -317,14 +320,14 @@ def _candidate(
     label = where
     if spec.path is not None:
         file_path = _relative_to(base, spec.path)
-        label = str(file_path)
+        label = shown_path(file_path)
         try:
             loaded = read_yaml(file_path)
         except ConfigError as exc:
             errors.extend(f"{where}.path: {line}" for line in exc.errors)
             return None
         if not isinstance(loaded, dict):
-            errors.append(f"{where}.path: {file_path}: a config must be a mapping of sections")
+            errors.append(f"{where}.path: {label}: a config must be a mapping of sections")
             return None
         file_tree = {k: v for k, v in loaded.items() if k != "source"}
     for key in overrides:

@@ -185,6 +185,7 @@ def remove_strays(out: Path) -> int:
 @contextlib.contextmanager
 def locked(out: Path) -> Iterator[None]:
     """One replay per result folder at a time (the lock goes with the process, even killed)."""
+    from fencekit.errors import shown_path
     from fencekit.types import FencekitError
 
     out.mkdir(parents=True, exist_ok=True)
@@ -194,8 +195,8 @@ def locked(out: Path) -> Iterator[None]:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise FencekitError(
-                f"{out}: another fencekit replay is writing results here; wait for it or "
-                "give --out another folder"
+                f"{shown_path(out)}: another fencekit replay is writing results here; wait for "
+                "it or give --out another folder"
             ) from None
         yield
     finally:
