@@ -54,13 +54,18 @@ def test_every_package_folder_is_shipped():
 
 def test_the_built_in_plugins_import_fencekit_only_through_its_plugin_api():
     """Authors copy the built-ins: each imports from `fencekit.plugin` and nothing else of
-    fencekit's (the core's internals are free to change)."""
+    fencekit's (the core's internals are free to change), but for a plugin that speaks an
+    integration's wire, which may use that integration's module (the ROS 2 camera source
+    names its DDS topics as `fencekit.integrations.ros2` does)."""
     import re
 
     offenders = []
     for path in sorted((ROOT / "plugins").rglob("*.py")):
         for line in path.read_text().splitlines():
-            m = re.match(r"\s*(?:from|import) (fencekit(?:\.\w+)*)", line)
-            if m and m.group(1) != "fencekit.plugin":
+            m = re.match(r"\s*(?:from|import) (fencekit(?:\.\w+)*)(?!\w)", line)
+            allowed = m is not None and (
+                m.group(1) == "fencekit.plugin" or m.group(1).startswith("fencekit.integrations.")
+            )
+            if m and not allowed:
                 offenders.append(f"{path.relative_to(ROOT)}: {line.strip()}")
     assert offenders == []

@@ -15,7 +15,6 @@ from typing import Any, Literal
 
 from pydantic import Field, field_validator
 
-from fencekit import hookimpl
 from fencekit.integrations.ros2 import (
     MAX_DOMAIN_ID,
     Ros2Config,
@@ -24,8 +23,15 @@ from fencekit.integrations.ros2 import (
     interface_name,
     ros_name,
 )
-from fencekit.registry import PluginSettings
-from fencekit.types import FencekitError, Frame, Register, Source, StageFault
+from fencekit.plugin import (
+    FencekitError,
+    Frame,
+    PluginSettings,
+    Register,
+    Source,
+    StageFault,
+    hookimpl,
+)
 
 NS = 1_000_000_000
 ENCODINGS: dict[str, int] = {"bgr8": 3, "rgb8": 3, "bgra8": 4, "rgba8": 4, "mono8": 1}
