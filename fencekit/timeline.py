@@ -54,7 +54,8 @@ class ReplayClock:
         is refused elsewhere: the clock steps one period); why the stamp is not trusted,
         or None."""
         started = math.isfinite(self.now)
-        if stamp is None:
+        if stamp is None:  # a period passes; the clock no longer equals the stamps
+            self.rebased = self.rebased or started
             self.now = self.now + self.period_s if started else 0.0
             return None
         self.age_reference = stamp if self._last is None else max(self._last, stamp)

@@ -68,6 +68,18 @@ def test_the_replay_clock_never_goes_back_or_jumps_and_refuses_exactly_the_bad_s
         assert clock.latest_stamp == stamp
 
 
+@given(stamps=st.lists(st.one_of(st.none(), st.floats(-1e6, 1e6)), min_size=1, max_size=30))
+@example(stamps=[0.0, None, 0.0])  # a frame without a stamp, then the same stamp again
+@example(stamps=[None, -1.0, -0.9])
+def test_frames_without_a_stamp_never_make_the_clock_go_back(stamps):
+    clock = ReplayClock(PERIOD, BOUND)
+    last = -math.inf
+    for stamp in stamps:
+        clock.advance(stamp)
+        assert clock.now >= last, (stamps, clock.now, last)
+        last = clock.now
+
+
 class Stamped(Replay):
     """A replay at 10 fps whose stamps are given per frame (jumps where the file has them)."""
 
