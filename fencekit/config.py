@@ -14,7 +14,7 @@ import math
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal, cast
+from typing import Any, ClassVar, Literal, cast
 
 from pydantic import (
     BaseModel,
@@ -83,31 +83,30 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov")
 """Containers `telemetry.video` can write (cv2.VideoWriter with its bundled FFmpeg)."""
 
 
-class WebConfig(Section):
-    """The live web view: read-only, loopback unless serving other machines is asked for."""
+class ServedConfig(Section):
+    """A read-only server of fencekit's: loopback unless serving other machines is asked for
+    (`allow_remote`), and then only with a token of 16 characters or more."""
+
+    SECTION: ClassVar[str] = "telemetry"
 
     allow_remote: bool = Field(
         False, description="serve other machines (a non-loopback host); needs a token"
     )
     host: str = Field("127.0.0.1", min_length=1, description="address to listen on")
-    port: int = Field(8080, ge=0, le=65535, description="TCP port; 0 = any free port")
+    port: int = Field(0, ge=0, le=65535, description="TCP port; 0 = any free port")
     token: SecretStr | None = Field(
         None,
         validate_default=True,
-        description="bearer token every request must carry (Authorization: Bearer, or "
-        "?token= for a browser); required for a non-loopback host",
+        description="bearer token every request must carry; required for a non-loopback host",
     )
-    fps: float = Field(10.0, gt=0, le=60, description="most frames per second sent to a browser")
-    jpeg_quality: int = Field(80, ge=10, le=100)
-    max_clients: int = Field(32, ge=1, le=256, description="open streams at once; more get 503")
 
     @field_validator("host")
     @classmethod
     def _loopback_unless_allowed(cls, host: str, info: ValidationInfo) -> str:
-        if not WebConfig.is_loopback(host) and not info.data.get("allow_remote"):
+        if not cls.is_loopback(host) and not info.data.get("allow_remote"):
             raise ValueError(
                 f"{host!r} is not a loopback address; to serve other machines set "
-                "telemetry.web.allow_remote: true and a telemetry.web.token"
+                f"{cls.SECTION}.allow_remote: true and a {cls.SECTION}.token"
             )
         return host
 
@@ -115,7 +114,7 @@ class WebConfig(Section):
     @classmethod
     def _token_for_remote(cls, token: SecretStr | None, info: ValidationInfo) -> SecretStr | None:
         host = info.data.get("host")
-        if token is None and host is not None and not WebConfig.is_loopback(host):
+        if token is None and host is not None and not cls.is_loopback(host):
             raise ValueError(f"required to serve a non-loopback host ({host!r})")
         if token is not None and len(token.get_secret_value()) < 16:
             raise ValueError("must be at least 16 characters (the token itself is not shown)")
@@ -132,14 +131,29 @@ class WebConfig(Section):
             return False
 
 
-class MetricsConfig(Section):
+class WebConfig(ServedConfig):
+    """The live web view: read-only, loopback unless serving other machines is asked for."""
+
+    SECTION: ClassVar[str] = "telemetry.web"
+
+    port: int = Field(8080, ge=0, le=65535, description="TCP port; 0 = any free port")
+    token: SecretStr | None = Field(
+        None,
+        validate_default=True,
+        description="bearer token every request must carry (Authorization: Bearer, or "
+        "?token= for a browser); required for a non-loopback host",
+    )
+    fps: float = Field(10.0, gt=0, le=60, description="most frames per second sent to a browser")
+    jpeg_quality: int = Field(80, ge=10, le=100)
+    max_clients: int = Field(32, ge=1, le=256, description="open streams at once; more get 503")
+
+
+class MetricsConfig(ServedConfig):
     """The Prometheus port: read-only, loopback unless serving other machines is asked for
     (the web view's rules: `allow_remote` and a token)."""
 
-    allow_remote: bool = Field(
-        False, description="serve other machines (a non-loopback host); needs a token"
-    )
-    host: str = Field("127.0.0.1", min_length=1, description="address to listen on")
+    SECTION: ClassVar[str] = "telemetry.metrics"
+
     port: int = Field(9108, ge=0, le=65535, description="TCP port; 0 = any free port")
     token: SecretStr | None = Field(
         None,
@@ -147,26 +161,6 @@ class MetricsConfig(Section):
         description="bearer token every scrape must carry (Prometheus: "
         "`authorization: {credentials: ...}`); required for a non-loopback host",
     )
-
-    @field_validator("host")
-    @classmethod
-    def _loopback_unless_allowed(cls, host: str, info: ValidationInfo) -> str:
-        if not WebConfig.is_loopback(host) and not info.data.get("allow_remote"):
-            raise ValueError(
-                f"{host!r} is not a loopback address; to serve other machines set "
-                "telemetry.metrics.allow_remote: true and a telemetry.metrics.token"
-            )
-        return host
-
-    @field_validator("token")
-    @classmethod
-    def _token_for_remote(cls, token: SecretStr | None, info: ValidationInfo) -> SecretStr | None:
-        host = info.data.get("host")
-        if token is None and host is not None and not WebConfig.is_loopback(host):
-            raise ValueError(f"required to serve a non-loopback host ({host!r})")
-        if token is not None and len(token.get_secret_value()) < 16:
-            raise ValueError("must be at least 16 characters (the token itself is not shown)")
-        return token
 
 
 class TelemetryConfig(Section):
