@@ -519,11 +519,14 @@ def test_without_the_ros_extra_the_config_says_how_to_install_it(tmp_path):
 # --- --realtime paces by the stamps -------------------------------------------------------
 
 
-def test_realtime_waits_out_a_gap_in_the_stamps_and_the_watchdog_halts_the_arm(tmp_path, models):
+def test_realtime_follows_the_stamps_and_a_gap_in_them_is_a_fault_that_stops_the_arm(
+    tmp_path, models
+):
     """The stamps jump 1.5 s after frame 5 while the log times run on evenly: --realtime
-    follows the stamps (t_capture), so the loop waits 1.5 s, longer than the watchdog's 3
-    frame periods (0.3 s at 10 fps), and the watchdog halts the arm. Without pacing a replay
-    has no watchdog, so the halt is the wait's doing."""
+    follows the stamps (t_capture), and a step longer than a live camera's watchdog would
+    allow (3 frame periods, 0.3 s at 10 fps) is a fault of the replay clock (fencekit/
+    timeline.py): the frame after the gap is decided STOP, the pacing does not sleep
+    through the gap, and the run goes on."""
     stamps = [T0 + i * PERIOD for i in range(6)] + [T0 + 20 * PERIOD + i * PERIOD for i in range(3)]
     shots = [Shot(t, T0 + i * PERIOD, noise(i)) for i, t in enumerate(stamps)]
     bag = write_mcap(tmp_path / "gap.mcap", {"/cam": shots})
@@ -546,8 +549,11 @@ def test_realtime_waits_out_a_gap_in_the_stamps_and_the_watchdog_halts_the_arm(t
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     audit = [json.loads(line) for line in (tmp_path / "audit.jsonl").read_text().splitlines()]
-    halts = [r["reason"] for r in audit if r["kind"] == "halt"]
-    assert any(h.startswith("watchdog: no frame completed for") for h in halts), halts
+    faults = [r["cause"] for r in audit if r["kind"] == "fault"]
+    assert any("stamped 1.500 s after the frame before it" in c for c in faults), faults
+    robot = [json.loads(line) for line in (tmp_path / "robot.jsonl").read_text().splitlines()]
+    after_gap = [r["command"] for r in robot if "command" in r and r["command"]["frame"] == 6]
+    assert all(c["mode"] == "stop" for c in after_gap), after_gap
     assert json.loads(proc.stdout)["summary"]["frames"] == len(stamps)
 
 
