@@ -555,7 +555,7 @@ def two_cells(tmp_path_factory):
                 f"fencekit's metrics on {port}", lambda url=url: b"frames_total" in request(url)[2]
             )
         faulty = f"http://127.0.0.1:{cells['cell-b']}/metrics"  # its drill's faults, counted
-        poll("cell-b's injected faults", lambda: b"fencekit_faults_total" in request(faulty)[2])
+        poll("cell-b's injected faults", lambda: b"\nfencekit_faults_total{" in request(faulty)[2])
         yield cells
     finally:
         for run in runs:

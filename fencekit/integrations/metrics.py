@@ -14,7 +14,7 @@ import socket
 import threading
 from collections import Counter
 from collections.abc import Callable
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from http.server import ThreadingHTTPServer
 from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
@@ -26,7 +26,7 @@ from fencekit.observers import QueuedObserver
 from fencekit.types import Frame
 from fencekit.views.hub import lower_priority
 from fencekit.views.metrics import SHARED, FrameFacts, PipelineMetrics
-from fencekit.views.web import HEADERS, refusal
+from fencekit.views.web import ReadOnlyHandler
 
 if TYPE_CHECKING:
     from fencekit.config import Config
@@ -195,11 +195,13 @@ class _Server(ThreadingHTTPServer):
             self.connections.release()
 
 
-class _Handler(BaseHTTPRequestHandler):
+class _Handler(ReadOnlyHandler):
     server: _Server
     timeout = REQUEST_TIMEOUT_S
-    server_version = "fencekit"
-    sys_version = ""
+    log_name = "metrics"
+
+    def access(self) -> tuple[bytes | None, bool]:
+        return self.server.owner.token, self.server.owner.check_host
 
     def do_GET(self) -> None:
         url = urlsplit(self.path)
@@ -217,31 +219,3 @@ class _Handler(BaseHTTPRequestHandler):
             self._reply(200, b"fencekit: Prometheus metrics at /metrics\n", "text/plain")
         else:
             self._reply(404, b"not found\n", "text/plain")
-
-    def _refuse(self) -> None:
-        """Read-only: nothing but GET."""
-        if self._admitted(urlsplit(self.path).query):
-            self._reply(405, b"read-only: only GET is served\n", "text/plain", {"Allow": "GET"})
-
-    do_POST = do_PUT = do_DELETE = do_PATCH = do_HEAD = do_OPTIONS = do_CONNECT = _refuse
-
-    def _admitted(self, query: str) -> bool:
-        owner = self.server.owner
-        refused = refusal(self.headers, query, owner.token, owner.check_host)
-        if refused is not None:
-            self._reply(*refused)
-        return refused is None
-
-    def _reply(
-        self, code: int, body: bytes, content_type: str, extra: dict[str, str] | None = None
-    ) -> None:
-        self.send_response(code)
-        self.send_header("Content-Type", content_type)
-        for name, value in {**HEADERS, "Content-Length": str(len(body)), **(extra or {})}.items():
-            self.send_header(name, value)
-        self.end_headers()
-        if self.command != "HEAD":
-            self.wfile.write(body)
-
-    def log_message(self, format: str, *args: Any) -> None:
-        log.debug("metrics %s: " + format, self.address_string(), *args)

@@ -225,11 +225,57 @@ def connection_limit(settings: WebConfig) -> int:
     return 2 * settings.max_clients + 8
 
 
-class _Handler(BaseHTTPRequestHandler):
-    server: _Server
-    timeout = CLIENT_TIMEOUT_S
+class ReadOnlyHandler(BaseHTTPRequestHandler):
+    """What fencekit's HTTP servers (the web view, the metrics port) share: GET only, every
+    request first through `refusal` (Host header, token), the same headers on every reply.
+    A subclass gives `do_GET`, `access()` and `log_name`."""
+
     server_version = "fencekit"
     sys_version = ""
+    log_name = "http"
+
+    def access(self) -> tuple[bytes | None, bool]:
+        """(the token a request must carry or None, whether the Host header is checked)."""
+        raise NotImplementedError
+
+    def _refuse(self) -> None:
+        """Read-only: nothing but GET, whatever the route."""
+        if self._admitted(urlsplit(self.path).query):
+            self._reply(405, b"read-only: only GET is served\n", "text/plain", {"Allow": "GET"})
+
+    do_POST = do_PUT = do_DELETE = do_PATCH = do_HEAD = do_OPTIONS = do_CONNECT = _refuse
+
+    def _admitted(self, query: str) -> bool:
+        refused = refusal(self.headers, query, *self.access())
+        if refused is not None:
+            self._reply(*refused)
+        return refused is None
+
+    def _reply(
+        self, code: int, body: bytes, content_type: str, extra: dict[str, str] | None = None
+    ) -> None:
+        self.send_response(code)
+        self._headers(content_type, {"Content-Length": str(len(body)), **(extra or {})})
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    def _headers(self, content_type: str, extra: dict[str, str]) -> None:
+        self.send_header("Content-Type", content_type)
+        for name, value in {**HEADERS, **extra}.items():
+            self.send_header(name, value)
+
+    def log_message(self, format: str, *args: Any) -> None:
+        log.debug(f"{self.log_name} %s: " + format, self.address_string(), *args)
+
+
+class _Handler(ReadOnlyHandler):
+    server: _Server
+    timeout = CLIENT_TIMEOUT_S
+    log_name = "web"
+
+    def access(self) -> tuple[bytes | None, bool]:
+        return self.server.web.token, self.server.web.check_host
 
     def do_GET(self) -> None:
         url = urlsplit(self.path)
@@ -258,20 +304,6 @@ class _Handler(BaseHTTPRequestHandler):
             self._stream(web.events, lambda item: item, "text/event-stream")
         else:
             self._reply(404, b"not found\n", "text/plain")
-
-    def _refuse(self) -> None:
-        """Read-only: nothing but GET, whatever the route."""
-        if self._admitted(urlsplit(self.path).query):
-            self._reply(405, b"read-only: only GET is served\n", "text/plain", {"Allow": "GET"})
-
-    do_POST = do_PUT = do_DELETE = do_PATCH = do_HEAD = do_OPTIONS = do_CONNECT = _refuse
-
-    def _admitted(self, query: str) -> bool:
-        web = self.server.web
-        refused = refusal(self.headers, query, web.token, web.check_host)
-        if refused is not None:
-            self._reply(*refused)
-        return refused is None
 
     def _stream(self, fanout: Fanout, part: Any, content_type: str) -> None:
         web = self.server.web
@@ -319,23 +351,6 @@ class _Handler(BaseHTTPRequestHandler):
     def _mjpeg_part(jpeg: bytes) -> bytes:
         head = b"--%s\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n"
         return head % (BOUNDARY, len(jpeg)) + jpeg + b"\r\n"
-
-    def _reply(
-        self, code: int, body: bytes, content_type: str, extra: dict[str, str] | None = None
-    ) -> None:
-        self.send_response(code)
-        self._headers(content_type, {"Content-Length": str(len(body)), **(extra or {})})
-        self.end_headers()
-        if self.command != "HEAD":
-            self.wfile.write(body)
-
-    def _headers(self, content_type: str, extra: dict[str, str]) -> None:
-        self.send_header("Content-Type", content_type)
-        for name, value in {**HEADERS, **extra}.items():
-            self.send_header(name, value)
-
-    def log_message(self, format: str, *args: Any) -> None:
-        log.debug("web %s: " + format, self.address_string(), *args)
 
 
 def refusal(
