@@ -699,7 +699,14 @@ def test_fencekit_runs_on_a_ros2_camera_topic(tmp_path, camera_binary, models):
         text=True,
     )
     config = {
-        "source": {"plugin": "ros2-image", "topic": "/camera/image_raw", "domain_id": domain},
+        # discovery on a loaded machine can take longer than the 1 s default wait for an image;
+        # a first read that times out is a fault (and a STOP hold), not what this test is about
+        "source": {
+            "plugin": "ros2-image",
+            "topic": "/camera/image_raw",
+            "domain_id": domain,
+            "timeout_s": 10.0,
+        },
         "detector": {"plugin": "yolov8-onnx", "model": str(models(()))},  # sees nobody
         "zoner": {"plugin": "vertical-three"},
         "robot": {"plugin": "sim"},
