@@ -8,7 +8,7 @@ Otherwise a STOP leaves in its place, and what stood in the way becomes a fault 
 Every command is in the audit log before the robot sees it. A halt may come from any thread
 (the watchdog, a signal's stop thread, a failed send) and never raises.
 
-Nothing else in fencekit calls `robot.execute` or `robot.halt` (tests/test_gate.py greps the
+Nothing else in fencekit calls `robot.execute` or `robot.halt` (tests/core/test_gate.py greps the
 tree for it).
 """
 

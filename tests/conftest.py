@@ -17,7 +17,7 @@ SHARED = Path(os.environ.get("FENCEKIT_SHARED", ROOT.parent / "shared")).resolve
 # Third-party plugins installed on the machine must not change what the tests see.
 os.environ.setdefault("FENCEKIT_LOAD_PLUGINS", "")
 # Importing fencekit, above and before any test module imports onnxruntime or openvino, has
-# switched off their telemetry for this process (tests/test_no_telemetry.py).
+# switched off their telemetry for this process (tests/core/test_no_telemetry.py).
 assert LIBRARY_OPT_OUTS.items() <= os.environ.items()
 
 

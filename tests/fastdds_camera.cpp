@@ -1,4 +1,4 @@
-// An independent ROS 2 camera for tests/test_ros2_graph.py: eProsima Fast DDS (Debian's
+// An independent ROS 2 camera for tests/integrations/test_ros2_graph.py: eProsima Fast DDS (Debian's
 // libfastrtps) publishing sensor_msgs/msg/Image, its CDR layout written here by hand from
 // sensor_msgs/msg/Image.msg (std_msgs/Header header, uint32 height, uint32 width,
 // string encoding, uint8 is_bigendian, uint32 step, uint8[] data).

@@ -1,4 +1,4 @@
-// An independent ROS 2 listener for tests/test_ros2_graph.py: eProsima Fast DDS (ROS 2's
+// An independent ROS 2 listener for tests/integrations/test_ros2_graph.py: eProsima Fast DDS (ROS 2's
 // default middleware, Debian's libfastrtps), with the ROS 2 message layouts written here by
 // hand from their .msg definitions, so nothing is shared with fencekit's own type code.
 //

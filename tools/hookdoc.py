@@ -4,7 +4,7 @@
 
 The hooks come from fencekit.hookspecs, the stage contracts from the Protocols in
 fencekit.types, the data types from their dataclass fields, and the built-in plugins'
-options from their settings models. tests/test_docs.py fails when the file is stale.
+options from their settings models. tests/kit/test_docs.py fails when the file is stale.
 """
 
 from __future__ import annotations

@@ -153,7 +153,7 @@ def dds_config(config: Ros2Config) -> str:
     Loopback (the default): the one interface is 127.0.0.1, no multicast, and discovery by
     unicast to 127.0.0.1's participant ports (ParticipantIndex auto, so others find this
     participant at a known port too). Cyclone still binds its receiving sockets to 0.0.0.0;
-    what it sends goes to loopback only (tests/test_ros2_graph.py looks at what goes out).
+    what it sends goes to loopback only (tests/integrations/test_ros2_graph.py checks what leaves).
     A named interface: that interface with Cyclone's defaults (multicast SPDP, as ROS 2).
     """
     if config.interface is None:

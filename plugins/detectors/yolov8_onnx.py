@@ -812,7 +812,7 @@ class YoloV8Detector:
         read twice (min, threshold) and the candidates' columns are gathered once. A few
         float32 candidates of one class (the usual frame) then go on as Python floats and
         float32 scalars (`_decode_few`), any others in numpy (`_decode_arrays`); both give bit
-        for bit the decode before them (tests/test_decode_speed_exact.py).
+        for bit the decode before them (tests/plugins/test_decode_speed_exact.py).
         """
         return self._decode(raw_output, frame_shape, self._tau_raw)
 

@@ -323,7 +323,7 @@ class CvxpyOsqpSolver:
     Domain: the duration domain of closed_form's module docstring, refused outside it with
     the offending field named; d_min = d_max is answered exactly. On it the answer agrees
     with the closed form to 1e-9 of answer_span's width + 1e-6 s, beyond the inputs' rounding
-    (closed_form.rounding; tests/test_optimizers.py AGREEMENT) and
+    (closed_form.rounding; tests/plugins/test_optimizers.py AGREEMENT) and
     passes a KKT certificate (CERTIFY_TOL) before it is "optimal"; an answer that fails it
     is refused. Returns OSQP's constraint duals as the bound multipliers. One instance is
     not safe to share across threads.

@@ -43,7 +43,7 @@ class SlsqpSolver:
     Domain: the duration domain of closed_form's module docstring, refused outside it with
     the offending field named; d_min = d_max is answered exactly. On it the answer agrees
     with the closed form to 1e-12 of answer_span's width + 1e-6 s, beyond the inputs'
-    rounding (tests/test_optimizers.py AGREEMENT), and passes a KKT certificate
+    rounding (tests/plugins/test_optimizers.py AGREEMENT), and passes a KKT certificate
     (CERTIFY_TOL) before it is "optimal"; an answer that fails it is refused.
 
     SLSQP's `ftol` is absolute in the cost and its first quasi-Newton step assumes unit

@@ -326,7 +326,7 @@ def day_section(r: dict[str, Any], provenance: str = "") -> list[str]:
         f"({old / rs['frames'] * 864_000 / 2**20:.0f} MiB a day at 10 fps); the histograms are a",
         "fixed 11 KB per stage whatever the length of the run (1,384 bins of 1 % relative width",
         "from 1 us to 10^9 ms; quantiles within 1 % + 0.5 us of numpy.percentile, see",
-        "`fencekit/telemetry.py` and `tests/test_telemetry.py`).",
+        "`fencekit/telemetry.py` and `tests/core/test_telemetry.py`).",
         "",
         *_day_control(r.get("control")),
     ]

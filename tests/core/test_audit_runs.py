@@ -32,7 +32,7 @@ from fencekit.audit import LEGACY_RUN, AuditLog, read_audit, summarise, summaris
 from fencekit.cli import cli
 from fencekit.errors import FencekitError
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FENCEKIT = [sys.executable, "-m", "fencekit", "-q"]
 SCENARIO = ROOT / "examples" / "scenarios" / "paper.yaml"
 HOLD = """

@@ -6,7 +6,7 @@ import io
 import itertools
 
 from fencekit_plugins.sources.scenario import ScenarioSettings, ScenarioSource
-from test_views_web import scenario
+from view_doubles import scenario
 
 from fencekit.types import Mode
 from fencekit.views import progress

@@ -12,7 +12,7 @@ from fencekit import hookspecs
 from fencekit.registry import STAGE_KINDS, load_registry
 from fencekit.types import Frame
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_hooks_md_is_what_the_generator_writes():

@@ -16,7 +16,7 @@ from fencekit.types import Mode
 from fencekit.views import overlay
 from fencekit.views.overlay import COLOURS, Person, Scene, ZoneLayer, parse_layout
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 W, H = 640, 360
 
 

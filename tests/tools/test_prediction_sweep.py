@@ -22,7 +22,7 @@ from fencekit_tools.experiment.prediction import (
     walk_people,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SWEEP = ROOT / "examples" / "prediction-sweep.yaml"
 WALK = ROOT / "examples" / "scenarios" / "walk-in.yaml"
 PNG = b"\x89PNG\r\n\x1a\n"

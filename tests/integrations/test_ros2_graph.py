@@ -47,7 +47,7 @@ pytest.importorskip(
     "cyclonedds", reason="the ros2 extra is not installed: pip install -e '.[ros2]'"
 )
 
-HERE = Path(__file__).parent
+HERE = Path(__file__).parents[1]  # tests/, where the C++ sources live
 LISTENER_SOURCE = HERE / "fastdds_listener.cpp"
 CAMERA_SOURCE = HERE / "fastdds_camera.cpp"
 DOMAIN_BASE = 100 + os.getpid() % 60

@@ -33,7 +33,7 @@ from fencekit.controller import MotionController
 from fencekit.testing import build_plugin, check_policy, check_zoner, plugin_factory
 from fencekit.types import Detection, Mode, ZoneHit
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FRONTIER = ROOT / "examples" / "frontier.yaml"
 W, H = 1280, 720
 ZONER = {"px_per_m": 250, "v_human_m_s": 2.0, "reaction_time_s": 0.0373, "stopping_time_s": 0.1964}

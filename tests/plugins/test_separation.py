@@ -27,7 +27,7 @@ from fencekit.config import ConfigError, parse_config
 from fencekit.testing import check_zoner, plugin_factory
 from fencekit.types import Detection, Mode
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "separation.yaml"
 W, H = 1280, 720
 FLOOR = [[-1.5, -1.0], [1.5, -1.0], [1.5, 2.0], [-1.5, 2.0]]

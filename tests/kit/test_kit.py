@@ -22,7 +22,7 @@ from fencekit.testing import DetectorRules, PolicyRules, RobotRules, ZonerRules,
 pytest_plugins = ["pytester"]
 
 EXAMPLE_TESTS = (
-    Path(__file__).resolve().parents[1] / "examples" / "fencekit-polygon-zoner" / "tests"
+    Path(__file__).resolve().parents[2] / "examples" / "fencekit-polygon-zoner" / "tests"
 )
 
 BROKEN = textwrap.dedent(

@@ -2,7 +2,7 @@
 
 Tiny models (tests/onnx_fixture.py) always run. The real-model tests need ../shared (or
 FENCEKIT_SHARED) and compare against tests/data/reference_boxes.json, recorded with
-`python tests/test_detector_yolov8.py --record` and reviewed by eye.
+`python tests/plugins/test_detector_yolov8.py --record` and reviewed by eye.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from pydantic import ValidationError
 from fencekit.registry import load_registry
 from fencekit.types import Detection, FencekitError, Frame, StageFault
 
-HERE = Path(__file__).resolve().parent
+HERE = Path(__file__).resolve().parents[1]  # tests/, whose data/ holds the reference boxes
 REFERENCE = HERE / "data" / "reference_boxes.json"
 PAD = 114 / 255
 
@@ -55,7 +55,7 @@ def _no_model_env(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def detector(path: Path, **kw: Any) -> YoloV8Detector:
-    """On onnxruntime, the reference path (tests/test_detector_runtimes.py covers OpenVINO)."""
+    """On onnxruntime, the reference path (OpenVINO: tests/plugins/test_detector_runtimes.py)."""
     return YoloV8Detector(YoloV8Settings(model=path, **{"runtime": "onnxruntime", **kw}))
 
 

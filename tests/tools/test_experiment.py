@@ -14,7 +14,7 @@ from fencekit_tools.experiment import experiment_command, load_experiment, monte
 
 from fencekit.types import Mode
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "examples" / "paper-experiment.yaml"
 SCENE = ROOT / "examples" / "scenarios" / "paper.yaml"
 PNG = b"\x89PNG\r\n\x1a\n"

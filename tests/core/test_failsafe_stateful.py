@@ -16,7 +16,7 @@ The invariants are checked at the robot backend:
 
 Budget: 40 examples of up to 40 steps by default (about 10-30 s on a loaded 2-core
 machine). For a longer search set FENCEKIT_STATEFUL_EXAMPLES, e.g.
-`FENCEKIT_STATEFUL_EXAMPLES=2000 pytest tests/test_failsafe_stateful.py`.
+`FENCEKIT_STATEFUL_EXAMPLES=2000 pytest tests/core/test_failsafe_stateful.py`.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from fencekit_plugins.sources.scenario import (
 from fencekit.config import ConfigError, parse_config
 from fencekit.types import Detection, Frame, Source, StageFault
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "examples" / "scenarios" / "paper.yaml"
 
 

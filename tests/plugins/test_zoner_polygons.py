@@ -38,7 +38,7 @@ from fencekit.testing import check_zoner, plugin_factory
 from fencekit.types import Detection, Mode
 from fencekit.yamlfile import loads
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "polygon-zones.yaml"
 W, H = 200, 160  # the frame of the property tests (relative zones, scaled to it)
 SQUARE = [[0.25, 0.25], [0.75, 0.25], [0.75, 0.75], [0.25, 0.75]]

@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from fencekit.telemetry import EVENT_BACKLOG, EventSink
 
 DEV_FULL = Path("/dev/full")
-SCENARIO = Path(__file__).parents[1] / "examples" / "scenarios" / "paper.yaml"
+SCENARIO = Path(__file__).parents[2] / "examples" / "scenarios" / "paper.yaml"
 
 
 def lines(path: Path) -> list[dict[str, Any]]:

@@ -33,7 +33,7 @@ import yaml
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from prometheus_client.parser import text_string_to_metric_families
-from test_views_web import TOKEN, scenario
+from view_doubles import TOKEN, scenario
 
 from fencekit.config import ConfigError, MetricsConfig, parse_config
 from fencekit.integrations import observers_for
@@ -49,7 +49,7 @@ from fencekit.views.metrics import (
     default_cell,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DASHBOARD = ROOT / "docs" / "grafana" / "fencekit.json"
 FENCEKIT = Path(sys.executable).with_name("fencekit")
 BOUND_S = 30.0

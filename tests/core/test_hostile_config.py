@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from fencekit.config import Config, ConfigError, load_config
 from fencekit.yamlfile import MAX_BYTES, MAX_DEPTH, MAX_NODES
 
-CORPUS = Path(__file__).parent / "hostile_configs"
+CORPUS = Path(__file__).parents[1] / "hostile_configs"
 SECONDS = 2.0
 PEAK_BYTES = 32 << 20
 CONTAINERS = "(MP4/MOV, AVI, Matroska/WebM, MPEG-TS, MPEG-PS, GIF, FLV, Ogg, ASF/WMV)"

@@ -17,7 +17,7 @@ from loop_doubles import Detector, Replay, pipeline
 
 from fencekit.types import Command, Mode
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 MOVE = Command(Mode.NORMAL, 5.0, "test", 0, 0.0, seq=1)
 BOUND = 0.2
 

@@ -7,7 +7,7 @@ import time
 
 import cv2
 import pytest
-from test_views_web import decisions, recorded, request, scenario, watched
+from view_doubles import decisions, recorded, request, scenario, watched
 
 from fencekit.pipeline import Pipeline
 from fencekit.views import overlay

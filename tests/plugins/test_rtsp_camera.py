@@ -1,4 +1,4 @@
-"""An IP camera, for real: GStreamer's RTSP server on loopback (tests/rtsp_server.py) serving
+"""An IP camera, for real: GStreamer's RTSP server on loopback (tools/bench/camera.py) serving
 H.264, the `rtsp` source reading it, the real loop and the log robot.
 
 The served frames carry the monotonic time at which they were taken (drawn into the pixels),

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from test_views_web import recorded, scenario, watched
+from view_doubles import recorded, scenario, watched
 
 from fencekit.types import Mode
 

@@ -22,7 +22,7 @@ from fencekit import telemetry
 from fencekit.cli import cli
 from fencekit.errors import MAX_PATH_CHARS, shown_path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = ROOT / "examples" / "scenarios" / "paper.yaml"
 LINE_LIMIT = MAX_PATH_CHARS + 200
 """An error line holds one shown path and a short reason."""

@@ -15,7 +15,7 @@ from fencekit.config import ConfigError, parse_config
 from fencekit.registry import KINDS, load_registry
 from fencekit.types import Detection, Mode
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "fencekit-polygon-zoner"
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "fencekit-polygon-zoner"
 
 
 GOOD = '''

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from conftest import modules_loaded_by, top_level
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PACKAGE_DIRS = {"fencekit_plugins": ROOT / "plugins", "fencekit_tools": ROOT / "tools"}
 
 

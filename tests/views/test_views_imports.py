@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 HEAVY = ("fencekit.views", "cv2", "prometheus_client", "playwright")
 PROGRAM = """
 import sys
