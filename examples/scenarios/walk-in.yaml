@@ -4,7 +4,8 @@
 # walk for every speed in `sweep.speeds_m_s` (tools/experiment/prediction.py, walk_people).
 #
 # Scale: 320 px per metre on the walking line (the 1280 px frame ~ 4 m of floor), so
-# 1.6 m/s = 512 px/s. Frame 1280x720 at 60 fps (so 50 ms of detector latency is 3 whole frames).
+# 1.6 m/s = 512 px/s. Frame 1280x720 at 60 fps. A simulated detector latency is the scenario
+# source's `latency_s` (the sweep sets it per cell), so it is part of every frame's age.
 # Zones (vertical-three, overlap rule): critical [320, 960]. The 160 x 440 box:
 #   2.375      right edge at x = 0: visible from here, D = 320 px (1 m) before the critical zone
 #   3.0        right edge at x = 320: critical (D / v = 0.625 s after it became visible)

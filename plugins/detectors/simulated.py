@@ -1,21 +1,21 @@
 """A detector that reads the scenario's ground truth and adds seeded errors.
 
-It lets the experiment ask "what if the detector missed 5 % of frames, or ran
-two frames late?" without a model, a camera or a GPU.
+It lets the experiment ask "what if the detector missed 5 % of frames?" without a model, a
+camera or a GPU.
 
-Latency: `latency_frames` hands back an older frame's boxes on the current frame, whose
-capture time is now, so the pipeline cannot see the lag (its frame age and its measured
-latency miss it, and `horizon_s: auto` with them). A camera's delay is in its frame's age
-because the frame itself is old; the simulated counterpart is the `scenario` source's
-`latency_s`, which stamps each frame when the scene it shows was true (docs/CAMERAS.md).
+Latency is not here: a detector that handed back an older frame's boxes on a frame stamped
+now would hide its lag from the frame's age, the send-time bound and `horizon_s: auto`. A
+simulated delay is the `scenario` source's `latency_s`, which stamps each frame with the time
+the scene it shows was true, so the age carries it as a camera's carries its delay
+(docs/CAMERAS.md). The old `latency_frames` key is a config error that says so.
 """
 
 from __future__ import annotations
 
-from collections import deque
+from typing import Any
 
 import numpy as np
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from fencekit.plugin import (
     Detection,
@@ -39,20 +39,23 @@ class SimulatedSettings(PluginSettings):
     jitter_px: float = Field(
         0.0, ge=0, allow_inf_nan=False, description="std of Gaussian noise on each box edge, px"
     )
-    latency_frames: int = Field(
-        0,
-        ge=0,
-        le=300,
-        description="report the detections of this many frames ago: a lag the frame's age "
-        "does not show (the frame is stamped now); for a delay the age, the send-time bound "
-        "and `horizon_s: auto` see, as they see a camera's, set the scenario source's "
-        "`latency_s` instead",
-    )
     score: float = Field(0.9, gt=0, le=1, description="score of a true detection")
     fp_score: float = Field(0.7, gt=0, le=1, description="score of a false detection")
     fp_size_px: tuple[float, float] = Field(
         (60.0, 300.0), description="range of a false box's width and height"
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _latency_moved(cls, data: Any) -> Any:
+        """The old hidden lag is refused with its replacement named, never ignored."""
+        if isinstance(data, dict) and "latency_frames" in data:
+            raise ValueError(
+                "`latency_frames` was removed: set the `scenario` source's `latency_s` "
+                "(frames / fps seconds), so the delay is in the frame's age and "
+                "`horizon_s: auto` sees it"
+            )
+        return data
 
     @field_validator("fp_size_px")
     @classmethod
@@ -63,12 +66,11 @@ class SimulatedSettings(PluginSettings):
 
 
 class SimulatedDetector:
-    """Ground truth with seeded misses, false boxes, jitter and latency (needs a scenario)."""
+    """Ground truth with seeded misses, false boxes and jitter (needs a scenario)."""
 
     def __init__(self, settings: SimulatedSettings):
         self.settings = settings
         self.rng = np.random.default_rng(settings.seed)
-        self._past: deque[list[Detection]] = deque(maxlen=settings.latency_frames + 1)
 
     def detect(self, frame: Frame) -> list[Detection]:
         if frame.truth is None:
@@ -76,12 +78,7 @@ class SimulatedDetector:
                 f"simulated detector: frame {frame.index} has no ground truth; it needs a "
                 "source that knows where people are (the `scenario` source)"
             )
-        now = self._corrupt(frame)
-        if not self._past:
-            self._past.extend([now] * (self.settings.latency_frames + 1))
-        else:
-            self._past.append(now)
-        return list(self._past[0])
+        return self._corrupt(frame)
 
     def _corrupt(self, frame: Frame) -> list[Detection]:
         s, rng = self.settings, self.rng

@@ -147,11 +147,10 @@ class ScenarioSettings(PluginSettings):
         ge=0,
         le=5,
         allow_inf_nan=False,
-        description="a simulated camera-to-detection delay, s: each frame shows the scene "
+        description="the simulated camera-to-detection delay, s: each frame shows the scene "
         "latency_s before the frame's time (`t_capture` then, `t_received` the frame's "
         "time), so the delay is in the frame's age as a real camera's is, and "
-        "`horizon_s: auto` sees it; the simulated detector's `latency_frames` is a lag the "
-        "age does not carry",
+        "`horizon_s: auto` sees it",
     )
 
     @model_validator(mode="after")

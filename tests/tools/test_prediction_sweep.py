@@ -123,7 +123,7 @@ def test_prediction_stops_in_time_where_zone_qp_cannot(registry, tmp_path):
     """2 m/s, 200 ms latency: 500 ms available, 417 ms needed. Zone+QP reacts only after the
     (late) box is in the zone; the swept box of the tracker stops the arm before it."""
     needs_kalman(registry)
-    exp = tiny(registry, tmp_path)
+    exp = tiny(registry, tmp_path, horizon="needed")
     result = sweep_prediction(exp, 1, lambda _: None)
     near = {p["method"]: p for p in result["near_miss"]}  # stops 100 px short: a false STOP
     assert near["zone-qp"]["stop_s"] == 0 and near["prediction"]["stop_s"] > 0.5
@@ -138,10 +138,44 @@ def test_prediction_stops_in_time_where_zone_qp_cannot(registry, tmp_path):
     assert at["zone-qp"]["horizon_s"] is None
 
 
-def test_the_grid_is_deterministic_for_a_seed(registry, tmp_path):
+def test_the_auto_horizon_stops_in_time_with_the_latency_in_the_frames_age(registry, tmp_path):
+    """The sweep's claim with `horizon_s: auto`: 200 ms of simulated detector latency, at the
+    fastest walks the arm can still stop for (2 m/s: 500 ms available, 417 ms needed; 1.6 m/s
+    at 300 ms: 625 / 517), the arm is at rest before the box reaches the critical zone.
+    The tracker is told only what follows the latency (frame, command delay, stop, margin:
+    234 ms); the latency itself it must get from the frame's age. Were the delay left out
+    of the age (a detector handing back old boxes on a frame stamped now), the horizon
+    would be ~234 ms and the arm at rest 100-140 ms after the entry here."""
     needs_kalman(registry)
     exp = tiny(
-        registry, tmp_path, miss_rates=[0.2], methods=["prediction"], walk={"near_miss_px": None}
+        registry,
+        tmp_path,
+        speeds_m_s=[1.6, 2.0],
+        latencies_ms=[200, 300],
+        methods=["prediction"],
+        horizon="auto",
+        walk={"near_miss_px": None},
+    )
+    result = sweep_prediction(exp, 1, lambda _: None)
+    possible_cells = {(b["speed_m_s"], b["latency_ms"]) for b in result["bounds"] if b["possible"]}
+    assert possible_cells == {(1.6, 200), (1.6, 300), (2.0, 200)}  # 2 m/s at 300 ms: 500 < 517
+    for p in result["points"]:
+        assert p["horizon_s"] == "auto"
+        assert p["stopping_time_s"] == pytest.approx(1 / 60 + 0.004 + 1.5708 / 8 + 1 / 60, abs=1e-4)
+        if (p["speed_m_s"], p["latency_ms"]) in possible_cells:
+            assert p["car"] == 1.0 and p["rest_margin_ms_min"] > 0, p
+
+
+def test_the_grid_is_deterministic_for_a_seed(registry, tmp_path):
+    needs_kalman(registry)
+    # `needed`: a horizon from the bound alone (`auto` adds this machine's compute, ~ms)
+    exp = tiny(
+        registry,
+        tmp_path,
+        miss_rates=[0.2],
+        methods=["prediction"],
+        walk={"near_miss_px": None},
+        horizon="needed",
     )
     ticks: list[int] = []
     first = sweep_prediction(exp, 2, ticks.append)
@@ -178,8 +212,8 @@ def test_the_command_writes_the_table_and_the_figure(registry, tmp_path):
     [
         ({"speeds_m_s": [1.0, -1.0]}, "sweep.speeds_m_s[1]: must be > 0, got -1"),
         ({"speeds_m_s": [0.0]}, "sweep.speeds_m_s[0]: must be > 0, got 0"),
-        ({"latencies_ms": [0, -50]}, "sweep.latencies_ms[1]: must be >= 0, got -50"),
-        ({"latencies_ms": [0, 10]}, "sweep.latencies_ms[1]: 10 ms is not a whole number of frames"),
+        ({"latencies_ms": [0, -50]}, "sweep.latencies_ms[1]: must be in [0, 5000], got -50"),
+        ({"latencies_ms": [0, 6000]}, "sweep.latencies_ms[1]: must be in [0, 5000], got 6000"),
         ({"px_per_m": 0}, "sweep.px_per_m: must be > 0, got 0"),
         ({"speeds_m_s": [0.1]}, "sweep.walk.entry_s: at 0.1 m/s the person would appear before"),
         ({"walk": {"stand_x": 100}}, "sweep.walk.stand_x: the truth zoner does not put"),

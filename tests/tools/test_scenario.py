@@ -1,9 +1,11 @@
-"""The scenario source (timed paths, ground truth) and the simulated detector."""
+"""The scenario source (timed paths, ground truth, a simulated delay) and simulated detector."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,8 +16,12 @@ from fencekit_plugins.sources.scenario import (
     ScenarioSpec,
     random_people,
 )
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 
 from fencekit.config import ConfigError, parse_config
+from fencekit.pipeline import Pipeline, build_stages
+from fencekit.results import frame_event
 from fencekit.types import Detection, Frame, Source, StageFault
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -176,12 +182,83 @@ def test_jitter_has_the_configured_spread():
     assert abs(np.mean(errors)) < 0.3
 
 
-def test_latency_reports_the_detections_of_k_frames_ago():
-    src = source(people=[{"size": [100, 300], "path": [[0, 100, 360], [2, 1100, 360]]}], duration=2)
-    got = frames(src)
-    late = detect_all({"latency_frames": 3}, got)
-    for i in range(len(got)):
-        assert corners(late[i]) == corners(got[max(i - 3, 0)].truth)
+def test_the_old_detector_latency_key_is_one_config_error_naming_its_replacement(registry):
+    """`latency_frames` was a lag the frame's age did not show; it is refused, not ignored."""
+    tree = {
+        "source": {"plugin": "scenario", "people": [walker()]},
+        "detector": {"plugin": "simulated", "latency_frames": 3},
+    }
+    with pytest.raises(ConfigError) as err:
+        parse_config(tree, registry)
+    (line,) = [e for e in err.value.errors if e.startswith("detector")]
+    assert "\n" not in line
+    assert "`latency_frames` was removed" in line and "`scenario` source's `latency_s`" in line
+
+
+# --- a scenario's latency, through the pipeline -------------------------------------------
+
+
+class LatencySpy:
+    """The real kalman tracker, recording the latency the pipeline hands it with each frame."""
+
+    def __init__(self, inner: Any):
+        self.inner = inner
+        self.calls: list[tuple[Frame, float]] = []
+
+    def track(self, detections: list[Detection], frame: Frame, latency_s: float) -> Any:
+        self.calls.append((frame, latency_s))
+        return self.inner.track(detections, frame, latency_s)
+
+
+def delayed_run(registry: Any, latency_s: float, fps: float) -> tuple[LatencySpy, list[Any]]:
+    """A short walk through the whole pipeline (simulated detector, kalman tracker with
+    `horizon_s: auto`, sim arm) with the scenario's delay `latency_s`."""
+    tree = {
+        "source": {
+            "plugin": "scenario",
+            "people": [walker()],
+            "fps": fps,
+            "duration": 0.5,
+            "latency_s": latency_s,
+        },
+        "detector": {"plugin": "simulated"},
+        "tracker": {"plugin": "kalman", "horizon_s": "auto", "stopping_time_s": 0.2},
+        "telemetry": {"summary": False},
+        "runtime": {"capture_thread": False},
+    }
+    config = parse_config(tree, registry)
+    stages = build_stages(config)
+    spy = LatencySpy(stages.tracker)
+    stages.tracker = spy
+    results: list[Any] = []
+    Pipeline(config, stages=stages, on_frame=results.append).run()
+    return spy, results
+
+
+@settings(max_examples=6, deadline=None)
+@given(
+    latency_s=st.floats(0.0, 5.0, allow_nan=False, allow_infinity=False),
+    fps=st.sampled_from([10.0, 30.0, 60.0]),
+)
+@example(latency_s=0.0, fps=30.0)
+@example(latency_s=0.2, fps=60.0)  # the sweep's case
+@example(latency_s=5.0, fps=10.0)  # the source's largest delay
+def test_a_scenarios_latency_is_in_every_frames_age_and_in_the_auto_horizon(
+    registry: Any, latency_s: float, fps: float
+) -> None:
+    """The delay is where a camera's is: the frame's sensor time is latency_s before its
+    arrival, so the event's age, the latency handed to the tracker and `horizon_s: auto`
+    all carry it (the tracker's latency is the median of past frames': from the second
+    frame on, every one already includes the delay)."""
+    spy, results = delayed_run(registry, latency_s, fps)
+    assert len(results) == len(spy.calls) == math.ceil(0.5 * fps - 1e-9)
+    for r in results:
+        assert r.frame.received - r.frame.t_capture == pytest.approx(latency_s, abs=1e-9)
+        assert frame_event(r)["age_s"] == pytest.approx(latency_s, abs=2e-6)
+    horizon = spy.inner.settings.horizon
+    for frame, latency in spy.calls[1:]:
+        assert latency >= latency_s - 1e-9, (frame.index, latency)
+        assert horizon(latency) >= latency_s + 0.2 - 1e-9
 
 
 def test_a_frame_without_truth_is_a_stage_fault():

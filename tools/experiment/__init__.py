@@ -129,13 +129,16 @@ class SweepConfig(_Model):
     latencies_ms: list[float] = Field(
         default_factory=lambda: [0.0, 50.0, 100.0, 200.0, 300.0],
         min_length=1,
-        description="simulated detector latency, whole frames at walk.fps",
+        description="simulated detector latency, ms: the scenario source's latency_s, so it "
+        "is in every frame's age",
     )
     walk: WalkConfig = Field(default_factory=WalkConfig)
-    horizon: Literal["needed", "method"] = Field(
+    horizon: Literal["auto", "needed", "method"] = Field(
         "needed",
-        description="needed: a predicting tracker's horizon_s is set per cell to the bound's "
-        "needed time + horizon_margin_frames; method: as the method says",
+        description="auto: a predicting tracker's horizon_s is auto (the measured latency) with "
+        "stopping_time_s = the bound's needed time less the latency + horizon_margin_frames; "
+        "needed: horizon_s is set per cell to the bound's needed time + horizon_margin_frames; "
+        "method: as the method says",
     )
     horizon_margin_frames: float = Field(1.0, ge=0, le=100, allow_inf_nan=False)
     horizon_scale: dict[str, float] = Field(
@@ -374,7 +377,8 @@ def run_method(exp: Experiment, method: Method, config: Config | None = None) ->
     """One pipeline run until the arm completes its cycles, the source ends or the limit."""
     config = config or method.config
     stages = build_stages(config)
-    log = FrameLog(exp.truth_zoner)
+    truth_at: TruthAt | None = getattr(stages.source, "truth_at", None)
+    log = FrameLog(exp.truth_zoner, truth_at)
     limit = exp.time_limit(method)
     pipeline = Pipeline(config, stages=stages)
     scene_end = float(getattr(stages.source, "people_until", 0.0))
@@ -389,7 +393,6 @@ def run_method(exp: Experiment, method: Method, config: Config | None = None) ->
     pipeline.on_frame = on_frame
     summary = pipeline.run()
     trace = _trace(stages.robot)
-    truth_at: TruthAt | None = getattr(stages.source, "truth_at", None)
     result = RunResult(method, log, trace, {})
     result.metrics = measure(exp, config, result, truth_at)
     result.metrics["end"] = summary.get("end")

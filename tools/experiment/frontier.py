@@ -228,9 +228,10 @@ def _fps(run: RunResult) -> float:
     return 1.0 / float(np.median(np.diff(t))) if t.size > 1 else 30.0
 
 
-def _latency_s(config: Any, fps: float) -> float:
-    detector = config.stages["detector"].settings
-    return float(getattr(detector, "latency_frames", 0) or 0) / fps
+def _latency_s(config: Any) -> float:
+    """The scene's simulated delay (the scenario source's latency_s; 0 for other sources)."""
+    source = config.stages["source"].settings
+    return float(getattr(source, "latency_s", 0.0) or 0.0)
 
 
 def _car(bounds: list[dict[str, Any]]) -> dict[str, Any]:
@@ -259,7 +260,7 @@ def run_point(exp: Experiment, point: Point, progress: Callable[[int], None]) ->
         run = run_method(exp0, method)
         m = run.metrics
         fps = _fps(run)
-        needed = _needed(exp0, method, fps, _latency_s(method.config, fps))
+        needed = _needed(exp0, method, fps, _latency_s(method.config))
         bounds = encounter_bounds(run, fps, 0.0, needed)
         ideal = m["oe"]["ideal_s"]
         critical = sum(c.end - c.start for c in run.critical)
@@ -290,7 +291,7 @@ def run_point(exp: Experiment, point: Point, progress: Callable[[int], None]) ->
             config = randomised(exp0, method, scene, detector, {}, "frontier monte-carlo")
             run = run_method(exp0, method, config)
             fps = _fps(run)
-            needed = _needed(exp0, method, fps, _latency_s(config, fps))
+            needed = _needed(exp0, method, fps, _latency_s(config))
             bounds += encounter_bounds(run, fps, 0.0, needed)
             oe = run.metrics["oe"]
             oes.append(oe["oe"] if oe["completed"] else None)

@@ -46,11 +46,15 @@ class FrameLog:
     """Per-frame columns collected from `Pipeline(on_frame=...)`.
 
     Truth and detections are both placed by the same truth zoner (the physical
-    zones), whatever zoner the method under test uses.
+    zones), whatever zoner the method under test uses. The true level is where people
+    are at the step's time (`truth_at(now)` when the source can say): a delayed frame
+    (the scenario's `latency_s`) shows, in `frame.truth`, where they were when it was
+    captured, and judging CAR by that would give the arm the delay for free.
     """
 
-    def __init__(self, truth_zoner: Zoner):
+    def __init__(self, truth_zoner: Zoner, truth_at: TruthAt | None = None):
         self.zoner = truth_zoner
+        self.truth_at = truth_at
         self.t: list[float] = []
         self.mode: list[int] = []
         self.truth_level: list[int] = []
@@ -67,7 +71,10 @@ class FrameLog:
         self.mode.append(int(result.decision.mode))
         if frame.truth is None:
             self.has_truth = False
-        self.truth_level.append(self.level(frame.truth or ()))
+        truth = frame.truth or ()
+        if frame.truth is not None and self.truth_at is not None:
+            truth = self.truth_at(result.now)
+        self.truth_level.append(self.level(truth))
         self.det_level.append(self.level(result.detections))
         compute = float(sum(v for k, v in result.timings_ms.items() if k not in AFTER_COMMAND))
         self.compute_ms.append(compute)

@@ -3,9 +3,12 @@
 One person walks straight at constant speed from outside the view (the left edge) into
 the critical zone, stands there, and walks on out of the other side. For every walking
 speed, simulated detector latency and miss rate in `sweep:`, every chosen method runs on
-that scene (the same detector seeds for every method). CAR is judged with the
-experiment's `reaction_budget_s` (0 in examples/prediction-sweep.yaml: the arm must be at
-rest before the box reaches the critical zone).
+that scene (the same detector seeds for every method). The latency is the `scenario`
+source's `latency_s`: each frame shows the scene that much before it arrives, so the delay
+is in the frame's age, and `horizon_s: auto` (`sweep.horizon: auto`) sees it as it sees a
+camera's. CAR is judged with the experiment's `reaction_budget_s` (0 in
+examples/prediction-sweep.yaml: the arm must be at rest before the box reaches the critical
+zone).
 
 The physical bound: the person is visible from the moment the box's leading edge enters
 the frame, D px before the critical zone, so `available = D / v`. Stopping needs
@@ -81,6 +84,13 @@ def needed_s(fps: float, latency_s: float, arm: ArmNumbers) -> float:
     the command delay plus one control tick, and the stop from cruise speed.
     """
     return 1.0 / fps + latency_s + arm.delay_s + arm.stop_s
+
+
+def after_latency_s(fps: float, arm: ArmNumbers) -> float:
+    """The needed time less the latency (frame period, command delay, stop): what
+    `sweep.horizon: auto` gives the tracker as `stopping_time_s`, for `horizon_s: auto` to
+    add to the latency the pipeline measures."""
+    return needed_s(fps, 0.0, arm)
 
 
 def possible(available: float, needed: float) -> bool:
@@ -173,14 +183,8 @@ def walk_errors(exp: Experiment) -> list[str]:
         if not (math.isfinite(v) and v > 0):
             errors.append(f"sweep.speeds_m_s[{k}]: must be > 0, got {v:g}")
     for k, v in enumerate(sw.latencies_ms):
-        frames = v / 1000 * walk.fps
-        if not (math.isfinite(v) and v >= 0):
-            errors.append(f"sweep.latencies_ms[{k}]: must be >= 0, got {v:g}")
-        elif abs(frames - round(frames)) > 1e-6:
-            errors.append(
-                f"sweep.latencies_ms[{k}]: {v:g} ms is not a whole number of frames at "
-                f"sweep.walk.fps {walk.fps:g} (the simulated detector delays by whole frames)"
-            )
+        if not (math.isfinite(v) and 0 <= v <= MAX_LATENCY_MS):
+            errors.append(f"sweep.latencies_ms[{k}]: must be in [0, {MAX_LATENCY_MS:g}], got {v:g}")
     if not (math.isfinite(sw.px_per_m) and sw.px_per_m > 0):
         errors.append(f"sweep.px_per_m: must be > 0, got {sw.px_per_m:g}")
     if errors:
@@ -227,6 +231,9 @@ def _predicts(method: Method) -> bool:
     )
 
 
+MAX_LATENCY_MS = 5000.0
+"""The scenario source's largest `latency_s`, in ms."""
+
 REACTING_ZONERS = frozenset({"approach", "separation"})
 """Zoners whose `reaction_time_s` (frame period + latency + delay) the sweep sets per cell."""
 
@@ -253,7 +260,7 @@ def sweep_prediction(
     bounds: list[dict[str, Any]] = []
     near: list[dict[str, Any]] = []
 
-    def source(people: list[dict[str, Any]]) -> dict[str, Any]:
+    def source(people: list[dict[str, Any]], latency: float) -> dict[str, Any]:
         return {
             "plugin": "scenario",
             "people": people,
@@ -261,14 +268,15 @@ def sweep_prediction(
             "height": walk.height,
             "fps": walk.fps,
             "duration": exp.time_limit(methods[0]) + 1.0,
+            "latency_s": latency,
         }
 
     for speed in sw.speeds_m_s:
         v = speed * sw.px_per_m
-        scene = source(walk_people(walk, v, edge))
-        near_scene = source(near_miss_people(walk, v, edge))
         for latency_ms in sw.latencies_ms:
             latency = latency_ms / 1000
+            scene = source(walk_people(walk, v, edge), latency)
+            near_scene = source(near_miss_people(walk, v, edge), latency)
             available, needed = edge / v, needed_s(walk.fps, latency, arm)
             margin = sw.horizon_margin_frames * period
             bounds.append(
@@ -280,13 +288,19 @@ def sweep_prediction(
                     "possible": possible(available, needed),
                 }
             )
-            frames = round(latency * walk.fps)
             extras: dict[str, dict[str, Any]] = {}
             for method in methods:
                 extras[method.id] = {}
                 if sw.horizon == "needed" and _predicts(method) and not _reacts(method):
                     scale = sw.horizon_scale.get(method.id, 1.0)
                     extras[method.id]["tracker"] = {"horizon_s": round(scale * needed + margin, 6)}
+                if sw.horizon == "auto" and _predicts(method) and not _reacts(method):
+                    # the pipeline measures the latency (the frame's age carries the scenario's
+                    # latency_s); the tracker adds what follows it, the same in every cell
+                    extras[method.id]["tracker"] = {
+                        "horizon_s": "auto",
+                        "stopping_time_s": round(after_latency_s(walk.fps, arm) + margin, 6),
+                    }
                 if sw.horizon == "needed" and _reacts(method):
                     # the zoner's T_r: what the arm needs before its stop (frame, latency,
                     # delay); its tracker keeps the method's horizon (the zoner covers the rest)
@@ -301,7 +315,7 @@ def sweep_prediction(
                         "margin_ms": [],
                     }
                     for seed in seeds_for(exp, miss, runs):
-                        detector = {"seed": seed, "miss_rate": miss, "latency_frames": frames}
+                        detector = {"seed": seed, "miss_rate": miss}
                         config = randomised(exp, method, scene, detector, extra, "prediction sweep")
                         _add(cell, run_method(exp, method, config), exp.spec.standstill_rad_s)
                         progress(1)
@@ -309,7 +323,7 @@ def sweep_prediction(
             if walk.near_miss_px is None:
                 continue
             for method in methods:
-                detector = {"seed": 0, "miss_rate": 0.0, "latency_frames": frames}
+                detector = {"seed": 0, "miss_rate": 0.0}
                 config = randomised(
                     exp, method, near_scene, detector, extras[method.id], "prediction sweep"
                 )
@@ -394,6 +408,7 @@ def _point(
         "completed": len(oes),
         "rest_margin_ms_min": min(margins) if margins else None,
         "horizon_s": extra.get("tracker", {}).get("horizon_s"),
+        "stopping_time_s": extra.get("tracker", {}).get("stopping_time_s"),
     }
 
 
