@@ -222,3 +222,45 @@ def test_video_experiment_needs_no_truth_and_reports_na(registry, monkeypatch, t
     assert m["oe"]["oe"] is None and not m["oe"]["completed"]  # 1 s is not six cycles
     assert m["frames"] >= 10 and m["compute_ms"]["mean"] > 0
     assert m["commands"][0]["mode"] in (str(Mode.NORMAL), str(Mode.SLOW), str(Mode.STOP))
+
+
+@pytest.mark.parametrize("latency_s", [0.1, 0.3])
+def test_the_true_level_is_where_people_are_now_not_where_a_delayed_frame_shows_them(latency_s):
+    """A scenario's `latency_s` delays what the frames show, not the world: a delayed frame's
+    `truth` is the scene at its capture, and CAR judged by that would give the arm the delay
+    for free. The critical entry the metrics find is the same with and without the delay."""
+    from fencekit_plugins.sources.scenario import ScenarioSettings, ScenarioSource
+    from fencekit_plugins.zoners.vertical_three import VerticalThreeSettings, VerticalThreeZoner
+    from fencekit_tools.experiment.metrics import FrameLog, truth_intervals
+
+    from fencekit.types import Decision
+
+    walker = {"size": [160, 440], "path": [[0.0, -80, 420], [2.0, 640, 420]]}
+    zoner = VerticalThreeZoner(VerticalThreeSettings(rule="overlap"))
+
+    def critical(delay: float) -> list[Any]:
+        src = ScenarioSource(
+            ScenarioSettings(people=[walker], fps=60.0, duration=2.5, latency_s=delay)
+        )
+        src.open()
+        log = FrameLog(zoner, src.truth_at)
+        while (frame := src.read()) is not None:
+            decision = Decision(Mode.NORMAL, "test")
+            log(_Step(frame, frame.received, decision))
+        return truth_intervals(log, src.truth_at, Mode.STOP)
+
+    (prompt,) = critical(0.0)
+    (delayed,) = critical(latency_s)
+    assert prompt.start == pytest.approx(320 / 360, abs=1e-3)  # right edge at x = 320
+    assert delayed.start == pytest.approx(prompt.start, abs=1e-3)
+    assert delayed.end == pytest.approx(prompt.end, abs=1e-3)
+
+
+class _Step:
+    """The parts of a pipeline FrameResult that FrameLog reads."""
+
+    def __init__(self, frame: Any, now: float, decision: Any):
+        self.frame, self.now, self.decision = frame, now, decision
+        self.detections: list[Any] = []
+        self.timings_ms: dict[str, float] = {}
+        self.command = None
