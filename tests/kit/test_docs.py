@@ -111,3 +111,20 @@ def test_the_detector_guides_configs_are_valid(monkeypatch):
         config = parse_config({"source": scene, **block}, load_registry())
         detector = config.stages["detector"].build()
         assert detector.detect(Frame(np.zeros((432, 768, 3), np.uint8), 0, 0.0)) == []
+
+
+def test_every_relative_link_in_the_docs_resolves_to_a_file():
+    """A link in README.md or docs/ that points at a moved or renamed file fails here, with the
+    file and the link, instead of leaving a reader at a 404 (code blocks are not links)."""
+    link = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+    broken = []
+    for page in pages:
+        text = re.sub(r"^```.*?^```", "", page.read_text(), flags=re.M | re.S)
+        for target in link.findall(text):
+            if re.match(r"[a-z][a-z0-9+.-]*:", target) or target.startswith("#"):
+                continue  # another site, or a heading on the same page
+            path = target.split("#", 1)[0]
+            if not (page.parent / path).exists():
+                broken.append(f"{page.relative_to(ROOT)}: {target}")
+    assert not broken, "links to nothing:\n" + "\n".join(broken)
