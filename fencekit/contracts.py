@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from fencekit.errors import StageFault
-from fencekit.types import ORIGINS, Decision, Detection, Mode, RobotState, ZoneHit
+from fencekit.types import ORIGINS, Decision, Detection, Mode, Policy, RobotState, ZoneHit
 
 MAX_DETECTIONS = 10_000
 MAX_TEXT = 4_096
@@ -358,3 +358,14 @@ def _inside_by(points: list[tuple[float, float]], polygon: np.ndarray, margin: f
         if not inside or nearest2 < margin * margin:
             return False
     return True
+
+
+def checked_decision(
+    policy: Policy, hits: list[ZoneHit], now: float, cause: str | None
+) -> Decision:
+    """The policy's answer, checked: well-formed, not below the zone hits' floor, and STOP
+    while a fault is the cause."""
+    decision = check_decision_floor(check_decision(policy.decide(hits, now, cause)), hits)
+    if cause is not None and decision.mode != Mode.STOP:
+        raise ContractViolation(f"{decision.mode} during a fault")
+    return decision

@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from fencekit.config import FaultsConfig, FaultSpec
+from fencekit.config import FaultsConfig
+from fencekit.config_sections import FaultSpec
 from fencekit.types import Command, Detection, DurationProblem, Frame, RobotState, Solution
 
 

@@ -44,10 +44,13 @@ class RunContext:
     """Halt the arm now and refuse every move for the rest of the run; `reason` names who
     asked (e.g. `mqtt: stop command from plant/cell4/set`). Never blocks, never raises."""
     counts: Callable[[], tuple[int, int]] | None = None
-    cameras: tuple[tuple[str, Zoner], ...] = ()
-    """Every camera's name and zoner, the first camera first."""
     """The loop's running totals: (frames the live captures dropped, watchdog trips). Safe
     to call from any thread (it reads two integers), also while the loop is stalled."""
+    cameras: tuple[tuple[str, Zoner], ...] = ()
+    """Every camera's name and zoner, the first camera first."""
+    camera_status: Callable[[], dict[str, dict[str, object]]] | None = None
+    """Each camera's health by name (online, since, cause, losses, reopens, and the source's
+    own `status()`); safe from any thread, also while the loop is reopening a camera."""
 
 
 @runtime_checkable

@@ -11,7 +11,6 @@ camera (when there are several), the stage and the plugin.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -26,9 +25,11 @@ from fencekit.contracts import (
     check_layout,
     check_tracks,
     check_zone_hits,
+    show,
     what,
 )
 from fencekit.errors import StageFault
+from fencekit.frame_checks import CaptureOrder
 from fencekit.types import Decision, Detection, Detector, Frame, Source, Tracker, ZoneHit, Zoner
 from fencekit.worker import StageHung, StageWorker
 
@@ -64,8 +65,55 @@ class Sighting:
     """Why the policy gave no decision (it raised or broke its contract)."""
 
 
+class CameraHealth:
+    """Whether a camera is delivering, as the loop has seen it: offline from a failed read
+    until its source is open again; `as_dict()` adds what the source itself says
+    (`status()`, e.g. the rtsp camera's losses and sensor age). Read from other threads (the
+    web view's /status) while the loop may be busy reopening the camera."""
+
+    def __init__(self, source: Source, clock: Callable[[], float]):
+        self.source = source
+        self.clock = clock
+        self.online = False
+        """False until the source is open (and again from a failed read until reopened)."""
+        self.since = clock()
+        self.cause: str | None = "not opened yet"
+        self.losses = 0
+        self.reopens = 0
+
+    def opened(self) -> None:
+        if not self.online:
+            self.online, self.cause, self.since = True, None, self.clock()
+
+    def lost(self, cause: str) -> None:
+        self.losses += 1
+        self.online, self.cause, self.since = False, cause, self.clock()
+
+    def reopened(self) -> None:
+        self.reopens += 1
+        self.opened()
+
+    def as_dict(self) -> dict[str, object]:
+        shown: dict[str, object] = {
+            "online": self.online,
+            "since": round(self.since, 6),
+            "cause": self.cause,
+            "losses": self.losses,
+            "reopens": self.reopens,
+        }
+        status = getattr(self.source, "status", None)
+        if callable(status):
+            try:
+                said = status()
+                shown["source"] = said if isinstance(said, dict) else show(said)
+            except Exception as exc:  # the view must not fail for a source's report
+                shown["source"] = f"status() raised {what(exc)}"
+        return shown
+
+
 class CameraLane:
-    """A camera in the loop: its worker, its capture thread, the last live capture time."""
+    """A camera in the loop: its worker, its capture thread, the last live capture time,
+    whether it is delivering."""
 
     def __init__(
         self,
@@ -82,7 +130,9 @@ class CameraLane:
         self.stage = "detector"
         """The stage the chain is in (or was in, when it hung)."""
         self.capture: CaptureThread | None = None
-        self.last_live_capture = -math.inf
+        self.capture_order = CaptureOrder()
+        """A live camera's capture times, which must only go forward."""
+        self.health = CameraHealth(camera.source, clock)
         self.frames = 0
         self.faults = 0
         self.people = 0

@@ -1,4 +1,5 @@
-"""A replay's clock: the file's own timeline, made safe to decide on.
+"""A run's time: its limits (`Bounds`), and a replay's clock, the file's own timeline made
+safe to decide on.
 
 A replay runs on the stamps of its frames, so that it is deterministic and can run faster
 than real time. The policy's holds (T_buffer, stop_release) count seconds on this clock, so
@@ -14,9 +15,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 from fencekit.types import Frame
+
+if TYPE_CHECKING:
+    from fencekit.config import SafetyConfig
 
 
 class ReplayClock:
@@ -109,3 +114,34 @@ class Pacer:
             return
         if delay > 0:
             self.sleep(delay)
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """The run's time limits, computed once from `safety` and the cameras' frame periods.
+
+    - `watchdog_s`: STOP if no frame completes the pipeline within this (None: no watchdog,
+      a replay as fast as it goes). Default: 3 frame periods, at most 0.2 s live.
+    - `send_age_s`: how old (from capture) a frame may be when its command is sent, checked
+      at the robot's door; `safety.max_frame_age_s`, else the watchdog's limit.
+    - `frame_age_s`: how old a frame may be when it is checked on arrival: the same as at
+      sending for a live camera; for a replay only an explicit `safety.max_frame_age_s`
+      (its stamps are the file's timeline, checked step by step by the ReplayClock).
+    - `replay_step_s`: how far apart two replayed frames' stamps may be: what a live
+      camera's watchdog would allow (`safety.watchdog_s`, else 3 frame periods).
+    """
+
+    watchdog_s: float | None
+    send_age_s: float | None
+    frame_age_s: float | None
+    replay_step_s: float
+
+    @classmethod
+    def of(cls, safety: SafetyConfig, period_s: float, live: bool, realtime: bool) -> Bounds:
+        """`period_s`: the longest of the cameras' frame periods."""
+        watchdog = safety.watchdog_s
+        if watchdog is None and (live or realtime):
+            watchdog = min(3 * period_s, 0.2) if live else 3 * period_s
+        send = safety.max_frame_age_s or watchdog
+        step = safety.watchdog_s if safety.watchdog_s is not None else 3 * period_s
+        return cls(watchdog, send, send if live else safety.max_frame_age_s, step)

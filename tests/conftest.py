@@ -11,6 +11,8 @@ import pytest
 
 from fencekit import LIBRARY_OPT_OUTS
 
+pytest.register_assert_rewrite("hostile_values")  # its assertion helpers explain a failure
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("FENCEKIT_SHARED", ROOT.parent / "shared")).resolve()
 

@@ -31,7 +31,7 @@ from fencekit.views.web import ReadOnlyHandler
 if TYPE_CHECKING:
     from fencekit.config import Config
     from fencekit.observers import RunContext
-    from fencekit.pipeline import FrameResult
+    from fencekit.results import FrameResult
 
 log = logging.getLogger("fencekit.metrics")
 

@@ -80,9 +80,12 @@ class Views:
         source: Source,
         counts: Callable[[], tuple[int, int]] | None = None,
         cameras: Sequence[str] = ("main",),
+        camera_status: Callable[[], dict[str, dict[str, object]]] | None = None,
     ):
         """`counts()` gives (frames dropped by the live capture, watchdog trips); `cameras`
-        the cameras' names (the metrics' `camera` label)."""
+        the cameras' names (the metrics' `camera` label); `camera_status()` each camera's
+        health, asked on every /status (it is current while the loop reopens a camera)."""
+        self.camera_status = camera_status
         self.zoner = zoner
         self.source = source
         self.counts = counts
@@ -168,8 +171,14 @@ class Views:
         return self.web.url if self.web is not None else None
 
     def status(self) -> dict[str, Any]:
-        """The newest frame's mode, reason, d*, timings and the views' own counts."""
-        return self._status
+        """The newest frame's mode, reason, d*, timings and the views' own counts, and
+        every camera's health as it is now."""
+        if self.camera_status is None:
+            return self._status
+        try:
+            return {**self._status, "cameras": self.camera_status()}
+        except Exception as exc:  # the page must not fail for it
+            return {**self._status, "cameras": f"unavailable: {type(exc).__name__}"}
 
     def history(self) -> tuple[dict[str, Any], ...]:
         return self._history

@@ -1,5 +1,5 @@
 """Several cameras: the fused mode is the most restrictive camera's, and a fault on any
-camera is a fault (issue 13).
+camera is a fault.
 
 The invariants are tested over generated scripts of what each camera sees and where it
 fails; the real run replays the shared footage twice, offset in time.

@@ -1,4 +1,5 @@
-"""The fail-safe bugs of issue 9, each reproduced as it was found (each failed before its fix).
+"""Fail-safe mechanisms, one test each, each reproducing a bug as it was found (each failed
+before its fix).
 
 Stages are small doubles around the real zoner, policy, controller and pipeline, so
 each test shows one mechanism: a stalled frame coming back after the watchdog halt,
@@ -135,9 +136,9 @@ def test_a_stop_request_the_loop_sees_first_is_still_halted_for_before_the_final
 ):
     """The stop thread polls; on a loaded machine the loop can see the request and end first.
     The halt the request is owed (with its cause) still reaches the arm, before the final STOP."""
-    import fencekit.pipeline
+    import fencekit.lifecycle
 
-    monkeypatch.setattr(fencekit.pipeline, "STOP_POLL_S", 60.0)  # it looks once, then sleeps
+    monkeypatch.setattr(fencekit.lifecycle, "STOP_POLL_S", 60.0)  # it looks once, then sleeps
     run, robot = stop_requested_while_deciding(tmp_path, registry)
     assert run.run()["end"] == "signal SIGTERM"
     halts = [(t, why) for t, why in robot.halts if why == "stop requested: signal SIGTERM"]

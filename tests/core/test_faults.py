@@ -246,7 +246,12 @@ def test_a_stalled_loop_is_halted_within_the_bound(
 def test_live_source_disconnect_and_reconnect(tmp_path, model, empty_scene, registry):
     results: list[FrameResult] = []
     faults = {"inject": [{"stage": "source", "kind": "disconnect", "at_frame": 5, "frames": 3}]}
-    pipeline = live_pipeline(tmp_path, model, empty_scene, registry, results, faults=faults)
+    # a loaded machine must not add stale-frame faults (each restarts the holds): the bound
+    # is wide here, the subject is the reconnect
+    safety = {"watchdog_s": 2.0}
+    pipeline = live_pipeline(
+        tmp_path, model, empty_scene, registry, results, faults=faults, safety=safety
+    )
     summary = pipeline.run()
     assert summary["end"] == "max_frames 40 reached", "it kept running after reconnecting"
     log = robot_log(tmp_path)

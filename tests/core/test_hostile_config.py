@@ -1,5 +1,5 @@
 """Hostile configs: every one gives exactly one error line naming its problem, fast, in bounded
-memory, never a traceback (issue 9: bombs, nesting, duplicates, encodings, tags, fake videos)."""
+memory, never a traceback (bombs, nesting, duplicates, encodings, tags, fake videos)."""
 
 from __future__ import annotations
 

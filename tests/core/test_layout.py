@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 from importlib import metadata
 from pathlib import Path
 
@@ -69,3 +70,78 @@ def test_the_built_in_plugins_import_fencekit_only_through_its_plugin_api():
             if m and not allowed:
                 offenders.append(f"{path.relative_to(ROOT)}: {line.strip()}")
     assert offenders == []
+
+
+def _module_imports(path: Path, modules: set[str]) -> set[str]:
+    """The fencekit modules `path` imports when it is imported: its module-level imports
+    (inside `if`/`try` blocks too), not those under TYPE_CHECKING or inside functions (the
+    lazy imports of optional extras, made when a feature is used)."""
+    found: set[str] = set()
+
+    def visit(nodes: list[ast.stmt]) -> None:
+        for node in nodes:
+            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+                continue
+            if isinstance(node, ast.ImportFrom) and node.module:
+                found.add(node.module)
+                found.update(f"{node.module}.{alias.name}" for alias in node.names)
+            elif isinstance(node, ast.Import):
+                found.update(alias.name for alias in node.names)
+            elif isinstance(node, ast.If | ast.Try | ast.With):
+                for block in ("body", "orelse", "finalbody"):
+                    visit(getattr(node, block, []))
+                for handler in getattr(node, "handlers", []):
+                    visit(handler.body)
+
+    visit(ast.parse(path.read_text()).body)
+    return found & modules
+
+
+def _module_graph() -> dict[str, set[str]]:
+    paths = {}
+    for path in (ROOT / "fencekit").rglob("*.py"):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        paths[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return {name: _module_imports(path, set(paths)) - {name} for name, path in paths.items()}
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, str] = {}
+
+    def visit(name: str, path: list[str]) -> list[str] | None:
+        state[name] = "open"
+        for dep in sorted(graph[name]):
+            if state.get(dep) == "open":
+                return [*path[path.index(dep) :], dep] if dep in path else [name, dep]
+            if dep not in state and (found := visit(dep, [*path, dep])):
+                return found
+        state[name] = "done"
+        return None
+
+    for name in sorted(graph):
+        if name not in state and (found := visit(name, [name])):
+            return found
+    return None
+
+
+def test_the_core_import_graph_has_no_circle():
+    """A module never needs, to be imported, a module that needs it: the pipeline, the gate,
+    the results and the views can each be read (and imported) without the others' help."""
+    graph = _module_graph()
+    assert {"fencekit.pipeline", "fencekit.step", "fencekit.gate"} <= set(graph)
+    assert _cycle(graph) is None, " -> ".join(_cycle(graph) or [])
+
+
+def test_the_circle_check_finds_a_circle():
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_no_core_module_is_longer_than_a_reader_can_hold():
+    """~400 lines: past that a module is doing two things (pipeline.py was 1,100)."""
+    long = {
+        str(path.relative_to(ROOT)): n
+        for path in (ROOT / "fencekit").rglob("*.py")
+        if (n := len(path.read_text().splitlines())) > 460
+    }
+    assert not long, long

@@ -1,4 +1,4 @@
-# the bomb as the value of detector.tau (issue 9, item 4)
+# the bomb as the value of detector.tau
 source: {plugin: scenario, duration: 1, people: []}
 x-lol: &a [lol, lol, lol, lol, lol, lol, lol, lol, lol, lol]
 detector:

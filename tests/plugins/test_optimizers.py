@@ -1,5 +1,5 @@
 """Duration solvers: the conformance kit on every built-in, KKT, agreement and monotonicity as
-properties on the whole domain, the paper's numbers and the issue's failures as examples.
+properties on the whole domain, the paper's numbers and inputs that once failed as examples.
 
 Solvers under test: closed-form, cvxpy-osqp (fast path), cvxpy-osqp-plain
 (use_fast_path: false), slsqp and direct. `direct` solves the alpha = 1, beta = 0
@@ -219,7 +219,7 @@ def test_the_kit_catches_broken_solvers(solver: Any, qp: bool, message: str) -> 
     assert "on DurationProblem(" in str(info.value), "the message names the problem"
 
 
-# --- the issue's failures, as they were found ------------------------------------------------
+# --- inputs that once failed, kept as examples --------------------------------------------------
 
 
 @pytest.mark.parametrize(

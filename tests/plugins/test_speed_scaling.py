@@ -1,4 +1,4 @@
-"""Continuous speed scaling (issue 13): a zone's speed fraction reaches the move duration at
+"""Continuous speed scaling: a zone's speed fraction reaches the move duration at
 once when it falls, and only after the hold when it rises."""
 
 from __future__ import annotations
