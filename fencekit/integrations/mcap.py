@@ -33,6 +33,10 @@ whole run, so that intervals between frames are exactly the pipeline's:
 The offset and the rule chosen are in the file's metadata record `fencekit.time`; the counts of
 frames written and dropped in `fencekit.recording`. The images' and the annotations' header
 timestamps equal the log time (Foxglove's Image panel pairs them by it).
+
+The settings are `McapConfig` (fencekit/integrations/_mcap_config.py); what goes on the
+channels (their schemas, the zones, boxes and banner drawn over each image) is built in
+fencekit/integrations/_mcap_messages.py.
 """
 
 from __future__ import annotations
@@ -42,11 +46,10 @@ import logging
 import math
 import os
 import time
-from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any, Literal
+from typing import IO, TYPE_CHECKING, Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
-
+from fencekit.integrations._mcap_config import LiveConfig, McapConfig
+from fencekit.integrations._mcap_messages import PREFIX, SCHEMAS, _banner, _people, _zone
 from fencekit.observers import QueuedObserver
 
 if TYPE_CHECKING:
@@ -55,135 +58,12 @@ if TYPE_CHECKING:
     from fencekit.observers import RunContext
     from fencekit.results import FrameResult
 
+__all__ = ["EPOCH_STAMP_S", "LiveConfig", "McapConfig", "McapRecorder", "log_time_ns"]
+
 log = logging.getLogger("fencekit.mcap")
 
 EPOCH_STAMP_S = 1e9
 """A replay stamp at least this large (2001-09-09) is taken to be on the Unix epoch already."""
-PREFIX = "/fencekit"
-ZONE_ALPHA = 0.28
-"""How opaque a zone's fill is (the live view's tint)."""
-
-
-class LiveConfig(BaseModel):
-    """`telemetry.mcap.live`: the same channels, live, through foxglove-sdk's WebSocket server.
-
-    Loopback only: that server has no authentication (no token can be asked of a client), so
-    serving other machines is refused rather than left open; tunnel to it instead."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    host: str = Field("127.0.0.1", min_length=1, description="a loopback address to listen on")
-    port: int = Field(8765, ge=0, le=65535, description="TCP port; 0 = any free port")
-
-    @field_validator("host")
-    @classmethod
-    def _loopback_only(cls, host: str) -> str:
-        from fencekit.config import WebConfig
-
-        if not WebConfig.is_loopback(host):
-            raise ValueError(
-                f"{host!r} is not a loopback address; foxglove-sdk's WebSocket server has no "
-                "authentication, so it serves this machine only (from another, tunnel to it: "
-                "ssh -L 8765:127.0.0.1:8765 THIS-HOST)"
-            )
-        return host
-
-
-class McapConfig(BaseModel):
-    """`telemetry.mcap`: a path (`run.mcap`), or a mapping with the options below."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    path: str | None = Field(
-        None, description="the .mcap file to write (replaced if it exists); null = no file"
-    )
-    live: LiveConfig | None = Field(
-        None,
-        description="also serve the channels live to Foxglove over WebSocket, on loopback "
-        "({} = the defaults: 127.0.0.1:8765); null = off",
-    )
-    jpeg_quality: int = Field(80, ge=10, le=100, description="JPEG quality of the images")
-    queue: int = Field(
-        32,
-        ge=1,
-        le=1024,
-        description="frames waiting for the recorder before further ones are dropped (each "
-        "holds its image: 32 frames of 1280x720 are about 90 MB)",
-    )
-    compression: Literal["zstd", "lz4", "none"] = Field(
-        "zstd", description="compression of the file's chunks"
-    )
-    flush_s: float = Field(
-        1.0,
-        gt=0,
-        le=3600,
-        description="seconds of the run's time between flushes to the file (a crash loses at "
-        "most this much; a write error is seen within it)",
-    )
-
-    @model_validator(mode="before")
-    @classmethod
-    def _path_alone(cls, data: Any) -> Any:
-        return {"path": data} if isinstance(data, str) else data
-
-    @field_validator("path")
-    @classmethod
-    def _mcap_suffix(cls, path: str | None) -> str | None:
-        if path is not None and Path(path).suffix.lower() != ".mcap":
-            raise ValueError(f"must end in .mcap, got {path!r}")
-        return path
-
-    @model_validator(mode="after")
-    def _somewhere(self) -> McapConfig:
-        if self.path is None and self.live is None:
-            raise ValueError("set path (a file), live (the WebSocket server) or both")
-        return self
-
-
-# JSON schemas of the JSON channels: titled, so the file names them (fencekit.FrameEvent ...).
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "events": {
-        "title": "fencekit.FrameEvent",
-        "type": "object",
-        "description": "the frame's event, as fencekit's JSON-lines events file has it",
-    },
-    "d_star": {
-        "title": "fencekit.MoveDuration",
-        "type": "object",
-        "properties": {
-            "frame": {"type": "integer"},
-            "t": {"type": "number"},
-            "mode": {"type": "string"},
-            "d": {
-                "type": ["number", "null"],
-                "description": "d* of the last move; null after STOP",
-            },
-        },
-    },
-    "commands": {
-        "title": "fencekit.Command",
-        "type": "object",
-        "description": "a command sent to the robot (on the frames that sent one)",
-    },
-    "faults": {
-        "title": "fencekit.Faults",
-        "type": "object",
-        "properties": {
-            "frame": {"type": "integer"},
-            "t": {"type": "number"},
-            "faults": {"type": "array", "items": {"type": "string"}},
-        },
-    },
-    "timings": {
-        "title": "fencekit.StageTimings",
-        "type": "object",
-        "properties": {
-            "frame": {"type": "integer"},
-            "t": {"type": "number"},
-            "ms": {"type": "object", "additionalProperties": {"type": "number"}},
-        },
-    },
-}
 
 
 class _FailingFile:
@@ -512,120 +392,3 @@ def log_time_ns(t_capture: float, offset_ns: int) -> int:
     (a stamp that is not finite, which the pipeline refuses as a fault, is put at the offset)."""
     stamp = round(t_capture * 1e9) if math.isfinite(t_capture) else 0
     return max(0, min(stamp + offset_ns, 2**64 - 1))
-
-
-def _rgba(mode: Any, alpha: float = 1.0) -> Any:
-    from foxglove.messages import Color
-
-    from fencekit.views.overlay import COLOURS
-
-    b, g, r = COLOURS[mode]
-    return Color(r=r / 255, g=g / 255, b=b / 255, a=alpha)
-
-
-def _zone(zone: Any, stamp: Any) -> tuple[Any, Any]:
-    from foxglove.messages import Point2, PointsAnnotation, PointsAnnotationType, TextAnnotation
-
-    points = [Point2(x=float(x), y=float(y)) for x, y in zone.polygon]
-    outline = PointsAnnotation(
-        timestamp=stamp,
-        type=PointsAnnotationType.LineLoop,
-        points=points,
-        outline_color=_rgba(zone.level),
-        fill_color=_rgba(zone.level, ZONE_ALPHA),
-        thickness=2.0,
-    )
-    x = float(min(p[0] for p in zone.polygon)) + 6
-    y = float(min(p[1] for p in zone.polygon)) + 20
-    name = TextAnnotation(
-        timestamp=stamp,
-        position=Point2(x=x, y=y),
-        text=f"{zone.name} ({zone.level})",
-        font_size=14.0,
-        text_color=_rgba(zone.level),
-        background_color=_rgba(zone.level, 0.0),
-    )
-    return outline, name
-
-
-def _people(result: FrameResult, camera: str, stamp: Any) -> tuple[list[Any], list[Any]]:
-    """Each of the camera's boxes in the colour of the strictest zone it is in, labelled with
-    its class, score and track id."""
-    from foxglove.messages import Point2, PointsAnnotation, PointsAnnotationType, TextAnnotation
-
-    from fencekit.types import Mode
-
-    levels: dict[int, Mode] = {}
-    for hit in result.hits:
-        key = id(hit.detection)
-        levels[key] = max(levels.get(key, Mode.NORMAL), hit.level)
-    boxes, labels = [], []
-    for k, d in enumerate(result.detections):
-        if result.camera_of and k < len(result.camera_of) and result.camera_of[k] != camera:
-            continue
-        level = levels.get(id(d), Mode.NORMAL)
-        corners = [(d.x1, d.y1), (d.x2, d.y1), (d.x2, d.y2), (d.x1, d.y2)]
-        boxes.append(
-            PointsAnnotation(
-                timestamp=stamp,
-                type=PointsAnnotationType.LineLoop,
-                points=[Point2(x=float(x), y=float(y)) for x, y in corners],
-                outline_color=_rgba(level),
-                thickness=3.0,
-            )
-        )
-        text = f"{d.label} {d.score:.2f}"
-        if d.track_id is not None:
-            text += f" #{d.track_id}"
-        if d.origin != "seen":
-            text += f" ({d.origin})"
-        labels.append(
-            TextAnnotation(
-                timestamp=stamp,
-                position=Point2(x=float(d.x1), y=max(float(d.y1) - 4, 14.0)),
-                text=text,
-                font_size=14.0,
-                text_color=_white(),
-                background_color=_rgba(level),
-            )
-        )
-    return boxes, labels
-
-
-def _banner(result: FrameResult, d: float | None, stamp: Any, pixels: Any) -> list[Any]:
-    """The mode banner and its reason, and a line with d* and the first faults."""
-    from foxglove.messages import Color, Point2, TextAnnotation
-
-    from fencekit.types import Mode
-
-    mode = result.decision.mode
-    height = int(pixels.shape[0]) if getattr(pixels, "ndim", 0) == 3 else 720
-    size = max(12.0, height / 24)
-    ink = Color(r=0, g=0, b=0, a=1) if mode == Mode.SLOW else _white()
-    facts = f"d* {d:.2f} s" if d is not None else "d* -"
-    facts += f"   frame {result.frame.index}   t {result.now:.2f} s"
-    lines = [
-        TextAnnotation(
-            timestamp=stamp,
-            position=Point2(x=8.0, y=8.0 + size),
-            text=f"{mode.name}  {result.decision.reason}",
-            font_size=size,
-            text_color=ink,
-            background_color=_rgba(mode),
-        ),
-        TextAnnotation(
-            timestamp=stamp,
-            position=Point2(x=8.0, y=16.0 + 2 * size),
-            text=facts + "".join(f"\nFAULT {f}" for f in result.faults[:3]),
-            font_size=size * 0.6,
-            text_color=_white(),
-            background_color=Color(r=0, g=0, b=0, a=0.6),
-        ),
-    ]
-    return lines
-
-
-def _white() -> Any:
-    from foxglove.messages import Color
-
-    return Color(r=1, g=1, b=1, a=1)

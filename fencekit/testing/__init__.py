@@ -16,21 +16,11 @@ rules are the stage Protocols' contracts in fencekit/types.py; the output checks
 pipeline's (fencekit/contracts.py).
 """
 
-from fencekit.testing._checks import (
-    DEFAULT_EXAMPLES,
-    EXAMPLES_ENV,
-    DetectorRules,
-    PolicyRules,
-    RobotRules,
-    TrackerRules,
-    ZonerRules,
-    check_detector,
-    check_policy,
-    check_robot,
-    check_tracker,
-    check_zoner,
-)
+from fencekit.testing._checks import DEFAULT_EXAMPLES, EXAMPLES_ENV
+from fencekit.testing._detector import DetectorRules, check_detector
 from fencekit.testing._plugins import build_plugin, installed_registry, plugin_factory
+from fencekit.testing._policy import PolicyRules, check_policy
+from fencekit.testing._robot import RobotRules, check_robot
 from fencekit.testing._strategies import (
     BOX_KINDS,
     EXTREME_SIZES,
@@ -49,6 +39,8 @@ from fencekit.testing._strategies import (
     zone_hits,
     zone_layouts,
 )
+from fencekit.testing._tracker import TrackerRules, check_tracker
+from fencekit.testing._zoner import ZonerRules, check_zoner
 from fencekit.testing.duration import check_duration_solver, duration_problems, qp_weights
 
 __all__ = [
