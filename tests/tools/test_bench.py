@@ -10,6 +10,8 @@ import cv2
 import numpy as np
 import pytest
 from conftest import modules_loaded_by, shared_path
+from hypothesis import example, given
+from hypothesis import strategies as st
 from scene_model import build_scene_model
 
 
@@ -240,3 +242,96 @@ def test_throughput_rounds_time_every_mode_and_the_gap_between_inferences(tmp_pa
             assert 0 < r[f"{mode}_gap_ms"] < r[f"{mode}_run_ms"]
     (row,) = runtimes.throughput_markdown({setting.name: {"throughput": t}})[2:]
     assert row.startswith(f"| {setting.name} | {t['bare_fps_median']} / ")
+
+
+# --- bench.pipeline: `fencekit run` against the application's own loop ---
+
+thread_seconds = st.dictionaries(
+    st.integers(1, 50), st.floats(0, 100, allow_nan=False, allow_infinity=False), max_size=8
+)
+
+
+@given(before=thread_seconds, after=thread_seconds, frames=st.integers(1, 500))
+@example(before={1: 2.0}, after={1: 2.0, 2: 0.5}, frames=10)  # a thread born in between
+def test_per_thread_cpu_counts_every_busy_thread_once(before, after, frames):
+    """Each thread that used CPU between the snapshots is in the table once, busiest first;
+    Python threads by name, the others as `native N`."""
+    from fencekit_tools.bench.pipeline import per_thread
+
+    names = {tid: "MainThread" if tid == 1 else f"py-{tid}" for tid in after if tid % 2}
+    table = per_thread(before, after, names, frames)
+    busy = {tid: after[tid] - before.get(tid, 0.0) for tid in after}
+    busy = {tid: s for tid, s in busy.items() if s > 0}
+    assert len(table) == len(busy)
+    assert list(table.values()) == sorted(table.values(), reverse=True)
+    natives = [k for k in table if k.startswith("native ")]
+    assert natives == [f"native {i}" for i in range(1, len(natives) + 1)]
+    assert len(natives) == sum(tid not in names for tid in busy)
+
+
+def _pipeline_round(load: float, ratio: float) -> dict:
+    row = {
+        "floor": {"fps": 10.0, "inference_ms": 80.0},
+        "fencekit": {
+            "fps": 10.0 * ratio,
+            "inference_ms": 81.0,
+            "thread_cpu_ms": {"fencekit-perception": 80.0, "MainThread": 2.0},
+        },
+        "ratio": ratio,
+        "overhead_ms": {"p50": 1.5, "p99": 3.0, "n": 40},
+        "letterbox_ms": {"p50": 0.7, "p99": 1.0, "n": 40},
+        "pipeline_ms": {"p50": 0.8, "p99": 2.0, "n": 40},
+    }
+    return {"load_start": [load, 1.0, 1.0], "load_end": [load, 1.0, 1.0], "onnxruntime int8": row}
+
+
+def test_pipeline_table_gives_each_tree_its_median_ratio_rounds_and_load():
+    from fencekit_tools.bench.pipeline import markdown, summary
+
+    rounds = [_pipeline_round(1.5, 0.9), _pipeline_round(2.5, 1.0), _pipeline_round(3.5, 0.98)]
+    result = {"rounds": {"before": rounds, "after": rounds[::-1]}}
+    settings = ("onnxruntime int8",)
+    s = summary(rounds, settings)["onnxruntime int8"]
+    assert s["ratio_median"] == 0.98 and s["ratios"] == [0.9, 1.0, 0.98]
+    assert s["overhead_p50_ms_median"] == 1.5 and s["letterbox_p50_ms_median"] == 0.7
+    text = markdown(result, settings)
+    assert "| before | onnxruntime int8 | **0.98** (0.9, 1.0, 0.98) |" in text
+    assert "| after | onnxruntime int8 | **0.98** (0.98, 1.0, 0.9) |" in text
+    assert "1.5, 2.5, 3.5 |" in text, "the load of every round is beside the figures"
+    assert "fencekit-perception 80.0, MainThread 2.0" in text
+
+
+def test_a_tree_whose_run_fails_is_named(tmp_path):
+    from fencekit_tools.bench.pipeline import run_trees
+
+    broken = tmp_path / "broken"
+    (broken / "fencekit").mkdir(parents=True)  # an empty package: nothing to import
+    (broken / "plugins").mkdir()
+    with pytest.raises(RuntimeError, match="tree broken:"):
+        run_trees({"broken": broken}, ("onnxruntime int8",), tmp_path, 1, 2, 0)
+
+
+def test_baseline_is_only_for_the_pipeline_comparison(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "fencekit", "-q", "bench", "--baseline", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2 and "--baseline: only with --pipeline-only" in proc.stderr
+
+
+def test_a_pipeline_round_times_the_floor_fencekit_and_the_overhead(tmp_path):
+    """A real (tiny) round on the shared model and video: both modes, the ratio of their
+    frame rates, every thread's CPU inside fencekit and the overhead split in two."""
+    shared = shared_path("models", "yolov8n_int8.onnx").parents[1]
+    shared_path("video", "one-by-one-person-detection.mp4")
+    from fencekit_tools.bench.pipeline import one_round
+
+    out = one_round(("onnxruntime int8",), shared, 4, 4, floor_first=False)
+    row = out["onnxruntime int8"]
+    assert list(row)[:2] == ["fencekit", "floor"], "the order asked for"
+    assert row["ratio"] == round(row["fencekit"]["fps"] / row["floor"]["fps"], 3) > 0
+    assert "MainThread" in row["fencekit"]["thread_cpu_ms"]
+    assert row["overhead_ms"]["n"] == row["letterbox_ms"]["n"] == row["pipeline_ms"]["n"] == 4
+    assert len(out["load_start"]) == len(out["load_end"]) == 3

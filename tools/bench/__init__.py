@@ -410,6 +410,26 @@ def _sections(
     "of the report.",
 )
 @click.option(
+    "--pipeline-only",
+    is_flag=True,
+    help="Only `fencekit run` against the application's own loop (the floor) on onnxruntime "
+    "int8 and OpenVINO f32, in alternating rounds, with the overhead per frame; printed, and "
+    "with --json-out written as JSON (the report is left alone).",
+)
+@click.option(
+    "--baseline",
+    type=click.Path(file_okay=False, exists=True, path_type=Path),
+    help="With --pipeline-only: also measure this checkout's fencekit and plugins, in the same "
+    "rounds (before / after a change).",
+)
+@click.option(
+    "--rounds",
+    type=click.IntRange(min=1),
+    default=6,
+    show_default=True,
+    help="With --pipeline-only: rounds of each checkout.",
+)
+@click.option(
     "--out",
     type=click.Path(dir_okay=False, path_type=Path),
     default=Path("docs/PERFORMANCE.md"),
@@ -428,6 +448,9 @@ def bench_command(
     simulated_day: bool,
     quick: bool,
     runtimes_only: bool,
+    pipeline_only: bool,
+    baseline: Path | None,
+    rounds: int,
     out: Path,
     json_out: Path | None,
 ) -> None:
@@ -447,6 +470,11 @@ def bench_command(
     if runtimes_only:
         _runtimes_only(command, out, json_out)
         return
+    if pipeline_only:
+        _pipeline_only(command, baseline, rounds, frames, json_out)
+        return
+    if baseline is not None:
+        raise click.UsageError("--baseline: only with --pipeline-only")
     with tempfile.TemporaryDirectory() as tmp:
         b = Bench(model, video, frames, Path(tmp))
         results: dict[str, Any] = {
@@ -479,6 +507,41 @@ def _runtimes_only(command: str, out: Path, json_out: Path | None) -> None:
     previous = out.read_text() if out.exists() else "# Performance\n"
     out.write_text(with_section(previous, SECTION_RUNTIMES, section))
     click.echo(f"wrote {out}")
+
+
+def _pipeline_only(
+    command: str, baseline: Path | None, rounds: int, frames: int, json_out: Path | None
+) -> None:
+    """`fencekit run` against the floor per runtime (bench.pipeline), this checkout and, with
+    `baseline`, that one too, in the same rounds."""
+    from . import pipeline, runtimes
+
+    here = Path(__file__).resolve().parents[2]
+    if baseline is not None and not (baseline / "fencekit").is_dir():
+        raise click.UsageError(f"--baseline: {baseline} has no fencekit/ folder")
+    trees = {"before": baseline, "after": here} if baseline is not None else {"this": here}
+    shared = runtimes.default_shared()
+    for name in {s.model for s in runtimes.SETTINGS if s.name in pipeline.SETTINGS}:
+        if not (shared / "models" / name).is_file():
+            raise click.ClickException(f"--pipeline-only needs {shared / 'models' / name}")
+    source = click.get_current_context().get_parameter_source("frames")
+    per_run = pipeline.FRAMES if source == click.core.ParameterSource.DEFAULT else frames
+    start = pipeline.load()
+    result = pipeline.run_trees(
+        {k: v for k, v in trees.items() if v is not None},
+        pipeline.SETTINGS,
+        shared,
+        rounds,
+        per_run,
+        pipeline.STEPPED,
+        lambda line: click.echo(line, err=True),
+    )
+    result["machine"] = {"cpu": cpu_name(), "cores": os.cpu_count(), "load_start": start}
+    result["machine"]["load_end"] = pipeline.load()
+    result["command"] = command
+    if json_out:
+        json_out.write_text(json.dumps(result, indent=1) + "\n")
+    click.echo(pipeline.markdown(result, pipeline.SETTINGS))
 
 
 def render(r: dict[str, Any], model: Path, video: Path, previous: str = "") -> str:
