@@ -30,20 +30,22 @@ methods:
     tracker: {plugin: kalman, iou_min: 0.1, max_age_s: 1.0, predict: false}
   - id: prediction
     name: + prediction
-    # horizon_s here is for the plain run (latency 0: 1 frame + 4 ms + 0.196 s stop + 1 frame);
-    # the sweep sets it per cell (sweep.horizon: needed).
-    tracker: {plugin: kalman, iou_min: 0.1, max_age_s: 1.0, predict: true, horizon_s: 0.234,
-              max_speed_px_s: 1500}
+    # horizon_s auto: the measured sensor-to-command latency (the frame's age: the scenario's
+    # latency_s + this machine's compute) + stopping_time_s, what follows it: 1 frame (sampling)
+    # + 4 ms (command delay, a tick) + 0.196 s stop + 1 frame of margin (as sweep.horizon: auto).
+    tracker: {plugin: kalman, iou_min: 0.1, max_age_s: 1.0, predict: true, horizon_s: auto,
+              stopping_time_s: 0.234, max_speed_px_s: 1500}
 
 sweep:                             # --sweep-prediction (miss_rates, methods, runs shared with --sweep-miss)
   methods: [zone-qp, tracking, prediction]
   speeds_m_s: [0.5, 1.0, 1.6, 2.0]
   px_per_m: 320                    # the 1280 px frame ~ 4 m of floor on the walking line
-  latencies_ms: [0, 50, 100, 200, 300]
+  latencies_ms: [0, 50, 100, 200, 300]   # the scenario's latency_s: in every frame's age
   miss_rates: [0.0, 0.1, 0.2]
   runs: 3                          # detector seeds per cell with misses (one at miss rate 0)
   stop_release_s: [1.0]
   walk: {width: 1280, height: 720, fps: 60, size: [160, 440], y: 420, entry_s: 3.0, dwell_s: 2.0,
          near_miss_px: 100}        # + a near miss per speed and latency: stops 100 px short
-  horizon: needed                  # horizon_s = frame + latency + arm delay + stop time + margin
+  horizon: auto                    # horizon_s auto (measured latency) + stopping_time_s = frame +
+                                   # arm delay + stop time + margin; `needed`: the bound, per cell
   horizon_margin_frames: 1

@@ -41,7 +41,8 @@ QUANTIZED_OPS = frozenset(
     }
 )
 """Ops of an int8 graph. On this CPU OpenVINO runs the ConvInteger graph slower than
-onnxruntime does (80 ms at f32 and bf16 against 70 ms, docs/PERFORMANCE.md section 9), so
+onnxruntime does (80 ms at f32 and bf16 against 70 ms on the Xeon of 2026-12-16,
+docs/DETECTOR.md "Runtime and precision"), so
 `auto` keeps such graphs on onnxruntime; QDQ graphs stay there too (one that NNCF wrote scored
 every person near 0 on OpenVINO 2026.5, docs/DETECTOR.md)."""
 

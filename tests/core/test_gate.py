@@ -84,7 +84,7 @@ ROBOT_CALL = re.compile(r"\brobot\.(execute|halt)\(|\.robot\.(execute|halt)\(")
 ALLOWED = {
     "fencekit/gate.py": "the door itself",
     "fencekit/faults.py": "a fault drill's wrapper around the backend, called by the gate",
-    "fencekit/testing/_checks.py": "the conformance kit drives a backend under test directly",
+    "fencekit/testing/_robot.py": "the conformance kit drives a backend under test directly",
     "tools/bench/faults.py": "a benchmark's wrapper around the backend, called by the gate",
     "tools/bench/ur.py": "the UR backend's own latency benchmark, no pipeline",
 }

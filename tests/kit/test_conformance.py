@@ -95,7 +95,7 @@ def test_ur_rtde_robot_against_the_emulator() -> None:
 
 # ------------------------------------------------------------------------------- detectors
 def test_simulated_detector() -> None:
-    noisy = {"miss_rate": 0.2, "fp_per_frame": 1.5, "jitter_px": 4.0, "latency_frames": 2}
+    noisy = {"miss_rate": 0.2, "fp_per_frame": 1.5, "jitter_px": 4.0}
     check_detector(plugin_factory("detector", "simulated", noisy), truth=True)
 
 

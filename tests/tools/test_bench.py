@@ -50,7 +50,7 @@ def test_bench_quick_writes_a_report(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = out.read_text()
     for heading in (
-        "# Performance",
+        "# `fencekit bench` (",
         "## 1. Throughput",
         "## 2. Framework overhead",
         "## 3. Latency",

@@ -1,7 +1,8 @@
 """`fencekit bench`: is the detector, not the framework, what sets the latency?
 
 Every ratio is measured in the same run on the same frames. Results go to a
-Markdown report (docs/PERFORMANCE.md by default) with the machine, the date and
+Markdown report (docs/measurements/bench-DATE.md by default; docs/PERFORMANCE.md says what
+each figure means) with the machine, the date and
 the exact command; nothing here is a pass/fail test.
 """
 
@@ -432,8 +433,7 @@ def _sections(
 @click.option(
     "--out",
     type=click.Path(dir_okay=False, path_type=Path),
-    default=Path("docs/PERFORMANCE.md"),
-    show_default=True,
+    help="default: docs/measurements/bench-DATE.md (runtimes-DATE.md with --runtimes-only)",
 )
 @click.option(
     "--json-out",
@@ -451,7 +451,7 @@ def bench_command(
     pipeline_only: bool,
     baseline: Path | None,
     rounds: int,
-    out: Path,
+    out: Path | None,
     json_out: Path | None,
 ) -> None:
     """Benchmark the pipeline against the raw onnxruntime loop and write a report.
@@ -467,6 +467,9 @@ def bench_command(
             raise click.UsageError(f"--{what}: {path} not found")
     args = sys.argv[sys.argv.index("bench") + 1 :] if "bench" in sys.argv else []
     command = " ".join(["fencekit bench", *args])
+    if out is None:  # one file per run, named for what it measures and the day
+        topic = "runtimes" if runtimes_only else "bench"
+        out = Path(f"docs/measurements/{topic}-{dt.date.today().isoformat()}.md")
     if runtimes_only:
         _runtimes_only(command, out, json_out)
         return
@@ -502,9 +505,11 @@ def _runtimes_only(command: str, out: Path, json_out: Path | None) -> None:
     if json_out:
         json_out.write_text(json.dumps({"runtimes": result}, indent=2))
     when = dt.datetime.now().strftime("%Y-%m-%d %H:%M")
-    provenance = f"Measured {when} with `{command}` (this section only; the rest is kept)."
+    provenance = f"Measured {when} with `{command}`."
     section = "\n".join(runtimes_section(result, provenance))
-    previous = out.read_text() if out.exists() else "# Performance\n"
+    title = f"# Runtimes side by side: onnxruntime and OpenVINO ({when[:10]})\n"
+    previous = out.read_text() if out.exists() else title
+    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(with_section(previous, SECTION_RUNTIMES, section))
     click.echo(f"wrote {out}")
 

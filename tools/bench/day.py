@@ -5,7 +5,7 @@ real zoner, policy and QP, the log robot and the audit log writing to a temporar
 folder. RSS is sampled every N frames; the slope after the warm-up says whether
 anything grows per frame. Also measures what RunStats keeps per 100,000 frames,
 now and as it was (every sample in a list). Run:
-`python -m fencekit_tools.bench.day [--frames N] [--out docs/PERFORMANCE.md]`.
+`python -m fencekit_tools.bench.day [--frames N] [--out docs/measurements/day-DATE.md]`.
 """
 
 from __future__ import annotations
@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--control-frames", type=int, default=300_000, help="soak keeping every sample; 0: none"
     )
-    parser.add_argument("--out", type=Path, default=Path("docs/PERFORMANCE.md"))
+    parser.add_argument("--out", type=Path)
     parser.add_argument("--json-out", type=Path)
     args = parser.parse_args(argv)
 
@@ -229,7 +229,9 @@ def main(argv: list[str] | None = None) -> None:
     provenance = f"Measured {date} with `{command}` on {machine_text}."
     if args.json_out:
         args.json_out.write_text(json.dumps(result, indent=2))
-    previous = args.out.read_text() if args.out.exists() else "# Performance\n"
+    if args.out is None:  # one file per run, named for the day
+        args.out = Path(f"docs/measurements/day-{dt.date.today().isoformat()}.md")
+    previous = args.out.read_text() if args.out.exists() else "# Memory over a simulated day\n"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(with_day_section(previous, "\n".join(day_section(result, provenance))))
     print(f"wrote {args.out}")

@@ -1,4 +1,7 @@
-"""Render `fencekit bench` results as docs/PERFORMANCE.md."""
+"""Render `fencekit bench` results as a dated measurement file, docs/measurements/bench-DATE.md.
+
+docs/PERFORMANCE.md is the reference (what each figure means, the targets); it is written by hand.
+"""
 
 from __future__ import annotations
 
@@ -8,9 +11,7 @@ from typing import Any
 
 SECTION_DAY = "## 8. Memory over a simulated day"
 SECTION_RUNTIMES = "## 9. Runtimes side by side: onnxruntime and OpenVINO"
-SECTION_XEON = "## 10. Runtimes on a 2-core Xeon with AMX (2026-12-16)"
-"""Section 9 as measured where bf16 runs in hardware: a record, never re-measured."""
-KEPT_SECTIONS = {"day": SECTION_DAY, "runtimes": SECTION_RUNTIMES, "xeon": SECTION_XEON}
+KEPT_SECTIONS = {"day": SECTION_DAY, "runtimes": SECTION_RUNTIMES}
 """Sections a run without them keeps from the previous report (key in the results: heading)."""
 PAPER_SL_MS = {"immediate stop": 31.4, "zone-based": 32.7, "zone-based + SQP": 33.2}
 
@@ -26,10 +27,13 @@ def _stat(s: dict[str, Any]) -> str:
 def _header(r: dict[str, Any], model: Path, video: Path) -> list[str]:
     m = r["machine"]
     return [
-        "# Performance",
+        f"# `fencekit bench` ({r['date'][:10]})",
+        "",
+        f"CPU: **{m['cpu']}**, {m['cores']} cores. What each figure means and its target:",
+        "docs/PERFORMANCE.md. Benchmarks, never timed assertions in tests.",
         "",
         f"Measured {r['date']} with `{r['command']}` (all numbers below come from that one run;",
-        "regenerate this file with the same command). Benchmarks, never timed assertions in tests.",
+        "a new run writes a new file).",
         "",
         _row("machine", "value"),
         _row("---", "---"),
