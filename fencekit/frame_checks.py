@@ -56,7 +56,7 @@ def frame_problem(
     if not isinstance(frame, Frame):
         return f"source returned {type(frame).__name__}, not a Frame: {show(frame)}"
     t = capture_time(frame)
-    if not isinstance(frame.index, int) or t is None:
+    if not _whole(frame.index) or t is None:
         return f"source: frame with a bad index or capture time: {show(frame)}"
     if (problem := pixels_problem(frame)) is not None:
         return problem
@@ -82,9 +82,14 @@ def pixels_problem(frame: Frame) -> str | None:
 
 def usable(frame: object, now: float) -> Frame:
     """The frame, or the placeholder (index -1) that stands for one that is not a Frame."""
-    if isinstance(frame, Frame) and isinstance(frame.index, int):
+    if isinstance(frame, Frame) and _whole(frame.index):
         return frame
     return Frame(NO_PIXELS, -1, now)
+
+
+def _whole(index: object) -> bool:
+    """A whole-number index (a bool is not one, whatever Python says)."""
+    return isinstance(index, int) and not isinstance(index, bool)
 
 
 def capture_time(frame: object) -> float | None:
