@@ -9,6 +9,13 @@ smoothstep (3u^2 - 2u^3), so position, velocity and acceleration are continuous
 within a move and a re-issue keeps position and velocity continuous. STOP
 decelerates linearly at `stop_decel`. Commands take effect at the first 500 Hz
 tick after `reaction_delay_s`. See docs/METRICS.md.
+
+The arm keeps its own timeline from the first time it is told (the first poll, or a
+command before any poll): tick k is at that origin + k / rate. A replay's clock is the
+recording's, and a bag's stamps are Unix times (1.7e9 s): a trace from t = 0 would have
+to hold every tick since 1970 before the first frame. Plans are computed on the arm's own
+timeline, so they lose no precision to the size of the stamps; the trace, the effects
+and the leg times are reported on the clock the arm was given.
 """
 
 from __future__ import annotations
@@ -37,6 +44,10 @@ from fencekit.plugin import (
 
 Pose = tuple[float, float, float, float, float, float]
 EPS = 1e-9
+MAX_STEP_S = 3600.0
+"""The longest a poll may come after the one before it: the trace holds every tick in
+between (an hour is 1.8 M ticks, 29 MB), so a clock that leaps further is a fault, named,
+instead of a MemoryError."""
 
 
 class SimArmSettings(PluginSettings):
@@ -205,7 +216,10 @@ class SimArm:
         self._reset()
 
     def _reset(self) -> None:
+        self.origin: float | None = None
+        """The clock time of tick 0: the first time the arm was told (None until then)."""
         self.t = 0.0
+        """The last poll's time on the arm's own timeline (seconds since `origin`)."""
         self.legs = 0
         self.awaiting = True
         self.plan = Plan(0.0, 0.0, (), False)
@@ -240,34 +254,56 @@ class SimArm:
         ):
             raise StageFault(f"sim arm: {command.mode} command without a valid duration")
         with self._lock:
-            self._queue(command.seq, command.mode, command.duration, command.t_decided)
+            t_sent = command.t_decided
+            local = self._since_origin(t_sent) if math.isfinite(t_sent) else self.t
+            self._queue(command.seq, command.mode, command.duration, local, t_sent)
             if command.mode != Mode.STOP:
                 self.awaiting = False
 
     def halt(self, reason: str) -> None:
         with self._lock:
-            self._queue(-1, Mode.STOP, None, self.t)
+            self._queue(-1, Mode.STOP, None, self.t, self._clock(self.t))
 
-    def _queue(self, seq: int, mode: Mode, duration: float | None, t_sent: float) -> None:
+    def _since_origin(self, t: float) -> float:
+        """`t` on the arm's own timeline; the first time the arm is told is its origin."""
+        if self.origin is None:
+            self.origin = float(t)
+        return t - self.origin
+
+    def _clock(self, local: float) -> float:
+        """A time on the arm's own timeline as a time of the clock it was given."""
+        return local if self.origin is None else self.origin + local
+
+    def _queue(
+        self, seq: int, mode: Mode, duration: float | None, local: float, t_sent: float
+    ) -> None:
         if seq < 0 and self.pending and self.pending[-1].mode == Mode.STOP:
             return  # a halt behind a queued stop changes nothing (watchdog repeats)
-        t_eff = max(t_sent, self.t) + self.settings.reaction_delay_s
+        t_eff = max(local, self.t) + self.settings.reaction_delay_s
         tick = max(math.ceil(t_eff * self.rate - 1e-6), self._n - 1, 0)
         self.pending.append(_Pending(tick, seq, mode, duration, t_sent))
         self.pending.sort(key=lambda p: p.tick)
 
     def poll(self, now: float) -> RobotState:
         with self._lock:
-            if now < self.t - 1e-9:
-                raise StageFault(f"sim arm: time went backwards ({now} < {self.t})")
-            last = math.floor(now * self.rate + 1e-6)
+            if not math.isfinite(now):
+                raise StageFault(f"sim arm: polled at {now} (not a time)")
+            local = self._since_origin(now)
+            if local < self.t - 1e-9:
+                raise StageFault(f"sim arm: time went backwards ({now} < {self._clock(self.t)})")
+            if local - self.t > MAX_STEP_S:
+                raise StageFault(
+                    f"sim arm: polled {local - self.t:.3g} s after the poll before "
+                    f"(at most {MAX_STEP_S:g} s: the trace keeps every tick)"
+                )
+            last = math.floor(local * self.rate + 1e-6)
             while (tick := self._next_event()) is not None and tick <= last:
                 self._record(tick)
                 self._apply(tick)
             self._record(last + 1)
-            self.t = now
-            x, v = self.plan.state(now)
-            return self._state(now, x, v)
+            self.t = local
+            x, v = self.plan.state(local)
+            return self._state(now, local, x, v)
 
     def _next_event(self) -> int | None:
         """The tick of the next queued command or of arrival at the target, if any."""
@@ -292,10 +328,11 @@ class SimArm:
                 self.plan = plan_move(t, x, v, self.target_x, d, self.settings.ramp_fraction)
                 self.awaiting = False
             name = "halt" if cmd.seq < 0 else str(cmd.mode)
-            self.effects.append(CommandEffect(cmd.seq, name, cmd.duration, cmd.t_sent, t))
+            effect = CommandEffect(cmd.seq, name, cmd.duration, cmd.t_sent, self._clock(t))
+            self.effects.append(effect)
             return
         self.legs += 1
-        self.leg_times.append(t)
+        self.leg_times.append(self._clock(t))
         self.awaiting = True
         self.plan = Plan(t, self.length if self.legs % 2 else 0.0, (), False)
 
@@ -311,14 +348,14 @@ class SimArm:
         self._x[self._n : end], self._v[self._n : end] = self.plan.at(ts)
         self._n = end
 
-    def _state(self, now: float, x: float, v: float) -> RobotState:
+    def _state(self, now: float, local: float, x: float, v: float) -> RobotState:
         q = self.a + self.delta * (x / self.length)
         qd = self.delta * (v / self.length)
         return RobotState(
             t=now,
-            q=tuple(float(c) for c in q),
-            qd=tuple(float(c) for c in qd),
-            moving=abs(v) > EPS or now < self.plan.t_end,
+            q=tuple(q.tolist()),
+            qd=tuple(qd.tolist()),
+            moving=abs(v) > EPS or local < self.plan.t_end,
             awaiting_move=self.awaiting,
             legs_completed=self.legs,
             target=self.target,
@@ -330,10 +367,11 @@ class SimArm:
             n = self._n
             x, v = self._x[:n].copy(), self._v[:n].copy()
             effects, legs = list(self.effects), list(self.leg_times)
+            origin = self._clock(0.0)
         scale = self.delta / self.length
         return ArmTrace(
             rate_hz=self.rate,
-            t=np.arange(n) / self.rate,
+            t=origin + np.arange(n) / self.rate,
             q=self.a + np.outer(x, scale),
             qd=np.outer(v, scale),
             effects=effects,

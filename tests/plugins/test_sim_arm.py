@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 
 import numpy as np
 import pytest
 from fencekit_plugins.robots.sim import SimArm, SimArmSettings
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from fencekit.types import Command, Mode, RobotBackend, StageFault
@@ -224,3 +225,98 @@ def test_any_command_sequence_is_continuous_and_stays_on_the_segment(steps):
     assert np.all(trace.q >= lo - 1e-9) and np.all(trace.q <= hi + 1e-9)
     assert np.abs(np.diff(trace.qd, axis=0)).max() <= 1.5 * 2.0 * TICK + 1e-9
     assert trace.speed.max() <= L / (4.0 * 0.8) * (1 + 1e-9)  # the fastest legal move's cruise
+
+
+def _drive(drv: Driver, origin: float, steps: list[tuple[int, Mode, float]]) -> list[tuple]:
+    """The command sequence on a clock that starts at `origin`, times on a 1/32 s grid; the
+    state of every poll but its time."""
+    states = []
+
+    def poll(t: float) -> None:
+        s = drv.arm.poll(origin + t)
+        states.append((s.q, s.qd, s.moving, s.awaiting_move, s.legs_completed, s.target))
+
+    t = 0.0
+    poll(t)
+    for gap, mode, d in steps:
+        drv.send(origin + t, mode, None if mode == Mode.STOP else d)
+        for k in range(1, gap + 1):
+            poll(t + k / 32)
+        t += gap / 32
+    for k in range(1, 12 * 32 + 1):
+        poll(t + k / 32)
+    return states
+
+
+COMMANDS = st.lists(
+    st.tuples(
+        st.integers(1, 96),
+        st.sampled_from([Mode.NORMAL, Mode.SLOW, Mode.STOP]),
+        st.floats(4.0, 11.0),
+    ),
+    min_size=1,
+    max_size=8,
+)
+
+
+@settings(max_examples=25, deadline=None)
+@given(origin=st.integers(-(10**12), 10**12), steps=COMMANDS)
+@example(origin=0, steps=[(16, Mode.NORMAL, 5.0)])
+@example(origin=1_700_000_000, steps=[(16, Mode.NORMAL, 5.0), (40, Mode.STOP, 5.0)])
+@example(origin=10**12, steps=[(16, Mode.NORMAL, 5.0), (40, Mode.SLOW, 9.0)])
+@example(origin=1, steps=[(1, Mode.STOP, 5.0)])
+def test_the_arm_keeps_time_from_its_first_poll_whatever_the_clock(origin, steps):
+    """A replay's clock is its recording's (a bag's: Unix time). The arm starts its trace at
+    its first poll, so on a clock that starts at `origin` it moves exactly as on one that
+    starts at 0: the same samples, legs and effects, shifted by `origin`; never a trace of
+    every tick since the clock's zero. (Whole seconds and times on a 1/32 s grid are exact
+    in floating point up to 1e12 s, so the two runs see the same times since the origin.)"""
+    reference, shifted = Driver(), Driver()
+    states = _drive(reference, 0.0, steps)
+    assert _drive(shifted, float(origin), steps) == states
+    ref, got = reference.arm.trace(), shifted.arm.trace()
+    assert got.t.size == ref.t.size  # from the first poll, not from the clock's zero
+    assert np.array_equal(got.q, ref.q) and np.array_equal(got.qd, ref.qd)
+    assert np.allclose(got.t - origin, ref.t, atol=abs(origin) * 2e-16 + 1e-12)
+    assert got.legs == [origin + t for t in ref.legs]
+    assert [(e.seq, e.mode, e.t_effect) for e in got.effects] == [
+        (e.seq, e.mode, origin + e.t_effect) for e in ref.effects
+    ]
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    origin=st.floats(-1e12, 1e12, allow_nan=False),
+    fps=st.sampled_from([10.0, 15.0, 29.97, 30.0]),
+)
+@example(origin=0.0, fps=30.0)
+@example(origin=1.7e9 + 0.0333, fps=29.97)
+@example(origin=1e12, fps=15.0)
+@example(origin=-1e12, fps=15.0)
+def test_any_clock_origin_gives_a_trace_of_the_polled_span_only(origin, fps):
+    """Any origin, stamps off the grid: a trace as long as the time polled (a tick either
+    way from rounding), the move done, no MemoryError."""
+    drv = Driver()
+    drv.arm.poll(origin)
+    drv.send(origin, Mode.NORMAL, 5.0)
+    for k in range(1, int(6 * fps) + 1):
+        drv.arm.poll(origin + k / fps)
+    trace = drv.arm.trace()
+    span = (origin + int(6 * fps) / fps) - origin
+    assert abs(trace.t.size - (math.floor(span * 500 + 1e-6) + 1)) <= 1
+    assert drv.arm.legs == 1 and trace.q[-1] == pytest.approx(B, abs=1e-12)
+    assert trace.t[0] == origin
+
+
+def test_a_poll_far_after_the_one_before_is_a_named_fault_not_a_memory_error():
+    drv = Driver()
+    drv.arm.poll(1.7e9)
+    with pytest.raises(StageFault, match="after the poll before"):
+        drv.arm.poll(1.7e9 + 10 * 24 * 3600)
+    assert drv.arm.poll(1.7e9 + 1.0).legs_completed == 0  # the arm goes on from where it was
+
+
+def test_a_poll_at_no_time_is_a_fault():
+    drv = Driver()
+    with pytest.raises(StageFault, match="not a time"):
+        drv.arm.poll(math.nan)

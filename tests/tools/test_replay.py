@@ -580,44 +580,100 @@ def test_one_replay_at_a_time_writes_a_result_folder(tmp_path):
     assert not (out / "cells").exists()
 
 
-def test_a_bag_is_a_recording_like_any_other_source(tmp_path, models):
-    """The manifest names a source section, so the rosbag source replays a bag unchanged.
-    The bag is stamped in ROS time (since 1970), so the cells drive the log robot, which
-    keeps time from wherever the clock starts (the simulated arm traces from t = 0)."""
-    pytest.importorskip("rosbags", reason="needs the `ros` extra (the rosbag source)")
+BAG_FRAMES = 6
+BAG_PERIOD_NS = 100_000_000
+LAST_BAG_START_NS = (2**31 - 1) * 10**9 + 999_999_999 - (BAG_FRAMES - 1) * BAG_PERIOD_NS
+"""The latest start whose last frame a ROS 2 stamp (int32 seconds) still holds."""
+
+
+def _bag(path: Path, t0_ns: int) -> Path:
+    """A bag of one camera topic, its first frame stamped `t0_ns` (ROS time: ns since 1970)."""
     import numpy as np
     from bag_writers import Shot, write_mcap
 
-    t0, period = 1_700_000_000_000_000_000, 100_000_000
     rng = np.random.default_rng(0)
     shots = [
-        Shot(t0 + i * period, t0 + i * period, rng.integers(0, 255, (120, 160, 3), np.uint8))
-        for i in range(6)
+        Shot(
+            t0_ns + i * BAG_PERIOD_NS,
+            t0_ns + i * BAG_PERIOD_NS,
+            rng.integers(0, 255, (120, 160, 3), np.uint8),
+        )
+        for i in range(BAG_FRAMES)
     ]
-    write_mcap(tmp_path / "cell.mcap", {"/cam/image": shots})
-    model = str(models())
+    return write_mcap(path, {"/cam/image": shots})
+
+
+def _bag_manifest(folder: Path, model: str) -> Path:
+    detector = {"plugin": "yolov8-onnx", "model": model}
     tree = {
         "name": "bags",
-        "robot": "log",
         "recordings": [{"id": "bag", "source": {"plugin": "rosbag", "path": "cell.mcap"}}],
         "configs": [
-            {"id": "bands", "detector": {"plugin": "yolov8-onnx", "model": model}},
-            {
-                "id": "whole-frame",
-                "detector": {"plugin": "yolov8-onnx", "model": model},
-                "zoner": "whole-frame",
-            },
+            {"id": "bands", "detector": detector},
+            {"id": "whole-frame", "detector": detector, "zoner": "whole-frame"},
         ],
     }
-    manifest = tmp_path / "bags.yaml"
+    manifest = folder / "bags.yaml"
     manifest.write_text(yaml.safe_dump(tree))
+    return manifest
+
+
+def test_a_bag_is_a_recording_like_any_other_source(tmp_path, models):
+    """The manifest names a source section, so the rosbag source replays a bag unchanged.
+    The bag is stamped in ROS time (since 1970) and the cells drive the simulated arm,
+    which keeps time from its first poll."""
+    pytest.importorskip("rosbags", reason="needs the `ros` extra (the rosbag source)")
+    _bag(tmp_path / "cell.mcap", 1_700_000_000_000_000_000)
+    manifest = _bag_manifest(tmp_path, str(models()))
     result = _replay(manifest, "--serial", "--out", tmp_path / "out", "--no-figure")
     assert result.exit_code == 0, result.output
     decisions = _decisions(tmp_path / "out")
     assert set(decisions) == {("bag", "bands"), ("bag", "whole-frame")}
     for lines in decisions.values():
-        assert lines[-1]["frames"] == 6 and lines[-1]["status"] == "ok"
+        assert lines[-1]["frames"] == BAG_FRAMES and lines[-1]["status"] == "ok"
         assert lines[-1]["zone_frames"]  # the model's person is in a zone on every frame
+        assert lines[-1]["fault_frames"] == 0  # the arm polled and moved on every frame
+
+
+def _shape(ran: dict[str, Any]) -> list[tuple[Any, ...]]:
+    """A cell's decisions without the clip's times."""
+    return [(s["from"], s["frames"], s["mode"], tuple(s["zones"])) for s in ran["segments"]]
+
+
+@settings(
+    max_examples=3,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+@given(t0_ns=st.integers(1, LAST_BAG_START_NS))
+@example(t0_ns=1)  # the earliest stamp (0 is a driver that stamps nothing: refused)
+@example(t0_ns=1_700_000_000_000_000_000)
+@example(t0_ns=1_700_000_000_033_333_333)
+@example(t0_ns=LAST_BAG_START_NS)
+def test_a_bag_replays_the_same_decisions_on_the_simulated_arm_whatever_its_epoch(
+    tmp_path_factory, models, registry, t0_ns
+):
+    """Bags are stamped in Unix time; the simulated arm takes its time origin from its first
+    poll, so a bag decides as the same bag stamped from 1 s does, wherever its stamps start
+    (1 ns, today, the end of a ROS stamp's range; 1e12 s, past what a stamp holds, is the
+    arm's own test), and no cell fails for the clock's size."""
+    pytest.importorskip("rosbags", reason="needs the `ros` extra (the rosbag source)")
+    folder = tmp_path_factory.mktemp("epoch")
+    model = str(models())
+    shapes = {}
+    for start in (10**9, t0_ns):
+        _bag(folder / "cell.mcap", start)
+        manifest = load_manifest(_bag_manifest(folder, model), registry)
+        for cell in manifest.cells():
+            ran = run_cell(cell.task())
+            summary = ran["summary"]
+            assert summary["status"] == "ok", summary
+            assert summary["frames"] == BAG_FRAMES and summary["end"] == "source ended"
+            assert summary["fault_frames"] == 0, ran["faults"]
+            assert ran["segments"][0]["t"] == pytest.approx(start / 1e9, abs=1e-6)
+            shapes.setdefault(cell.config.id, []).append(_shape(ran))
+    for config, (at_zero, shifted) in shapes.items():
+        assert shifted == at_zero, config
 
 
 def test_a_cell_over_its_time_limit_is_stopped_and_recorded_as_such(tmp_path):
