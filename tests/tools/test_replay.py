@@ -660,20 +660,31 @@ def test_a_bag_replays_the_same_decisions_on_the_simulated_arm_whatever_its_epoc
     pytest.importorskip("rosbags", reason="needs the `ros` extra (the rosbag source)")
     folder = tmp_path_factory.mktemp("epoch")
     model = str(models())
+    if model not in _FROM_ONE_SECOND:
+        _FROM_ONE_SECOND[model] = _bag_cells(folder, model, registry, 10**9)
+    assert _bag_cells(folder, model, registry, t0_ns) == _FROM_ONE_SECOND[model]
+
+
+_FROM_ONE_SECOND: dict[str, dict[str, list[tuple[Any, ...]]]] = {}
+"""The decisions of the bag stamped from 1 s, by model: the reference, made once."""
+
+
+def _bag_cells(
+    folder: Path, model: str, registry: Any, t0_ns: int
+) -> dict[str, list[tuple[Any, ...]]]:
+    """Each config's decisions (times left out) on the bag stamped from `t0_ns`, each cell
+    checked to have run clean."""
+    _bag(folder / "cell.mcap", t0_ns)
     shapes = {}
-    for start in (10**9, t0_ns):
-        _bag(folder / "cell.mcap", start)
-        manifest = load_manifest(_bag_manifest(folder, model), registry)
-        for cell in manifest.cells():
-            ran = run_cell(cell.task())
-            summary = ran["summary"]
-            assert summary["status"] == "ok", summary
-            assert summary["frames"] == BAG_FRAMES and summary["end"] == "source ended"
-            assert summary["fault_frames"] == 0, ran["faults"]
-            assert ran["segments"][0]["t"] == pytest.approx(start / 1e9, abs=1e-6)
-            shapes.setdefault(cell.config.id, []).append(_shape(ran))
-    for config, (at_zero, shifted) in shapes.items():
-        assert shifted == at_zero, config
+    for cell in load_manifest(_bag_manifest(folder, model), registry).cells():
+        ran = run_cell(cell.task())
+        summary = ran["summary"]
+        assert summary["status"] == "ok", summary
+        assert summary["frames"] == BAG_FRAMES and summary["end"] == "source ended"
+        assert summary["fault_frames"] == 0, ran["faults"]
+        assert ran["segments"][0]["t"] == pytest.approx(t0_ns / 1e9, abs=1e-6)
+        shapes[cell.config.id] = _shape(ran)
+    return shapes
 
 
 def test_a_cell_over_its_time_limit_is_stopped_and_recorded_as_such(tmp_path):
