@@ -132,6 +132,10 @@ class Pipeline:
         self.tracking = any(lane.camera.tracker is not None for lane in self.lanes)
         """A tracker is handed the latency; without one it is not kept."""
         self._solver_worker = StageWorker("optimizer", clock)
+        if not (self.live or realtime):
+            for worker in (*(lane.worker for lane in self.lanes), self.policy_worker):
+                worker.spin_s = 0.0  # off the clock: no next frame to keep a core warm for
+            self._solver_worker.spin_s = 0.0
         self._wire_solver()
         self.gate = RobotGate(
             self.stages.robot,

@@ -37,7 +37,11 @@ The loop hands a camera's next frame over within a millisecond of the last answe
 that sleeps in between lets its core go idle between frames, and on this VM the runtime's
 next inference then ran slower: OpenVINO f32 224x384 against a bare loop 0.890 sleeping and
 0.966 looking, 0.970 and 1.030 in a second set (medians of 10 and 8 alternating runs;
-DETECTOR.md). Each look gives the GIL back, so the loop making that call is not held up."""
+DETECTOR.md). Each look gives the GIL back, so the loop making that call is not held up.
+
+Only when time is real (a live source, `--realtime`): a replay off the clock has no next
+frame to be ready for, and its look takes CPU that replays side by side need
+(`StageWorker.spin_s`, set by the pipeline; docs/measurements/replay-scaling-2026-12-23.md)."""
 
 
 class StageHung(StageFault):
@@ -69,6 +73,8 @@ class StageWorker:
         self._running = 0
         """The generation of the call running now (0: none yet)."""
         self._thread: threading.Thread | None = None
+        self.spin_s = SPIN_S
+        """How long the worker looks for its next call before it sleeps (0: it sleeps at once)."""
 
     def still_wanted(self) -> bool:
         """Called from inside a running call: whether the loop still waits for its answer
@@ -168,8 +174,8 @@ class StageWorker:
             return None
 
     def _next_job(self) -> tuple[int, Callable[[], object]]:
-        """The next call: looked for during SPIN_S, then waited for up to IDLE_S."""
-        until = time.perf_counter() + SPIN_S
+        """The next call: looked for during `spin_s`, then waited for up to IDLE_S."""
+        until = time.perf_counter() + self.spin_s
         while time.perf_counter() < until:
             try:
                 return self._jobs.get_nowait()

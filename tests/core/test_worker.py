@@ -196,3 +196,32 @@ def test_a_call_handed_over_while_the_worker_looks_or_sleeps_runs_on_the_same_th
         time.sleep(worker_module.SPIN_S * gap_spins)
         assert worker.call(threading.get_ident, time.monotonic() + FAR, never) == first
     assert worker_module.SPIN_S * 10 < worker_module.IDLE_S
+
+
+class _Source:
+    fps = 10.0
+
+    def __init__(self, live: bool):
+        self.live = live
+
+
+@pytest.mark.parametrize(
+    ("live", "realtime", "spin_s"),
+    [(False, False, 0.0), (False, True, worker_module.SPIN_S), (True, False, worker_module.SPIN_S)],
+)
+def test_a_replay_off_the_clock_lets_its_workers_sleep_at_once(
+    tmp_path, registry, live, realtime, spin_s
+) -> None:
+    """The look for the next call keeps a core warm for a frame that comes in real time; a
+    replay as fast as it goes has no such frame, and its look takes CPU that replays side by
+    side need (fencekit replay)."""
+    from loop_doubles import Detector, pipeline
+
+    from fencekit.pipeline import Pipeline
+
+    run, _, _ = pipeline(tmp_path, registry, Detector(), _Source(live))
+    run.audit.close()  # this test builds a second pipeline on the same log
+    again = Pipeline(run.config, stages=run.stages, realtime=realtime)
+    workers = [*(lane.worker for lane in again.lanes), again.policy_worker, again._solver_worker]
+    assert {w.spin_s for w in workers} == {spin_s}
+    again.audit.close()

@@ -332,6 +332,9 @@ def test_a_pipeline_round_times_the_floor_fencekit_and_the_overhead(tmp_path):
     row = out["onnxruntime int8"]
     assert list(row)[:2] == ["fencekit", "floor"], "the order asked for"
     assert row["ratio"] == round(row["fencekit"]["fps"] / row["floor"]["fps"], 3) > 0
-    assert "MainThread" in row["fencekit"]["thread_cpu_ms"]
+    # the thread that runs inference always shows; a thread under one clock tick (10 ms) of
+    # CPU in 4 frames, as the main thread can be, is left out
+    threads = row["fencekit"]["thread_cpu_ms"]
+    assert "fencekit-perception" in threads and all(ms > 0 for ms in threads.values()), threads
     assert row["overhead_ms"]["n"] == row["letterbox_ms"]["n"] == row["pipeline_ms"]["n"] == 4
     assert len(out["load_start"]) == len(out["load_end"]) == 3
