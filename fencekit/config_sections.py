@@ -268,6 +268,15 @@ class SafetyConfig(Section):
         description="a frame older than this at detection, or when its command is sent, "
         "is a fault; default = watchdog_s",
     )
+    latency_quantile: float = Field(
+        0.5,
+        ge=0.5,
+        le=1,
+        allow_inf_nan=False,
+        description="which quantile of the last 31 frames' sensor-to-command latency a "
+        "tracker is handed (a kalman tracker's horizon_s: auto adds its stopping time to it): "
+        "0.5 the median, 1 the worst of them",
+    )
 
 
 class RuntimeConfig(Section):

@@ -14,7 +14,7 @@ item instead of one object whose methods talk through shared attributes.
 
 from __future__ import annotations
 
-import statistics
+import math
 import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
@@ -101,7 +101,7 @@ def perceive(run: Pipeline, tick: Tick) -> None:
     tick.faults.extend(tick.frame_problems)
     if not tick.only_the_trip():
         return
-    latency = statistics.median(run.latencies) if run.latencies else 0.0
+    latency = latency_quantile(run.latencies, run.config.safety.latency_quantile)
     decide = None
     if len(run.lanes) == 1:
         policy, now, cause = run.stages.policy, tick.now, "; ".join(tick.faults) or None
@@ -270,6 +270,20 @@ def _clock(run: Pipeline, frames: list[object], problems: list[str]) -> float:
         index = getattr(frames[0], "index", None)
         problems.append(f"source: replay frame {show(index)} {problem}")
     return run.replay_clock.now
+
+
+def latency_quantile(latencies: Sequence[float], q: float) -> float:
+    """The q-quantile of the recent latencies (0 before the first), interpolated between the
+    two nearest (numpy's `linear`): at 0.5 exactly `statistics.median`, at 1 the largest."""
+    if not latencies:
+        return 0.0
+    ordered = sorted(latencies)
+    at = q * (len(ordered) - 1)
+    lo, hi = math.floor(at), math.ceil(at)
+    if lo == hi:
+        return ordered[lo]
+    between = ordered[lo] * (hi - at) + ordered[hi] * (at - lo)
+    return min(max(between, ordered[lo]), ordered[hi])  # rounding stays between the two
 
 
 def _latency(run: Pipeline, frames: Sequence[object], t_step: float) -> float:

@@ -13,13 +13,15 @@ Invariants:
 from __future__ import annotations
 
 import math
+import statistics
 
 import numpy as np
 import pytest
-from hypothesis import example, given
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from fencekit.frame_checks import FUTURE_TOLERANCE_S, CaptureOrder, frame_problem, usable
+from fencekit.step import latency_quantile
 from fencekit.types import Frame
 
 PIXELS = np.zeros((4, 4, 3), np.uint8)
@@ -27,6 +29,7 @@ times = st.floats(-1e9, 1e9, allow_nan=False)
 ages = st.floats(1e-6, 1e3, allow_nan=False)
 
 
+@settings(deadline=None)  # a loaded machine: order and values, not time
 @given(now=times, max_age=ages)
 @example(now=1.0, max_age=0.5)  # exactly max_age old, exactly representable
 @example(now=1.0, max_age=1.0)  # the frame stamped 0.0
@@ -47,6 +50,7 @@ def test_a_frame_exactly_max_age_old_is_used_and_a_hair_older_is_stale(now, max_
     assert problem is not None and problem.startswith("source: stale frame 1:"), problem
 
 
+@settings(deadline=None)  # a loaded machine: order and values, not time
 @given(now=times)
 @example(now=0.0)
 @example(now=1.0)
@@ -58,6 +62,7 @@ def test_a_live_frame_up_to_the_tolerance_ahead_is_used_and_a_hair_more_is_refus
     assert problem is not None and "in the future" in problem
 
 
+@settings(deadline=None)  # a loaded machine: order and values, not time
 @given(st.lists(st.floats(0, 100, allow_nan=False), min_size=1, max_size=30))
 @example([1.0, 1.0])  # a repeat
 @example([2.0, 1.0, 3.0])  # a step back, then a good one
@@ -100,3 +105,70 @@ def test_whatever_is_not_a_usable_frame_is_refused_saying_what_it_was(frame, say
     problem = frame_problem(frame, 0.0, None, 0.0, CaptureOrder())
     assert problem is not None and says in problem, problem
     assert usable(frame, 0.0).index in (-1, getattr(frame, "index", None))
+
+
+@settings(deadline=None)  # a loaded machine: order and values, not time
+@given(
+    st.lists(st.floats(0, 10, allow_nan=False), min_size=1, max_size=31),
+    st.floats(0.5, 1.0),
+)
+@example([0.1, 0.3], 0.5)  # an even count: the mean of the two middle ones
+@example([0.1, 0.2, 0.9], 1.0)
+def test_the_latency_handed_to_a_tracker_is_the_chosen_quantile(latencies, q):
+    """At 0.5 exactly the median the core always handed over; higher never less; 1 the worst."""
+    handed = latency_quantile(latencies, q)
+    assert min(latencies) <= handed <= max(latencies)
+    assert handed >= statistics.median(latencies) or math.isclose(
+        handed, statistics.median(latencies), abs_tol=1e-12
+    )
+    assert latency_quantile(latencies, 0.5) == statistics.median(latencies)
+    assert latency_quantile(latencies, 1.0) == max(latencies)
+    assert latency_quantile([], q) == 0.0
+
+
+class _Replay:
+    """Frames that arrive ever later after they were taken: frame i is 10 ms x i old."""
+
+    live = False
+    fps = 10.0
+
+    def __init__(self, n: int):
+        self.n, self.i = n, 0
+
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+
+    def read(self) -> Frame | None:
+        if self.i >= self.n:
+            return None
+        self.i += 1
+        arrived = self.i / self.fps
+        return Frame(PIXELS, self.i, arrived - 0.01 * self.i, t_received=arrived)
+
+
+class _Tracker:
+    """Holds every detection as it is; notes the latency it is handed."""
+
+    def __init__(self) -> None:
+        self.handed: list[float] = []
+
+    def track(self, detections, frame, latency_s):
+        self.handed.append(latency_s)
+        return list(detections)
+
+
+@pytest.mark.parametrize("q", [0.5, 1.0])
+def test_safety_latency_quantile_is_what_the_tracker_is_handed(tmp_path, registry, q):
+    from loop_doubles import Detector, pipeline
+
+    from fencekit.pipeline import Pipeline
+
+    run, _, _ = pipeline(tmp_path, registry, Detector(), _Replay(31), latency_quantile=q)
+    tracker = _Tracker()
+    run.audit.close()  # this test builds a second pipeline on the same log
+    run.stages.tracker = tracker
+    again = Pipeline(run.config, stages=run.stages, max_frames=31)
+    again.run()
+    last = tracker.handed[-1]  # the ages before it: 10 ms .. 300 ms, plus a few ms of work
+    expected = 0.3 if q == 1.0 else 0.155
+    assert expected <= last < expected + 0.05, tracker.handed
