@@ -203,9 +203,8 @@ def preparer(detector: Detector) -> Callable[[Frame], Frame] | None:
 def retire_workers(workers: Sequence[StageWorker]) -> list[str]:
     """Let every stage call still in flight finish and end the workers' threads; the
     names of those still running after RETIRE_S (a hung plugin), each logged."""
-    unique = list({id(w): w for w in workers}.values())
     end = time.monotonic() + RETIRE_S
-    stuck = [w.name for w in unique if not w.retire(max(end - time.monotonic(), 0.0))]
+    stuck = [w.name for w in workers if not w.retire(max(end - time.monotonic(), 0.0))]
     for name in stuck:
         log.error("stage thread %s still inside its plugin after %g s", name, RETIRE_S)
     return stuck

@@ -133,9 +133,8 @@ class Pipeline:
         """A tracker is handed the latency; without one it is not kept."""
         self._solver_worker = StageWorker("optimizer", clock)
         if not (self.live or realtime):
-            for worker in (*(lane.worker for lane in self.lanes), self.policy_worker):
+            for worker in self._stage_workers():
                 worker.spin_s = 0.0  # off the clock: no next frame to keep a core warm for
-            self._solver_worker.spin_s = 0.0
         self._wire_solver()
         self.gate = RobotGate(
             self.stages.robot,
@@ -178,6 +177,12 @@ class Pipeline:
         """One frame (and one of every other camera, `others`) through every stage after the
         sources: fencekit/step.py, phase by phase."""
         return run_frame(self, frame, read_ms, others)
+
+    def _stage_workers(self) -> list[StageWorker]:
+        """Every stage thread of the run, each once (with one camera the policy shares the
+        camera's)."""
+        workers = [*(lane.worker for lane in self.lanes), self.policy_worker, self._solver_worker]
+        return list({id(w): w for w in workers}.values())
 
     def _lanes(self, clock: Callable[[], float]) -> list[CameraLane]:
         cameras = self.stages.cameras()
@@ -258,8 +263,7 @@ class Pipeline:
             finally:
                 self.dropped_frames += lifecycle.close_sources(self.lanes, self.raised)
         finally:
-            workers = [*(lane.worker for lane in self.lanes), self.policy_worker]
-            self.abandoned = lifecycle.retire_workers([*workers, self._solver_worker])
+            self.abandoned = lifecycle.retire_workers(self._stage_workers())
             self.records.close_events(self.robot_state.t)
             self.records.end(end_reason, self.robot_state.t)
             self.observers.close()
@@ -353,23 +357,21 @@ class Pipeline:
     def _source_fault(self, lane: CameraLane, cause: str) -> None:
         """A live source failed: STOP now (through the gate), then reopen it with back-off."""
         now = self.clock()
-        self.records.faults.note([cause], now, -1)
-        self.records.faults.end_frame(now, -1)
+        self.records.fault_between_frames(cause, now)
         self.gate.tell_policy_later([cause])
-        self.stats.faults[cause.split(":")[0]] += 1
         lane.faults += 1
         if self.stages.controller.last is None or self.stages.controller.last.mode != Mode.STOP:
             stop = self.stages.controller.force_stop(f"fault: {cause}", -1, now)
             self.gate.send(stop, [cause], None, {})
             self.stats.commands += 1
         lane.health.lost(cause)
-        self.records.camera(lane.camera.name, False, cause, now)
+        self.records.camera(lane.camera.name, False, cause, now, self.keep_waiting)
         self.dropped_frames += lifecycle.stop_capture(lane)
         stopped = lambda: self.stop_requested  # noqa: E731
         runtime = self.config.runtime
         if lifecycle.reopen(lane, runtime, cause, stopped, self._sleep_unless_stopped, self.raised):
             lane.health.reopened()
-            self.records.camera(lane.camera.name, True, None, self.clock())
+            self.records.camera(lane.camera.name, True, None, self.clock(), self.keep_waiting)
 
     def _sleep_unless_stopped(self, seconds: float) -> None:
         lifecycle.sleep_unless(lambda: self.stop_requested, seconds)

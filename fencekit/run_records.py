@@ -77,34 +77,55 @@ class RunRecords:
             self.write("mode", mode=mode, reason=reason, t=r.now, frame=r.frame.index)
             log.info("frame %d: %s (%s)", r.frame.index, r.decision.mode, r.decision.reason)
         changed = r.decision.mode != self.mode or r.command is not None or bool(r.faults)
-        for cause in r.faults:
-            self.stats.faults[cause.split(":")[0]] += 1
+        self._count_faults(r.faults)
         self.mode = r.decision.mode
         self.stats.record_frame(r.now, r.decision.mode, r.timings_ms)
         t0 = time.perf_counter()
-        try:
-            if self.events.wants(changed):
-                timings = dict(r.timings_ms)  # the event's own: "events" is added below
-                build = lambda: frame_event(r, timings)  # noqa: E731
-                self.events.emit(build, changed, r.frame.index, keep_waiting)
-        except OSError as exc:
-            cause = f"event sink failed: {exc}"
-            log.critical("%s; stopping", cause)
-            self.write("fault", cause=cause, t=r.now, frame=r.frame.index)
-            self.halt(cause)
-            raise RunEnded(cause) from exc
+        if self.events.wants(changed):
+            timings = dict(r.timings_ms)  # the event's own: "events" is added below
+            event = lambda: frame_event(r, timings)  # noqa: E731
+            self._emit(event, changed, r.frame.index, r.now, keep_waiting)
         r.timings_ms["events"] = (time.perf_counter() - t0) * 1e3
 
-    def camera(self, camera: str, online: bool, cause: str | None, t: float) -> None:
+    def fault_between_frames(self, cause: str, t: float) -> None:
+        """A fault no frame carries (a live source that failed to read): its audit record,
+        at once, and its count."""
+        self.faults.note([cause], t, -1)
+        self.faults.end_frame(t, -1)
+        self._count_faults([cause])
+
+    def camera(
+        self,
+        camera: str,
+        online: bool,
+        cause: str | None,
+        t: float,
+        keep_waiting: Callable[[], None],
+    ) -> None:
         """A camera went offline or came back: an event line of its own (the frames stop
         while it is gone, so no frame's event can say so)."""
         line = {"kind": "camera", "camera": camera, "online": online, "cause": cause, "t": t}
+        self._emit(lambda: line, True, -1, t, keep_waiting)
+
+    def _count_faults(self, causes: list[str]) -> None:
+        for cause in causes:
+            self.stats.faults[cause.split(":")[0]] += 1
+
+    def _emit(
+        self,
+        event: Callable[[], dict[str, Any]],
+        changed: bool,
+        frame: int,
+        t: float,
+        keep_waiting: Callable[[], None],
+    ) -> None:
+        """Queue an event line; a sink that has failed halts the arm and ends the run."""
         try:
-            self.events.emit(lambda: line, True, -1)
+            self.events.emit(event, changed, frame, keep_waiting)
         except OSError as exc:
             cause = f"event sink failed: {exc}"
             log.critical("%s; stopping", cause)
-            self.write("fault", cause=cause, t=t, frame=-1)
+            self.write("fault", cause=cause, t=t, frame=frame)
             self.halt(cause)
             raise RunEnded(cause) from exc
 

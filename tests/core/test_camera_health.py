@@ -67,7 +67,7 @@ class FlakyCamera:
         return Frame(PIXELS, self.reads, time.monotonic())
 
 
-def _run(tmp_path: Path, registry, lose_at: int, failed_opens: int):
+def _run(tmp_path: Path, registry, lose_at: int, failed_opens: int, faults: Any = None):
     folder = tmp_path / "one-image"
     if not folder.exists():
         write_scene(folder, [False], size=(360, 640))
@@ -79,6 +79,7 @@ def _run(tmp_path: Path, registry, lose_at: int, failed_opens: int):
             "policy": {"plugin": "paper", "stop_release_s": STOP_RELEASE_S},
             "telemetry": {"audit": str(tmp_path / "audit.jsonl"), "events": str(events)},
             "safety": {"watchdog_s": 5.0},
+            "faults": faults or {},
         },
         registry,
     )
@@ -149,3 +150,14 @@ def test_a_lost_camera_is_offline_while_gone_and_online_once_back(
         back_at = next(r.now for r in results if r.frame.index > lose_at)
         first_move = next(r for r in results if r.command in moves_after)
         assert first_move.now - back_at >= STOP_RELEASE_S - 1e-9
+
+
+def test_a_camera_lost_under_an_event_sink_drill_is_reported_like_any_other(tmp_path, registry):
+    """With `faults:` planning a full disk for the event sink later in the run, the events
+    go through the drill's wrapper: a camera's loss and return still reach the stream."""
+    drill = {"inject": [{"stage": "events", "kind": "disk_full", "at_frame": 10_000}]}
+    run, _, _, _, lines, summary = _run(tmp_path, registry, 3, 1, drill)
+    assert summary["end"].startswith("max_frames"), summary
+    kinds = [e["online"] for e in lines if e.get("kind") == "camera"]
+    assert kinds == [False, True], kinds
+    assert run.camera_status()["main"]["reopens"] == 1
