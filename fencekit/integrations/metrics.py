@@ -10,12 +10,10 @@ default, with the Host header checked; another host only with `allow_remote` and
 from __future__ import annotations
 
 import logging
-import socket
 import threading
 from collections import Counter
 from collections.abc import Callable
-from http.server import ThreadingHTTPServer
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 from urllib.parse import urlsplit
 
 from prometheus_client import CONTENT_TYPE_LATEST
@@ -26,7 +24,7 @@ from fencekit.observers import QueuedObserver
 from fencekit.types import Frame
 from fencekit.views.hub import lower_priority
 from fencekit.views.metrics import SHARED, FrameFacts, PipelineMetrics
-from fencekit.views.web import ReadOnlyHandler
+from fencekit.views.web import BoundedServer, ReadOnlyHandler
 
 if TYPE_CHECKING:
     from fencekit.config import Config
@@ -172,27 +170,10 @@ class MetricsServer:
         self._thread.join(2.0)
 
 
-class _Server(ThreadingHTTPServer):
-    daemon_threads = True
-    allow_reuse_address = True
-
+class _Server(BoundedServer):
     def __init__(self, host: str, port: int, owner: MetricsServer):
-        self.address_family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.owner = owner
-        self.connections = threading.BoundedSemaphore(MAX_CONNECTIONS)
-        super().__init__((host.strip("[]"), port), _Handler)
-
-    def process_request(self, request: Any, client_address: Any) -> None:
-        if not self.connections.acquire(blocking=False):
-            self.shutdown_request(request)  # too many at once: closed unanswered
-            return
-        super().process_request(request, client_address)
-
-    def process_request_thread(self, request: Any, client_address: Any) -> None:
-        try:
-            super().process_request_thread(request, client_address)
-        finally:
-            self.connections.release()
+        super().__init__(host, port, _Handler, MAX_CONNECTIONS)
 
 
 class _Handler(ReadOnlyHandler):

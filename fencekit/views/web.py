@@ -194,18 +194,18 @@ def sse(kind: str, data: dict[str, Any]) -> bytes:
     return f"event: {kind}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n".encode()
 
 
-class _Server(ThreadingHTTPServer):
-    """One thread per connection, but never more than a bound: sockets that open and say
-    nothing would otherwise each hold a thread for CLIENT_TIMEOUT_S."""
+class BoundedServer(ThreadingHTTPServer):
+    """One thread per connection, but never more than `limit` at once: sockets that open
+    and say nothing would otherwise each hold a thread until their timeout. One beyond the
+    bound is closed unanswered. Shared by the web view and the metrics port."""
 
     daemon_threads = True
     allow_reuse_address = True
 
-    def __init__(self, host: str, port: int, web: WebServer):
+    def __init__(self, host: str, port: int, handler: type[BaseHTTPRequestHandler], limit: int):
         self.address_family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        self.web = web
-        self.connections = threading.BoundedSemaphore(connection_limit(web.settings))
-        super().__init__((host.strip("[]"), port), _Handler)
+        self.connections = threading.BoundedSemaphore(limit)
+        super().__init__((host.strip("[]"), port), handler)
 
     def process_request(self, request: Any, client_address: Any) -> None:
         if not self.connections.acquire(blocking=False):
@@ -218,6 +218,12 @@ class _Server(ThreadingHTTPServer):
             super().process_request_thread(request, client_address)
         finally:
             self.connections.release()
+
+
+class _Server(BoundedServer):
+    def __init__(self, host: str, port: int, web: WebServer):
+        self.web = web
+        super().__init__(host, port, _Handler, connection_limit(web.settings))
 
 
 def connection_limit(settings: WebConfig) -> int:
