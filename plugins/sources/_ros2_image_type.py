@@ -11,19 +11,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from cyclonedds.idl import IdlStruct
-from cyclonedds.idl.types import int32, sequence, uint8, uint32
+from cyclonedds.idl.types import sequence, uint8, uint32
 
-
-@dataclass
-class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
-    sec: int32
-    nanosec: uint32
-
-
-@dataclass
-class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
-    stamp: Time
-    frame_id: str
+from fencekit.integrations._ros2_messages import Header  # the one std_msgs/Header
 
 
 @dataclass
