@@ -338,3 +338,38 @@ def test_a_pipeline_round_times_the_floor_fencekit_and_the_overhead(tmp_path):
     assert "fencekit-perception" in threads and all(ms > 0 for ms in threads.values()), threads
     assert row["overhead_ms"]["n"] == row["letterbox_ms"]["n"] == row["pipeline_ms"]["n"] == 4
     assert len(out["load_start"]) == len(out["load_end"]) == 3
+
+
+def test_the_replay_bench_times_serial_its_floor_and_the_cluster_on_the_same_cells(tmp_path):
+    """One tiny round of `python -m fencekit_tools.bench.replay --only simulated`: the floor's
+    two halves hold every cell of the manifest once, and the report says whether the three
+    commands decided alike (the comparison, not the speed, is what is asserted)."""
+    from fencekit_tools.bench.replay import half_manifests, simulated_manifest
+
+    manifest = simulated_manifest(tmp_path, 40.0)
+    tree = yaml_load(manifest)
+    halves = [yaml_load(h) for h in half_manifests(manifest)]
+    assert [r["id"] for h in halves for r in h["recordings"]] == [
+        r["id"] for r in tree["recordings"]
+    ]
+    assert all(h["configs"] == tree["configs"] for h in halves)
+
+    report = tmp_path / "replay.md"
+    bench = [sys.executable, "-m", "fencekit_tools.bench.replay", "--only", "simulated"]
+    proc = subprocess.run(
+        [*bench, "--rounds", "1", "--seconds", "40", "--out", str(report)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    text = report.read_text()
+    assert "--rounds 1 --seconds 40" in text and "12 cells of 40 s clips, 7200 frames" in text
+    row = next(line for line in text.splitlines() if line.startswith("| 0 |"))
+    assert row.split("|")[7].strip() == "yes", row
+
+
+def yaml_load(path):
+    import yaml
+
+    return yaml.safe_load(path.read_text())

@@ -3,18 +3,23 @@
 Two measurements, each the wall time of whole commands as a user runs them (process
 start, cluster start, model loads and all):
 
-1. Simulated detector (no inference): 4 scenario recordings x 3 configs, `fencekit
-   replay --serial` against `fencekit replay --workers 2`. With two cores the floor is
-   0.5 (perfect halving); the target is <= 0.6.
+1. Simulated detector (no inference): 4 scenario recordings x 3 configs. In each round,
+   one after another: `fencekit replay --serial`; the floor, two `--serial` replays side by
+   side, each of half the recordings (what two processes on this machine do with the
+   same cells, no Dask); and `fencekit replay --workers 2`. Rounds alternate so a change
+   in the machine's speed (a shared VM's) moves all three alike; the report gives every
+   round and the medians of the ratios. On two cores the ideal is 0.5; the target is
+   <= 0.6.
 2. The real detector (YOLOv8n int8 from ../shared): 4 clips of the shared video x 3
    configs, `fencekit replay --workers 2` against the same 12 (recording, config) runs as
    plain `fencekit run`s in two lanes side by side (6 runs one after another in each).
    Inference already fills both cores, so two runs side by side are the floor here; the
    target is <= 1.1x their time.
 
-    python -m fencekit_tools.bench.replay [--out docs/measurements/replay-2026-12-23.md]
+    python -m fencekit_tools.bench.replay [--only simulated] [--rounds 3] [--seconds 1920]
 
-Appends a dated section to the report, with the CPU named; nothing here is pass/fail.
+Appends a dated section to docs/measurements/replay-DATE.md, with the CPU named; nothing
+here is pass/fail.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import datetime as dt
 import json
 import os
 import resource
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -39,9 +45,12 @@ ROOT = Path(__file__).resolve().parents[2]
 SHARED = Path(os.environ.get("FENCEKIT_SHARED") or ROOT.parent / "shared")
 FENCEKIT = str(Path(sys.executable).parent / "fencekit")
 DEFAULT_OUT = ROOT / "docs" / "measurements" / f"replay-{dt.date.today().isoformat()}.md"
-SIM_SECONDS = 480.0
-"""Each simulated recording's length (15 fps): long enough that a cell, not the start of
-the cluster, is what is timed."""
+SIM_SECONDS = 1920.0
+"""Each simulated recording's length (15 fps, 28 800 frames): 32 minutes, a recorder's
+segment. A cluster's start and close take about 1.5 s more than a serial run's start (two
+interpreters importing Dask, the scheduler, the close); against 480 s clips (the
+earlier default, 12 cells of about 1.6 s) that fixed cost was a tenth of the cluster's
+time, and the bench measured the start more than the scaling. `--seconds` sets it."""
 REAL_FRAMES = 40
 """Frames of each real-detector clip."""
 
@@ -153,22 +162,67 @@ def cluster_start_s() -> float:
     return time.perf_counter() - t0
 
 
-def simulated(folder: Path) -> dict[str, Any]:
-    manifest = simulated_manifest(folder)
-    serial = _replay(manifest, folder / "serial", "sim-serial", "--serial")
-    cluster = _replay(manifest, folder / "cluster", "sim-cluster", "--workers", "2")
-    same = _decisions(folder / "serial") == _decisions(folder / "cluster")
-    frames = _frames(folder / "serial")
+def half_manifests(manifest: Path) -> list[Path]:
+    """The manifest's recordings in two halves, each with every config: the floor's input."""
+    tree = yaml.safe_load(manifest.read_text())
+    recordings = tree["recordings"]
+    middle = len(recordings) // 2
+    paths = []
+    for k, part in enumerate((recordings[:middle], recordings[middle:])):
+        path = manifest.with_name(f"{manifest.stem}-half-{k}.yaml")
+        half = {**tree, "name": f"{tree['name']}-half-{k}", "recordings": part}
+        path.write_text(yaml.safe_dump(half, sort_keys=False))
+        paths.append(path)
+    return paths
+
+
+def _side_by_side(commands: list[list[str]], label: str) -> float:
+    lanes = " & ".join(f"({' '.join(c)} >/dev/null 2>&1)" for c in commands)
+    return _timed(["bash", "-c", f"{lanes}; wait"], label)
+
+
+def _replay_args(manifest: Path, out: Path, *options: str) -> list[str]:
+    return [FENCEKIT, "-q", "replay", str(manifest), "--out", str(out), "--no-figure", *options]
+
+
+def simulated(folder: Path, seconds: float = SIM_SECONDS, rounds: int = 3) -> dict[str, Any]:
+    manifest = simulated_manifest(folder, seconds)
+    halves = half_manifests(manifest)
+    rows = []
+    for r in range(rounds):
+        load = os.getloadavg()[0]
+        serial_out, cluster_out = folder / f"serial-{r}", folder / f"cluster-{r}"
+        half_outs = [folder / f"half-{k}-{r}" for k in range(len(halves))]
+        serial = _replay(manifest, serial_out, "sim-serial", "--serial")
+        pair = _side_by_side(
+            [_replay_args(h, o, "--serial") for h, o in zip(halves, half_outs, strict=True)],
+            "sim-pair",
+        )
+        cluster = _replay(manifest, cluster_out, "sim-cluster", "--workers", "2")
+        decided = _decisions(serial_out)
+        halves_decided = {k: v for o in half_outs for k, v in _decisions(o).items()}
+        rows.append(
+            {
+                "serial_s": serial,
+                "pair_s": pair,
+                "cluster_s": cluster,
+                "serial_cpu_s": CPU_S["sim-serial"],
+                "pair_cpu_s": CPU_S["sim-pair"],
+                "cluster_cpu_s": CPU_S["sim-cluster"],
+                "same": decided == _decisions(cluster_out) == halves_decided,
+                "load": load,
+            }
+        )
+        print(json.dumps({"round": r, **rows[-1]}), flush=True)
     return {
-        "serial_s": serial,
-        "cluster_s": cluster,
-        "ratio": cluster / serial,
-        "same": same,
-        "frames": frames,
-        "cells": len(_decisions(folder / "serial")),
+        "rows": rows,
+        "seconds": seconds,
+        "frames": _frames(folder / "serial-0"),
+        "cells": len(_decisions(folder / "serial-0")),
+        "ratio": statistics.median(row["cluster_s"] / row["serial_s"] for row in rows),
+        "pair_ratio": statistics.median(row["pair_s"] / row["serial_s"] for row in rows),
+        "over_pair": statistics.median(row["cluster_s"] / row["pair_s"] for row in rows),
         "cluster_start_s": cluster_start_s(),
-        "serial_cpu_s": CPU_S["sim-serial"],
-        "cluster_cpu_s": CPU_S["sim-cluster"],
     }
 
 
@@ -224,20 +278,32 @@ def markdown(sim: dict[str, Any] | None, rl: dict[str, Any] | None, command: str
     ]
     if sim:
         lines += [
-            f"Simulated detector (no inference), {sim['cells']} cells, {sim['frames']} frames:",
+            f"Simulated detector (no inference): {sim['cells']} cells of {sim['seconds']:g} s "
+            f"clips, {sim['frames']} frames; {len(sim['rows'])} rounds, each the three commands "
+            "one after another (the floor: two `--serial` replays side by side, each of half "
+            "the recordings):",
             "",
-            "| run | wall s | ratio to serial | CPU s (all processes) |",
-            "| --- | --- | --- | --- |",
-            f"| `fencekit replay --serial` | {sim['serial_s']:.1f} | 1.00 | "
-            f"{sim['serial_cpu_s']:.1f} |",
-            f"| `fencekit replay --workers 2` | {sim['cluster_s']:.1f} | {sim['ratio']:.2f} | "
-            f"{sim['cluster_cpu_s']:.1f} |",
+            "| round | `--serial` s | floor s (/ serial) | `--workers 2` s (/ serial) | "
+            "cluster / floor | CPU s: serial, floor, cluster | decisions identical | "
+            "load before |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for r, row in enumerate(sim["rows"]):
+            lines.append(
+                f"| {r} | {row['serial_s']:.1f} | {row['pair_s']:.1f} "
+                f"({row['pair_s'] / row['serial_s']:.3f}) | {row['cluster_s']:.1f} "
+                f"({row['cluster_s'] / row['serial_s']:.3f}) | "
+                f"{row['cluster_s'] / row['pair_s']:.3f} | {row['serial_cpu_s']:.1f}, "
+                f"{row['pair_cpu_s']:.1f}, {row['cluster_cpu_s']:.1f} | "
+                f"{'yes' if row['same'] else 'NO'} | {row['load']:.2f} |"
+            )
+        lines += [
             "",
-            f"Of the cluster's time, {sim['cluster_start_s']:.1f} s is fixed: starting a 2-worker "
-            "LocalCluster, importing fencekit in its workers and closing it, with no cell.",
-            "",
-            f"Target <= 0.6 (floor 0.5 on two cores); decisions identical to the serial run: "
-            f"{'yes' if sim['same'] else 'NO'}.",
+            f"Medians: the cluster **{sim['ratio']:.3f}** of the serial time (target <= 0.6, "
+            f"ideal 0.5); the floor {sim['pair_ratio']:.3f}; the cluster "
+            f"{sim['over_pair']:.3f} of the floor (what Dask adds). A 2-worker LocalCluster "
+            f"started, its workers' fencekit imported and closed, with no cell: "
+            f"{sim['cluster_start_s']:.1f} s.",
             "",
         ]
     if rl:
@@ -277,13 +343,19 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     parser.add_argument("--only", choices=["simulated", "real"])
+    parser.add_argument("--rounds", type=int, default=3, help="simulated: rounds (default 3)")
+    parser.add_argument(
+        "--seconds", type=float, default=SIM_SECONDS, help="simulated: each clip's length"
+    )
     args = parser.parse_args(argv)
+    if args.rounds < 1 or args.seconds < 40:
+        parser.error("--rounds must be >= 1 and --seconds >= 40 (one walker's pass)")
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="fencekit-bench-replay-") as tmp:
         folder = Path(tmp)
         if args.only in (None, "simulated"):
             (folder / "sim").mkdir()
-            results["simulated"] = simulated(folder / "sim")
+            results["simulated"] = simulated(folder / "sim", args.seconds, args.rounds)
             print(json.dumps({"simulated": results["simulated"]}), flush=True)
         if args.only in (None, "real"):
             (folder / "real").mkdir()
@@ -292,6 +364,8 @@ def main(argv: list[str] | None = None) -> None:
     command = "python -m fencekit_tools.bench.replay" + (
         f" --only {args.only}" if args.only else ""
     )
+    if args.only != "real":
+        command += f" --rounds {args.rounds} --seconds {args.seconds:g}"
     write(markdown(results.get("simulated"), results.get("real"), command), args.out)
     print(f"written to {args.out}")
 
