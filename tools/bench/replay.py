@@ -271,9 +271,9 @@ def markdown(sim: dict[str, Any] | None, rl: dict[str, Any] | None, command: str
     lines = [
         f"## {now}",
         "",
-        f"CPU: {cpu_name()}, {os.cpu_count()} cores, shared with other work while measured "
-        f"(load average {load} at the end). Command: `{command}`. Wall time of whole commands, "
-        "process and cluster start included.",
+        f"CPU: {cpu_name()}, {os.cpu_count()} cores; load average {load} at the end (the "
+        f"bench's own processes count in it; more is other work). Command: `{command}`. Wall "
+        "time of whole commands, process and cluster start included.",
         "",
     ]
     if sim:
