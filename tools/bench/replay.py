@@ -133,11 +133,22 @@ def _timed(args: list[str], label: str | None = None) -> float:
     return wall
 
 
+def _replay_args(manifest: Path, out: Path, *options: str) -> list[str]:
+    return [FENCEKIT, "-q", "replay", str(manifest), "--out", str(out), "--no-figure", *options]
+
+
 def _replay(manifest: Path, out: Path, label: str, *options: str) -> float:
-    return _timed(
-        [FENCEKIT, "-q", "replay", str(manifest), "--out", str(out), "--no-figure", *options],
-        label,
-    )
+    return _timed(_replay_args(manifest, out, *options), label)
+
+
+def _lanes(lanes: list[list[list[str]]], label: str) -> float:
+    """Lanes side by side, each its commands one after another; the time until all end.
+    A command that fails ends its lane, and the whole raises once every lane has ended."""
+    chains = [" && ".join(" ".join(command) for command in lane) for lane in lanes]
+    started = " ".join(f"({chain}) & pids+=($!);" for chain in chains)
+    waits = 'rc=0; for p in "${pids[@]}"; do wait "$p" || rc=1; done; exit $rc'
+    script = f"pids=(); {started} {waits}"
+    return _timed(["bash", "-c", script], label)
 
 
 def _decisions(out: Path) -> dict[str, str]:
@@ -176,15 +187,6 @@ def half_manifests(manifest: Path) -> list[Path]:
     return paths
 
 
-def _side_by_side(commands: list[list[str]], label: str) -> float:
-    lanes = " & ".join(f"({' '.join(c)} >/dev/null 2>&1)" for c in commands)
-    return _timed(["bash", "-c", f"{lanes}; wait"], label)
-
-
-def _replay_args(manifest: Path, out: Path, *options: str) -> list[str]:
-    return [FENCEKIT, "-q", "replay", str(manifest), "--out", str(out), "--no-figure", *options]
-
-
 def simulated(folder: Path, seconds: float = SIM_SECONDS, rounds: int = 3) -> dict[str, Any]:
     manifest = simulated_manifest(folder, seconds)
     halves = half_manifests(manifest)
@@ -194,8 +196,8 @@ def simulated(folder: Path, seconds: float = SIM_SECONDS, rounds: int = 3) -> di
         serial_out, cluster_out = folder / f"serial-{r}", folder / f"cluster-{r}"
         half_outs = [folder / f"half-{k}-{r}" for k in range(len(halves))]
         serial = _replay(manifest, serial_out, "sim-serial", "--serial")
-        pair = _side_by_side(
-            [_replay_args(h, o, "--serial") for h, o in zip(halves, half_outs, strict=True)],
+        pair = _lanes(
+            [[_replay_args(h, o, "--serial")] for h, o in zip(halves, half_outs, strict=True)],
             "sim-pair",
         )
         cluster = _replay(manifest, cluster_out, "sim-cluster", "--workers", "2")
@@ -248,10 +250,10 @@ def real(folder: Path) -> dict[str, Any]:
         config = folder / f"run-{cell.recording.id}-{cell.config.id}.yaml"
         config.write_text(yaml.safe_dump(cell.task()["tree"], sort_keys=False))
         runs.append([FENCEKIT, "-q", "run", str(config), "--max-frames", str(REAL_FRAMES)])
-    lanes = [" && ".join(" ".join(a) for a in runs[k::2]) for k in (0, 1)]
-    side_by_side = _timed(["bash", "-c", f"({lanes[0]}) & ({lanes[1]}); wait"], "side-by-side")
+    lanes = [runs[0::2], runs[1::2]]
+    side_by_side = _lanes(lanes, "side-by-side")
     cluster = _replay(manifest, folder / "cluster", "real-cluster", "--workers", "2")
-    one_lane = _timed(["bash", "-c", lanes[0]], "one-lane")
+    one_lane = _lanes(lanes[:1], "one-lane")
     return {
         "side_by_side_s": side_by_side,
         "one_lane_s": one_lane,
